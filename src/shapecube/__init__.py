@@ -1,0 +1,32 @@
+"""shapecube: LSST-like x Euclid-like galaxy shape measurement synergies as one xarray cube.
+
+Reproduces Schuhmann, Heymans & Zuntz (2019, MNRAS): simulate galaxies with GalSim, fit them
+four ways (LSST alone, Euclid alone, catalogue combination, joint-pixel), calibrate shear bias
+and precision, and report effective galaxy numbers.
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("shapecube")
+except PackageNotFoundError:  # running from a source tree
+    __version__ = "0+unknown"
+
+from . import accessor as _accessor  # noqa: F401  (registers ds.shapecube)
+from .errors import CatalogueError, ConfigError, CubeError, ShapecubeError, StoreError
+from .survey import EUCLID, LSST, Survey
+
+METHODS = ("lsst", "euclid", "catcomb", "jointpix")
+
+__all__ = [
+    "__version__",
+    "METHODS",
+    "LSST",
+    "EUCLID",
+    "Survey",
+    "ShapecubeError",
+    "ConfigError",
+    "CatalogueError",
+    "CubeError",
+    "StoreError",
+]

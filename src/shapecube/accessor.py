@@ -1,0 +1,64 @@
+"""``ds.shapecube``: a thin accessor; every method looks up variables and delegates.
+
+Following xarray's accessor rules: a cheap ``__init__``, no state (configuration lives in
+``ds.attrs``), never an AttributeError in ``__init__``.
+"""
+
+from __future__ import annotations
+
+import xarray as xr
+
+__all__ = ["ShapecubeAccessor"]
+
+
+class _PlotNamespace:
+    def __init__(self, ds: xr.Dataset):
+        self._ds = ds
+
+    def figure(self, n: int, **kwargs):
+        """The paper's figure ``n`` (1..6) as a matplotlib Figure (see ``shapecube.plots``)."""
+        from . import plots
+
+        return plots.figure(self._ds, n, **kwargs)
+
+
+@xr.register_dataset_accessor("shapecube")
+class ShapecubeAccessor:
+    def __init__(self, ds: xr.Dataset):
+        self._ds = ds
+
+    # --- fitting and storage (cube.py) --------------------------------------------------
+    def fit(self, config=None, **kwargs) -> xr.Dataset:
+        """Add the fit variables (lazy ``xr.map_blocks`` over galaxy chunks)."""
+        from . import cube
+
+        return cube.fit_cube(self._ds, config=config, **kwargs)
+
+    def to_store(self, path, **kwargs):
+        """Write (or resume writing) the cube to a Zarr v3 store, region by region."""
+        from . import cube
+
+        return cube.to_store(self._ds, path, **kwargs)
+
+    # --- calibration and effective number -----------------------------------------------
+    def calibrate(self, grid: str = "precision", weights: str = "fitter", **kwargs) -> xr.Dataset:
+        """Shear calibration over (mag_bin, size_bin, method): m, c, delta_e (``shapecube.calibrate``)."""
+        from . import calibrate
+
+        return calibrate.calibrate(self._ds, grid=grid, weights=weights, **kwargs)
+
+    def with_delta_e(self, cal: xr.Dataset) -> xr.Dataset:
+        """Add the robust per-galaxy error ``delta_e`` from a calibration result."""
+        from . import calibrate
+
+        return calibrate.with_delta_e(self._ds, cal)
+
+    def neff(self, snr_min: float = 10.0, **kwargs) -> xr.Dataset:
+        """Effective number N_eff and N_tot per true-magnitude bin and method (``shapecube.neff``)."""
+        from . import neff
+
+        return neff.neff(self._ds, snr_min=snr_min, **kwargs)
+
+    @property
+    def plot(self) -> _PlotNamespace:
+        return _PlotNamespace(self._ds)

@@ -1,0 +1,183 @@
+"""LSST-like and Euclid-like instrument descriptions (paper Table 1) and the flux model.
+
+Fluxes follow the paper's Appendix A: a source of AB magnitude ``m`` gives
+``s = s0 * T * 10**(-0.4 * (m - m0))`` electrons in an exposure of ``T`` seconds, with
+``s0 = zeta * A`` (``A`` the collecting area of the effective mirror diameter). The sky per pixel
+is the same formula with the sky surface brightness times the pixel area.
+
+The common flux unit of the stamps ("F0") is the flux of an AB magnitude ``m0 = 24`` source: a
+stamp pixel holds surface brightness in F0 per square arcsecond, obtained from electrons by
+dividing by ``s0 * T_total * pixel_area``. The same galaxy therefore has the same total flux
+``F = 10**(-0.4 (m - 24))`` F0 in both surveys, as the joint-pixel fit requires.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+from .errors import ConfigError
+
+__all__ = ["Survey", "LSST", "EUCLID", "FWHM_TO_SIGMA", "sky_electrons_per_pixel"]
+
+#: sigma = FWHM * FWHM_TO_SIGMA for a Gaussian.
+FWHM_TO_SIGMA = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+
+
+def sky_electrons_per_pixel(
+    m_sky: float, zeta: float, diameter: float, exposure: float, pixel_scale: float, m0: float = 24.0
+) -> float:
+    """Sky electrons per pixel in one exposure (paper eq. A1).
+
+    m_sky: sky surface brightness (AB mag / arcsec^2); zeta: e-/(m^2 s) for an ``m0`` source;
+    diameter: effective mirror diameter (m); exposure (s); pixel_scale (arcsec/pixel).
+    """
+    area = math.pi * (diameter / 2.0) ** 2
+    return zeta * area * exposure * 10.0 ** (-0.4 * (m_sky - m0)) * pixel_scale**2
+
+
+@dataclass(frozen=True)
+class Survey:
+    """An immutable description of one survey's imaging (paper Table 1).
+
+    Attributes (units): name; pixel_scale (arcsec/pixel); stamp_size (pixels per side);
+    psf_fwhm (arcsec, the circular Gaussian PSF's "width", see ``psf_width_is``);
+    mirror_diameter (m); n_exposures; exposure_time (s per exposure);
+    sky_per_exposure (e-/pixel per exposure); zeta (e-/(m^2 s) for an AB ``m0`` source);
+    m0 (AB mag); psf_width_is ("fwhm" or "sigma": how ``psf_fwhm`` is read, SPEC section 3);
+    draw_method (GalSim drawing: "fft" or "phot", see ``simulate``).
+    """
+
+    name: str
+    pixel_scale: float
+    stamp_size: int
+    psf_fwhm: float
+    mirror_diameter: float
+    n_exposures: int
+    exposure_time: float
+    sky_per_exposure: float
+    zeta: float
+    m0: float = 24.0
+    psf_width_is: str = "fwhm"
+    draw_method: str = "fft"
+
+    def __post_init__(self):
+        for field in ("pixel_scale", "psf_fwhm", "mirror_diameter", "exposure_time", "zeta"):
+            value = getattr(self, field)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"Survey {self.name!r}: {field} must be a positive number, got {value!r}")
+        if not (isinstance(self.stamp_size, int) and self.stamp_size >= 4):
+            raise ConfigError(f"Survey {self.name!r}: stamp_size must be an integer >= 4, got {self.stamp_size!r}")
+        if not (isinstance(self.n_exposures, int) and self.n_exposures >= 1):
+            raise ConfigError(f"Survey {self.name!r}: n_exposures must be an integer >= 1, got {self.n_exposures!r}")
+        if not (math.isfinite(self.sky_per_exposure) and self.sky_per_exposure >= 0):
+            raise ConfigError(f"Survey {self.name!r}: sky_per_exposure must be >= 0, got {self.sky_per_exposure!r}")
+        if self.psf_width_is not in ("fwhm", "sigma"):
+            raise ConfigError(f"Survey {self.name!r}: psf_width_is must be 'fwhm' or 'sigma', got {self.psf_width_is!r}")
+        if self.draw_method not in ("fft", "phot"):
+            raise ConfigError(f"Survey {self.name!r}: draw_method must be 'fft' or 'phot', got {self.draw_method!r}")
+
+    # --- geometry -----------------------------------------------------------------------
+    @property
+    def psf_sigma(self) -> float:
+        """The PSF Gaussian's sigma (arcsec)."""
+        return self.psf_fwhm * FWHM_TO_SIGMA if self.psf_width_is == "fwhm" else self.psf_fwhm
+
+    @property
+    def psf_T(self) -> float:
+        """The PSF's T = Irr + Icc = 2 sigma^2 (arcsec^2)."""
+        return 2.0 * self.psf_sigma**2
+
+    @property
+    def pixel_area(self) -> float:
+        """arcsec^2 per pixel."""
+        return self.pixel_scale**2
+
+    @property
+    def stamp_side(self) -> float:
+        """The stamp's angular side (arcsec)."""
+        return self.stamp_size * self.pixel_scale
+
+    # --- photometry ---------------------------------------------------------------------
+    @property
+    def area(self) -> float:
+        """Collecting area (m^2) of the effective mirror diameter."""
+        return math.pi * (self.mirror_diameter / 2.0) ** 2
+
+    @property
+    def s0(self) -> float:
+        """Electrons per second from a source of AB magnitude m0."""
+        return self.zeta * self.area
+
+    @property
+    def total_exposure(self) -> float:
+        """Total exposure time (s) of the co-add."""
+        return self.n_exposures * self.exposure_time
+
+    @property
+    def sky_electrons(self) -> float:
+        """Total sky (e-/pixel) of the co-add."""
+        return self.n_exposures * self.sky_per_exposure
+
+    def electrons(self, mag):
+        """Total electrons of a source of AB magnitude ``mag`` in the co-add (array-friendly)."""
+        return self.s0 * self.total_exposure * 10.0 ** (-0.4 * (mag - self.m0))
+
+    @property
+    def electrons_per_flux_unit(self) -> float:
+        """Electrons per pixel for a surface brightness of 1 F0 / arcsec^2: the stamp rescaling
+        (stamp = electrons / electrons_per_flux_unit)."""
+        return self.s0 * self.total_exposure * self.pixel_area
+
+    def replace(self, **changes) -> "Survey":
+        """A copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Survey":
+        return cls(**d)
+
+
+#: LSST-like i band (paper Table 1 and Appendix A; zeta, m0 from Jones 2017 via the paper).
+LSST = Survey(
+    name="lsst",
+    pixel_scale=0.2,
+    stamp_size=32,
+    psf_fwhm=0.7,
+    mirror_diameter=6.423,
+    n_exposures=540,
+    exposure_time=30.0,
+    sky_per_exposure=975.7,
+    zeta=0.999,
+    m0=24.0,
+    draw_method="fft",
+)
+
+#: Euclid VIS zero point. The paper gives none (SPEC section 3). We choose zeta such that a
+#: galaxy of FWHM 0.3" (convolved with the 0.06" PSF) at AB 24.5 reaches S/N = 10 in a 1.3"
+#: diameter aperture in the 3 x 565 s co-add with the paper's sky of 114 e-/pixel/exposure:
+#: the definition of the VIS 10-sigma extended-source depth in Cropper et al. (2016, SPIE 9904,
+#: 99040Q; repeated in Euclid Collaboration: Cropper et al. 2025, A&A 697, A2). The value is
+#: derived (and re-derived in the tests) by ``euclid_depth_zeta`` in ``survey_depth``; it
+#: corresponds to an AB zero point (1 e-/s) given by ``Survey.zero_point_ab``.
+EUCLID_ZETA = 2.4135  # e-/(m^2 s) at AB 24; see tests/test_survey.py::test_euclid_depth
+
+EUCLID = Survey(
+    name="euclid",
+    pixel_scale=0.1,
+    stamp_size=64,
+    psf_fwhm=0.06,
+    mirror_diameter=1.13,
+    n_exposures=3,
+    exposure_time=565.0,
+    sky_per_exposure=114.0,
+    zeta=EUCLID_ZETA,
+    m0=24.0,
+    draw_method="phot",
+)
+
+SURVEYS = {"lsst": LSST, "euclid": EUCLID}
