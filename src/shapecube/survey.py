@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 
 from .errors import ConfigError
@@ -65,11 +66,11 @@ class Survey:
     def __post_init__(self):
         for field in ("pixel_scale", "psf_fwhm", "mirror_diameter", "exposure_time", "zeta"):
             value = getattr(self, field)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            if not (isinstance(value, numbers.Real) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"Survey {self.name!r}: {field} must be a positive number, got {value!r}")
-        if not (isinstance(self.stamp_size, int) and self.stamp_size >= 4):
+        if not (isinstance(self.stamp_size, numbers.Integral) and self.stamp_size >= 4):
             raise ConfigError(f"Survey {self.name!r}: stamp_size must be an integer >= 4, got {self.stamp_size!r}")
-        if not (isinstance(self.n_exposures, int) and self.n_exposures >= 1):
+        if not (isinstance(self.n_exposures, numbers.Integral) and self.n_exposures >= 1):
             raise ConfigError(f"Survey {self.name!r}: n_exposures must be an integer >= 1, got {self.n_exposures!r}")
         if not (math.isfinite(self.sky_per_exposure) and self.sky_per_exposure >= 0):
             raise ConfigError(f"Survey {self.name!r}: sky_per_exposure must be >= 0, got {self.sky_per_exposure!r}")
@@ -130,6 +131,11 @@ class Survey:
         (stamp = electrons / electrons_per_flux_unit)."""
         return self.s0 * self.total_exposure * self.pixel_area
 
+    @property
+    def zero_point_ab(self) -> float:
+        """AB magnitude giving 1 e-/s."""
+        return self.m0 + 2.5 * math.log10(self.s0)
+
     def replace(self, **changes) -> "Survey":
         """A copy with some fields changed (validated)."""
         return dataclasses.replace(self, **changes)
@@ -162,9 +168,10 @@ LSST = Survey(
 #: diameter aperture in the 3 x 565 s co-add with the paper's sky of 114 e-/pixel/exposure:
 #: the definition of the VIS 10-sigma extended-source depth in Cropper et al. (2016, SPIE 9904,
 #: 99040Q; repeated in Euclid Collaboration: Cropper et al. 2025, A&A 697, A2). The value is
-#: derived (and re-derived in the tests) by ``euclid_depth_zeta`` in ``survey_depth``; it
-#: corresponds to an AB zero point (1 e-/s) given by ``Survey.zero_point_ab``.
-EUCLID_ZETA = 2.4135  # e-/(m^2 s) at AB 24; see tests/test_survey.py::test_euclid_depth
+#: derived (and re-derived in the tests) by ``shapecube.simulate.euclid_depth_zeta``; it
+#: corresponds to an AB zero point of 25.00 for 1 e-/s (``Survey.zero_point_ab``). The galaxy
+#: profile for 'FWHM 0.3"' is our choice: an exponential disk of that FWHM.
+EUCLID_ZETA = 2.5107  # e-/(m^2 s) at AB 24 (AB zero point 25.00 for 1 e-/s); tests/test_survey.py
 
 EUCLID = Survey(
     name="euclid",

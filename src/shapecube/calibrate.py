@@ -1,0 +1,488 @@
+"""Shear calibration and robust ellipticity errors (paper 2.3, SPEC section 6).
+
+Model, per method D and component i:  e_i^D = (1 + m^D) e_i^lensed-part + c^D + eta_i^D,
+with eta of variance (delta_e^D)^2.
+
+Layers (STYLE): the ``*_arrays`` / kernel functions below are pure numpy and know nothing of
+xarray; :func:`calibrate` and :func:`with_delta_e` take and return xarray objects; the accessor
+(``ds.shapecube.calibrate``) only delegates.
+
+How the calibration is computed (decisions, all visible in the result's ``attrs``)
+----------------------------------------------------------------------------------
+* Cells. Precision grid: 30 equal-percentile bins of true magnitude (percentiles over every
+  galaxy with finite truth) x 12 equal-width bins of true log10(size) between the smallest and
+  largest size. Accuracy grid: magnitude edges 20, 23, 24, 24.6, 25.2 x six log-spaced size bins
+  from 0.05" to 3" (the paper says "32 bins"; 4 x 6 = 24). The last bin of each axis is closed.
+* Shear bins. Every galaxy enters twice, (g_1, e_1) and (g_2, e_2) as two *entries*. In each
+  cell the entries are sorted by true shear and split by rank into ``n_shear_bins`` bins of
+  (almost) equal count: equal-percentile bins. The bins are fixed by the truth only, so all
+  methods share them; a galaxy excluded for a method (``fit_flags != 0`` or a non-finite
+  e / error) keeps its place with zero weight.
+* Per shear bin: g_true = sum(w g)/sum(w), g_obs = sum(w (e^D - e^true))/sum(w), with
+  w = 1 / (Delta_e^2 + sigma_SN^2); Delta_e is ``e_err`` (``weights="fitter"``) or a previous
+  precision calibration's ``delta_e`` mapped onto the galaxies (``weights="robust"``).
+  e^true is the intrinsic ellipticity, so e^D - e^true is shape-noise free: (1+m) g + c + eta.
+* Bootstrap. sigma_g is the standard deviation (ddof=1) of g_obs over ``n_bootstrap``
+  resamplings, with replacement, of the entries of each shear bin. Vectorised: once per
+  replicate, every entry draws the position of an entry of its own bin (one uniform per entry,
+  so each bin is resampled multinomially to its own size); ``bincount`` turns these into
+  resampling counts and a segmented sum (``np.add.reduceat`` over the bin-sorted entries) gives
+  all 4 methods x all bins at once. The same resampling serves every method. One
+  ``numpy.random.Generator(PCG64(seed))`` draws everything in a fixed order, so the same seed
+  gives the same numbers, whatever the chunking of the input.
+* Fit. Weighted least squares of g_obs = (1+m) g_true + c over the shear bins with weights
+  1/sigma_g^2 (bins with sigma_g = 0 or non-finite are dropped); m_err, c_err are the square
+  roots of the diagonal of the inverse normal matrix (not rescaled by the reduced chi^2).
+* delta_e. The residual r_b = g_true,b - (g_obs,b - c)/(1+m) of shear bin b is the error of a
+  weighted MEAN; its variance is delta_e^2 / N_b with N_b = (sum w)^2 / sum w^2 the effective
+  number of entries of the bin. Decision: delta_e = sqrt(sum_b N_b r_b^2 / (n_bins - 2))
+  (the scatter of the residuals, converted per galaxy by sqrt(N_b), ddof = 2 for the two fitted
+  parameters). Cross-check, ``delta_e_direct``: the per-entry calibrated residuals
+  d = (e^D - e^true - c)/(1+m) - g, delta_e_direct^2 = sum(w^2 d^2) / sum(w^2) over the cell
+  (w^2-weighted, because that is the average of delta_e_j^2 the shear-bin estimator measures).
+  Both are in *calibrated* units (the paper's "difference between the true and calibrated
+  shear", the error that matters for N_eff), i.e. std(eta)/|1+m|; ``residuals="observed"``
+  multiplies by |1+m| to give std(eta) of SPEC's model instead.
+* Cells holding fewer than ``n_shear_bins`` galaxies (2 entries per shear bin) give NaN; a cube
+  with fewer galaxies in the grid than n_cells x n_shear_bins is refused (CubeError).
+
+Speed: the whole precision calibration of 2^20 galaxies x 4 methods x 50 bootstraps is a
+handful of full-length numpy passes per replicate (see ``benchmarks/bench_calibrate.py``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import xarray as xr
+
+from .errors import ConfigError, CubeError
+
+__all__ = [
+    "ACCURACY_MAG_EDGES",
+    "ACCURACY_SIZE_EDGES",
+    "SIGMA_SN",
+    "GRIDS",
+    "grid_edges",
+    "cell_index",
+    "calibrate_arrays",
+    "wls_line",
+    "calibrate",
+    "with_delta_e",
+    "summary_table",
+]
+
+#: Intrinsic shape noise per component (paper 2.3, measured from COSMOS).
+SIGMA_SN = 0.28
+#: Accuracy grid (paper 2.3): magnitude edges and six log-spaced size bins 0.05"..3".
+ACCURACY_MAG_EDGES = np.array([20.0, 23.0, 24.0, 24.6, 25.2])
+ACCURACY_SIZE_EDGES = np.geomspace(0.05, 3.0, 7)
+GRIDS = ("precision", "accuracy")
+_METHODS = ("lsst", "euclid", "catcomb", "jointpix")
+
+
+# ------------------------------------------------------------------------------------------
+# pure numpy layer
+# ------------------------------------------------------------------------------------------
+def grid_edges(grid: str, mag=None, size=None, n_mag: int = 30, n_size: int = 12):
+    """Bin edges ``(mag_edges, size_edges)`` of a calibration grid (size edges in arcsec).
+
+    ``"precision"``: ``n_mag`` equal-percentile bins of ``mag`` and ``n_size`` equal-width bins
+    of log10(``size``) (both need the truth arrays); ``"accuracy"``: the paper's fixed edges.
+    """
+    if grid == "accuracy":
+        return ACCURACY_MAG_EDGES.copy(), ACCURACY_SIZE_EDGES.copy()
+    if grid != "precision":
+        raise ConfigError(f"grid must be one of {GRIDS}, not {grid!r}")
+    mag = np.asarray(mag, dtype=float)
+    size = np.asarray(size, dtype=float)
+    ok = np.isfinite(mag) & np.isfinite(size) & (size > 0)
+    if not ok.any():
+        raise CubeError("no galaxy with finite true 'mag' and positive 'size'")
+    mag_edges = np.quantile(mag[ok], np.linspace(0.0, 1.0, n_mag + 1))
+    lo, hi = size[ok].min(), size[ok].max()
+    size_edges = 10.0 ** np.linspace(np.log10(lo), np.log10(hi), n_size + 1)
+    size_edges[0], size_edges[-1] = lo, hi  # exact, so the extreme galaxies stay inside
+    if np.any(np.diff(mag_edges) <= 0) or np.any(np.diff(size_edges) <= 0):
+        raise CubeError("degenerate precision grid: true 'mag' or 'size' has too few distinct values")
+    return mag_edges, size_edges
+
+
+def _bin_index(x, edges):
+    """Index of the bin of ``edges`` holding each ``x`` (last bin closed); -1 outside / NaN."""
+    x = np.asarray(x, dtype=float)
+    i = np.searchsorted(edges, x, side="right") - 1
+    i[x == edges[-1]] = len(edges) - 2
+    i[~((x >= edges[0]) & (x <= edges[-1]))] = -1
+    return i
+
+
+def cell_index(mag, size, mag_edges, size_edges):
+    """Flat cell index ``i_mag * n_size + i_size`` of each galaxy; -1 outside the grid."""
+    im = _bin_index(mag, mag_edges)
+    js = _bin_index(size, size_edges)
+    cell = im * (len(size_edges) - 1) + js
+    cell[(im < 0) | (js < 0)] = -1
+    return cell
+
+
+def wls_line(x, y, sigma, axis=-1):
+    """Weighted least squares of ``y = slope * x + intercept`` along ``axis``.
+
+    Points with non-finite or non-positive ``sigma`` (or non-finite x, y) are ignored.
+    Returns ``slope, intercept, var_slope, var_intercept, cov`` from the inverse normal matrix;
+    NaN where fewer than 3 points remain or the normal matrix is singular.
+    """
+    x, y, sigma = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, sigma)))
+    ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(sigma) & (sigma > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.where(ok, 1.0 / np.where(ok, sigma, 1.0) ** 2, 0.0)
+        x0, y0 = np.where(ok, x, 0.0), np.where(ok, y, 0.0)
+        s = w.sum(axis)
+        sx, sy = (w * x0).sum(axis), (w * y0).sum(axis)
+        sxx, sxy = (w * x0 * x0).sum(axis), (w * x0 * y0).sum(axis)
+        det = s * sxx - sx * sx
+        bad = (ok.sum(axis) < 3) | ~(det > 0)
+        det = np.where(bad, np.nan, det)
+        slope = (s * sxy - sx * sy) / det
+        intercept = (sxx * sy - sx * sxy) / det
+        return slope, intercept, s / det, sxx / det, -sx / det
+
+
+def _segment_sum(values, starts):
+    """Sums of ``values`` (n, k) over the contiguous, non-empty segments beginning at ``starts``."""
+    return np.add.reduceat(values, starts, axis=0)
+
+
+def calibrate_arrays(
+    cell,
+    g_true,
+    e_true,
+    e,
+    err,
+    good,
+    n_cells: int,
+    sigma_sn: float = SIGMA_SN,
+    n_bootstrap: int = 50,
+    n_shear_bins: int = 20,
+    seed: int = 0,
+    residuals: str = "calibrated",
+):
+    """The calibration kernel (pure numpy); see the module docstring for the method.
+
+    cell: (n,) int, flat cell index of each galaxy (-1: outside the grid);
+    g_true, e_true: (n, 2) applied shear and intrinsic ellipticity;
+    e: (n, k, 2) estimates of k methods; err: (n, k) the error used in the weights;
+    good: (n, k) bool, galaxies usable for each method.
+    Returns a dict of (n_cells, k) arrays: m, m_err, c, c_err, mc_cov, delta_e, delta_e_direct,
+    n_galaxies (good galaxies), n_excluded (in the cell but not usable) and
+    n_shear_bins_used.
+    """
+    if residuals not in ("calibrated", "observed"):
+        raise ConfigError(f"residuals must be 'calibrated' or 'observed', not {residuals!r}")
+    if n_bootstrap < 2:
+        raise ConfigError(f"n_bootstrap must be at least 2, not {n_bootstrap}")
+    if n_shear_bins < 3:
+        raise ConfigError(f"n_shear_bins must be at least 3, not {n_shear_bins}")
+    cell = np.asarray(cell, dtype=np.int64)
+    n, k = err.shape
+    nsb = int(n_shear_bins)
+    good = np.asarray(good, dtype=bool) & (cell >= 0)[:, None]
+
+    # counts per cell, before and after exclusions
+    inside = cell >= 0
+    n_cell_all = np.bincount(cell[inside], minlength=n_cells)
+    n_good = np.stack(
+        [np.bincount(cell[good[:, i]], minlength=n_cells) for i in range(k)], axis=1
+    )
+    usable_cell = n_cell_all >= nsb  # >= 2 entries per shear bin
+
+    # entries: (galaxy, component); keep those of usable cells, sort by (cell, g)
+    gal = np.flatnonzero(inside & usable_cell[np.where(inside, cell, 0)])
+    gal2 = np.repeat(gal, 2)
+    comp = np.tile(np.array([0, 1]), gal.size)
+    ecell = cell[gal2]
+    g = g_true[gal2, comp]
+    order = np.lexsort((g, ecell))
+    gal2, comp, ecell, g = gal2[order], comp[order], ecell[order], g[order]
+    n_ent = gal2.size
+
+    # equal-count shear bins by rank inside each cell
+    cell_count = np.bincount(ecell, minlength=n_cells)
+    cell_start = np.concatenate([[0], np.cumsum(cell_count)[:-1]])
+    rank = np.arange(n_ent) - cell_start[ecell]
+    sb = rank * nsb // cell_count[ecell]
+    ebin = ecell * nsb + sb  # global shear-bin id, non-decreasing along the entries
+    bins_present, bin_start = np.unique(ebin, return_index=True)
+    bin_count = np.diff(np.append(bin_start, n_ent))
+    bin_of_entry = np.repeat(np.arange(bins_present.size), bin_count)
+
+    # per-entry weights and shape-noise-free observed shear, all methods side by side
+    egood = good[gal2]
+    with np.errstate(invalid="ignore"):
+        w = np.where(egood, 1.0 / (err[gal2] ** 2 + sigma_sn**2), 0.0)
+    y = np.where(egood, e[gal2, :, comp] - e_true[gal2, comp][:, None], 0.0)
+    wy = w * y
+
+    sw = _segment_sum(w, bin_start)
+    sw2 = _segment_sum(w * w, bin_start)
+    swx = _segment_sum(w * g[:, None], bin_start)
+    swy = _segment_sum(wy, bin_start)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        gt = swx / sw
+        go = swy / sw
+        neff_bin = sw**2 / sw2
+
+    # bootstrap: multinomial resampling of each bin's entries via one uniform per entry
+    rng = np.random.Generator(np.random.PCG64(seed))
+    vw = np.concatenate([w, wy], axis=1)
+    start_e = bin_start[bin_of_entry]
+    count_e = bin_count[bin_of_entry].astype(float)
+    boot = np.empty((n_bootstrap, bins_present.size, k))
+    for b in range(n_bootstrap):
+        pick = start_e + (rng.random(n_ent) * count_e).astype(np.int64)
+        counts = np.bincount(pick, minlength=n_ent).astype(float)
+        s = _segment_sum(vw * counts[:, None], bin_start)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            boot[b] = s[:, k:] / s[:, :k]
+    with np.errstate(invalid="ignore"):
+        sigma_g = np.nanstd(boot, axis=0, ddof=1) if n_bootstrap > 1 else np.full_like(go, np.nan)
+    sigma_g[np.sum(np.isfinite(boot), axis=0) < 2] = np.nan
+
+    # scatter into (cell, shear bin, method) and fit
+    def dense(a):
+        out = np.full((n_cells * nsb, k), np.nan)
+        out[bins_present] = a
+        return out.reshape(n_cells, nsb, k)
+
+    gt_d, go_d, sg_d, ne_d = dense(gt), dense(go), dense(sigma_g), dense(neff_bin)
+    slope, c, var_m, var_c, cov = wls_line(gt_d, go_d, sg_d, axis=1)
+    m = slope - 1.0
+
+    used = np.isfinite(gt_d) & np.isfinite(go_d) & np.isfinite(sg_d) & (sg_d > 0)
+    n_used = used.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = gt_d - (go_d - c[:, None, :]) / slope[:, None, :]
+        chi = np.where(used, ne_d * r * r, 0.0).sum(axis=1)
+        delta_e = np.sqrt(chi / (n_used - 2))
+        # direct per-entry scatter of the calibrated residuals
+        d = (y - c[ecell]) / slope[ecell] - g[:, None]
+        w2 = w * w
+        num = np.stack(
+            [np.bincount(ecell, weights=np.where(egood[:, i], w2[:, i] * d[:, i] ** 2, 0.0),
+                         minlength=n_cells) for i in range(k)], axis=1)
+        den = np.stack([np.bincount(ecell, weights=w2[:, i], minlength=n_cells)
+                        for i in range(k)], axis=1)
+        delta_e_direct = np.sqrt(num / den)
+    if residuals == "observed":
+        delta_e = delta_e * np.abs(slope)
+        delta_e_direct = delta_e_direct * np.abs(slope)
+    bad = ~np.isfinite(m) | (n_used < 3)
+    out = dict(m=m, m_err=np.sqrt(var_m), c=c, c_err=np.sqrt(var_c), mc_cov=cov,
+               delta_e=delta_e, delta_e_direct=delta_e_direct)
+    for key in out:
+        out[key] = np.where(bad, np.nan, out[key])
+    out["n_galaxies"] = n_good
+    out["n_excluded"] = n_cell_all[:, None] - n_good
+    out["n_shear_bins_used"] = np.where(bad, 0, n_used)
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# xarray layer
+# ------------------------------------------------------------------------------------------
+def _require(ds: xr.Dataset, names):
+    missing = [v for v in names if v not in ds.variables]
+    if missing:
+        raise CubeError(
+            f"the cube lacks the variable(s) {', '.join(repr(v) for v in missing)} "
+            "needed for calibration"
+        )
+
+
+def _good_mask(sub: xr.Dataset, err_name: str) -> np.ndarray:
+    good = np.isfinite(sub["e"]).all("component") & np.isfinite(sub[err_name])
+    if "fit_flags" in sub:
+        good = good & (sub["fit_flags"] == 0)
+    return good.transpose("galaxy", "method").values
+
+
+def _bin_coords(mag_edges, size_edges, methods):
+    return {
+        "mag_bin": ("mag_bin", 0.5 * (mag_edges[:-1] + mag_edges[1:]),
+                    {"units": "mag", "long_name": "true magnitude bin midpoint"}),
+        "mag_bin_lo": ("mag_bin", mag_edges[:-1], {"units": "mag", "long_name": "true magnitude bin lower edge"}),
+        "mag_bin_hi": ("mag_bin", mag_edges[1:], {"units": "mag", "long_name": "true magnitude bin upper edge"}),
+        "size_bin": ("size_bin", np.sqrt(size_edges[:-1] * size_edges[1:]),
+                     {"units": "arcsec", "long_name": "true size bin midpoint (geometric, i.e. in log size)"}),
+        "size_bin_lo": ("size_bin", size_edges[:-1], {"units": "arcsec", "long_name": "true size bin lower edge"}),
+        "size_bin_hi": ("size_bin", size_edges[1:], {"units": "arcsec", "long_name": "true size bin upper edge"}),
+        "method": ("method", list(methods), {"units": "1", "long_name": "shape measurement method"}),
+    }
+
+
+_CAL_ATTRS = {
+    "m": ("1", "multiplicative shear bias m", "m_err"),
+    "m_err": ("1", "1 sigma error of m", None),
+    "c": ("1", "additive shear bias c", "c_err"),
+    "c_err": ("1", "1 sigma error of c", None),
+    "mc_cov": ("1", "covariance of m and c", None),
+    "delta_e": ("1", "robust ellipticity error per galaxy and component (shear-bin scatter)", None),
+    "delta_e_direct": ("1", "robust ellipticity error, direct per-galaxy scatter of calibrated residuals", None),
+    "n_galaxies": ("1", "number of usable galaxies in the bin", None),
+    "n_excluded": ("1", "galaxies in the bin excluded (fit_flags != 0 or non-finite e / error)", None),
+    "n_shear_bins_used": ("1", "number of shear bins entering the fit", None),
+}
+
+
+def calibrate(
+    ds: xr.Dataset,
+    grid: str = "precision",
+    weights: str = "fitter",
+    sigma_sn: float = SIGMA_SN,
+    n_bootstrap: int = 50,
+    n_shear_bins: int = 20,
+    seed: int = 0,
+    methods=None,
+    edges=None,
+    residuals: str = "calibrated",
+) -> xr.Dataset:
+    """Shear calibration of a cube: m, c and the robust error delta_e per cell and method.
+
+    ds: the cube; reads only ``mag``, ``size`` (galaxy), ``g_true``, ``e_true`` (galaxy,
+    component), ``e`` (galaxy, method, component), ``e_err`` or ``delta_e`` (galaxy, method) and
+    ``fit_flags`` if present; these are loaded (a few 1-D/2-D arrays), stamps never are.
+    grid: ``"precision"`` (30 x 12) or ``"accuracy"`` (4 x 6). weights: ``"fitter"`` (Delta_e =
+    ``e_err``) or ``"robust"`` (Delta_e = ``delta_e``, see :func:`with_delta_e`).
+    edges: optional ``(mag_edges, size_edges)`` (mag, arcsec) replacing the grid's edges.
+    residuals: ``"calibrated"`` (default, delta_e in calibrated units) or ``"observed"``.
+
+    Returns a Dataset over (mag_bin, size_bin, method) with m, m_err, c, c_err, mc_cov,
+    delta_e, delta_e_direct, n_galaxies, n_excluded, n_shear_bins_used; numeric bin midpoints
+    and edges as coordinates; the settings in ``attrs``. See the module docstring.
+    """
+    if grid not in GRIDS:
+        raise ConfigError(f"grid must be one of {GRIDS}, not {grid!r}")
+    if weights not in ("fitter", "robust"):
+        raise ConfigError(f"weights must be 'fitter' or 'robust', not {weights!r}")
+    err_name = "e_err" if weights == "fitter" else "delta_e"
+    _require(ds, ["e", err_name, "mag", "size", "g_true", "e_true"])
+    if methods is None:
+        methods = [str(v) for v in ds["method"].values]
+    methods = list(methods)
+    names = ["mag", "size", "g_true", "e_true", "e", err_name]
+    if "fit_flags" in ds:
+        names.append("fit_flags")
+    sub = ds[names].sel(method=methods).sel(component=[1, 2]).compute()
+
+    mag = sub["mag"].values.astype(float)
+    size = sub["size"].values.astype(float)
+    if edges is None:
+        n_mag, n_size = (30, 12) if grid == "precision" else (4, 6)
+        mag_edges, size_edges = grid_edges(grid, mag, size, n_mag, n_size)
+    else:
+        mag_edges, size_edges = (np.asarray(a, dtype=float) for a in edges)
+        if mag_edges.ndim != 1 or size_edges.ndim != 1 or len(mag_edges) < 2 or len(size_edges) < 2 \
+                or np.any(np.diff(mag_edges) <= 0) or np.any(np.diff(size_edges) <= 0):
+            raise ConfigError("edges must be two increasing 1-D arrays (mag_edges, size_edges)")
+    n_mag, n_size = len(mag_edges) - 1, len(size_edges) - 1
+    n_cells = n_mag * n_size
+    cell = cell_index(mag, size, mag_edges, size_edges)
+    n_inside = int((cell >= 0).sum())
+    minimum = n_cells * int(n_shear_bins)
+    if n_inside < minimum:
+        raise CubeError(
+            f"too few galaxies for the {grid} grid: {n_inside} inside it, need at least "
+            f"{minimum} ({n_cells} cells x {n_shear_bins} shear bins)"
+        )
+    good = _good_mask(sub, err_name)
+    out = calibrate_arrays(
+        cell,
+        sub["g_true"].transpose("galaxy", "component").values.astype(float),
+        sub["e_true"].transpose("galaxy", "component").values.astype(float),
+        sub["e"].transpose("galaxy", "method", "component").values.astype(float),
+        sub[err_name].transpose("galaxy", "method").values.astype(float),
+        good,
+        n_cells,
+        sigma_sn=sigma_sn,
+        n_bootstrap=n_bootstrap,
+        n_shear_bins=n_shear_bins,
+        seed=seed,
+        residuals=residuals,
+    )
+    data_vars = {}
+    for key, (units, long_name, anc) in _CAL_ATTRS.items():
+        attrs = {"units": units, "long_name": long_name}
+        if anc:
+            attrs["ancillary_variables"] = anc
+        data_vars[key] = (("mag_bin", "size_bin", "method"),
+                          out[key].reshape(n_mag, n_size, len(methods)), attrs)
+    from . import __version__
+
+    return xr.Dataset(
+        data_vars,
+        coords=_bin_coords(mag_edges, size_edges, methods),
+        attrs={
+            "grid": grid,
+            "weights": weights,
+            "sigma_sn": float(sigma_sn),
+            "seed": int(seed),
+            "n_bootstrap": int(n_bootstrap),
+            "n_shear_bins": int(n_shear_bins),
+            "residuals": residuals,
+            "n_galaxies_total": int(mag.size),
+            "n_galaxies_outside_grid": int(mag.size - n_inside),
+            "shapecube_version": __version__,
+        },
+    )
+
+
+def _edges_of(cal: xr.Dataset, name: str) -> np.ndarray:
+    lo, hi = cal[f"{name}_lo"].values, cal[f"{name}_hi"].values
+    return np.append(lo, hi[-1]).astype(float)
+
+
+def _lookup(mag, size, mag_edges, size_edges, table):
+    """table (n_mag * n_size, k) looked up at each galaxy's cell -> (n, k); NaN outside."""
+    cell = cell_index(mag, size, mag_edges, size_edges)
+    out = table[np.where(cell >= 0, cell, 0)]
+    out[cell < 0] = np.nan
+    return out
+
+
+def with_delta_e(ds: xr.Dataset, cal: xr.Dataset) -> xr.Dataset:
+    """``ds`` with ``delta_e`` (galaxy, method): each galaxy's cell value of ``cal.delta_e``.
+
+    cal: a calibration result (normally the precision grid). Galaxies outside the grid (and
+    methods absent from ``cal``) get NaN. Lazy: dask-backed ``mag``/``size`` stay lazy.
+    """
+    _require(ds, ["mag", "size"])
+    if "delta_e" not in cal:
+        raise CubeError("the calibration result lacks 'delta_e'")
+    mag_edges, size_edges = _edges_of(cal, "mag_bin"), _edges_of(cal, "size_bin")
+    methods = [str(v) for v in ds["method"].values] if "method" in ds.dims else list(cal.method.values)
+    de = cal["delta_e"].reindex(method=methods).transpose("mag_bin", "size_bin", "method")
+    table = de.values.reshape(-1, len(methods))
+    delta_e = xr.apply_ufunc(
+        _lookup,
+        ds["mag"],
+        ds["size"],
+        kwargs={"mag_edges": mag_edges, "size_edges": size_edges, "table": table},
+        output_core_dims=[["method"]],
+        dask="parallelized",
+        output_dtypes=[float],
+        dask_gufunc_kwargs={"output_sizes": {"method": len(methods)}},
+    )
+    delta_e = delta_e.assign_coords(method=methods)
+    delta_e.attrs = {
+        "units": "1",
+        "long_name": "robust ellipticity error per galaxy (from the calibration cell)",
+        "grid": cal.attrs.get("grid", ""),
+    }
+    return ds.assign(delta_e=delta_e.transpose("galaxy", "method"))
+
+
+def summary_table(ds=None, cal=None, cal_acc=None, ne=None, gr=None):
+    """The headline numbers beside the paper's (SPEC 8); see :func:`shapecube.report.summary_table`."""
+    from .report import summary_table as _summary
+
+    return _summary(ds, cal=cal, cal_acc=cal_acc, ne=ne, gr=gr)

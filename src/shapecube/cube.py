@@ -1,0 +1,272 @@
+"""The cube: the Dataset schema, the fit driver (``xr.map_blocks``) and the Zarr store.
+
+One Dataset holds every galaxy's truth, stamps and the four methods' estimates (CONTRACT.md).
+The store is created once from the lazy cube (metadata only) and filled chunk by chunk with
+region writes; a per-galaxy ``status`` is written after each chunk's data, so an interrupted
+run resumes from the chunks marked done and never recomputes or loses them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from .errors import ConfigError, CubeError, StoreError
+
+__all__ = ["METHODS", "FIT_VARIABLES", "fit_cube", "fit_block", "to_store", "open_cube", "store_status"]
+
+METHODS = ("lsst", "euclid", "catcomb", "jointpix")
+STORE_MARKER = "shapecube_store"
+STORE_FORMAT = 1
+
+#: name -> (dims after galaxy, dtype, units, long_name)
+FIT_VARIABLES = {
+    "e": (("method", "component"), np.float64, "1", "estimated ellipticity (posterior mean; weighted mean for catcomb)"),
+    "e_err": (("method",), np.float64, "1", "Delta_e: the fitter's error, std of |e| over the thinned chain"),
+    "e_lm": (("method", "component"), np.float64, "1", "Levenberg-Marquardt maximum-posterior ellipticity (NaN for catcomb)"),
+    "s2n": (("method",), np.float64, "1", "signal-to-noise of the fit (s2n_w; quadrature sum for catcomb)"),
+    "T": (("method",), np.float64, "arcsec2", "fitted pre-PSF size T = Ixx + Iyy (posterior mean)"),
+    "T_err": (("method",), np.float64, "arcsec2", "posterior std of T"),
+    "F": (("method",), np.float64, "F0", "fitted total flux (posterior mean)"),
+    "F_err": (("method",), np.float64, "F0", "posterior std of F"),
+    "acceptance": (("method",), np.float64, "1", "MCMC acceptance fraction"),
+    "fit_flags": (("method",), np.int32, "1", "0 = good; nonzero bits say what failed (shapecube.fit FLAG_*)"),
+}
+_ANCILLARY = {"e": "e_err", "T": "T_err", "F": "F_err"}
+STAMP_VARIABLES = ("image_lsst", "weight_lsst", "image_euclid", "weight_euclid")
+
+
+def _require(ds: xr.Dataset, names, what: str):
+    missing = [n for n in names if n not in ds.variables]
+    if missing:
+        raise CubeError(f"{what} needs variable(s) {', '.join(missing)}, missing from the cube")
+
+
+def _fit_attrs(name):
+    dims, dtype, units, long_name = FIT_VARIABLES[name]
+    attrs = {"units": units, "long_name": long_name}
+    if name in _ANCILLARY:
+        attrs["ancillary_variables"] = _ANCILLARY[name]
+    return attrs
+
+
+def fit_block(block: xr.Dataset, seed: int, config_json: str) -> xr.Dataset:
+    """Fit the galaxies of one block (numpy-backed): the function ``fit_cube`` maps."""
+    from .fit import FitConfig, fit_galaxies
+    from .simulate import SimConfig
+
+    config = FitConfig.from_dict(json.loads(config_json))
+    sim = SimConfig.from_dict(json.loads(block.attrs["simulation_config"])) if "simulation_config" in block.attrs else SimConfig()
+    images = {s: block[f"image_{s}"].values for s in ("lsst", "euclid")}
+    weights = {s: block[f"weight_{s}"].values for s in ("lsst", "euclid")}
+    res = fit_galaxies(images, weights, block["e_lensed"].values, block["galaxy"].values, seed, config=config,
+                       surveys={"lsst": sim.lsst, "euclid": sim.euclid})
+    out = xr.Dataset(coords={"galaxy": block["galaxy"], "method": list(METHODS), "component": block["component"]})
+    for name, (dims, dtype, _, _) in FIT_VARIABLES.items():
+        out[name] = xr.Variable(("galaxy",) + dims, np.asarray(res[name], dtype=dtype), _fit_attrs(name))
+    return out
+
+
+def _fit_template(ds: xr.Dataset) -> xr.Dataset:
+    import dask.array as da
+
+    chunks = ds.chunks["galaxy"]
+    n = ds.sizes["galaxy"]
+    out = xr.Dataset(coords={"galaxy": ds["galaxy"], "method": list(METHODS), "component": ds["component"]})
+    for name, (dims, dtype, _, _) in FIT_VARIABLES.items():
+        shape = (n,) + tuple(len(METHODS) if d == "method" else 2 for d in dims)
+        out[name] = xr.Variable(("galaxy",) + dims, da.empty(shape, chunks=(chunks,) + shape[1:], dtype=dtype), _fit_attrs(name))
+    return out
+
+
+def fit_cube(ds: xr.Dataset, config=None, seed: int | None = None) -> xr.Dataset:
+    """Add the fit variables of the four methods, lazily (``xr.map_blocks`` over galaxy chunks).
+
+    config: ``shapecube.FitConfig`` (default: the paper's settings); seed: master seed of the MCMC
+    starts (default: the cube's ``seed`` attribute, so one seed drives the whole run).
+    """
+    from .fit import FitConfig
+
+    _require(ds, STAMP_VARIABLES + ("e_lensed",), "fit()")
+    config = config or FitConfig()
+    if not isinstance(config, FitConfig):
+        raise ConfigError(f"config must be a shapecube.FitConfig, got {type(config).__name__}")
+    seed = int(ds.attrs.get("seed", 0) if seed is None else seed)
+    if ds.chunks is None or "galaxy" not in ds.chunks:
+        ds = ds.chunk({"galaxy": min(256, ds.sizes["galaxy"])})
+    inputs = ds[list(STAMP_VARIABLES) + ["e_lensed"]]
+    inputs.attrs = {k: v for k, v in ds.attrs.items() if k == "simulation_config"}
+    config_json = json.dumps(config.to_dict(), sort_keys=True)
+    fitted = xr.map_blocks(fit_block, inputs, kwargs={"seed": seed, "config_json": config_json},
+                           template=_fit_template(ds))
+    out = xr.merge([ds, fitted], combine_attrs="override")
+    out.attrs = dict(ds.attrs)
+    out.attrs["fit_config"] = config_json
+    out.attrs["fit_seed"] = seed
+    out["method"].attrs = {"long_name": "shape measurement method", "units": "1"}
+    return out
+
+
+# --- the store -----------------------------------------------------------------------------
+
+_RUN_KEYS = ("seed", "n_galaxies", "simulation_config", "fit_config", "fit_seed", "catalogue")
+
+
+def _run_identity(attrs: dict) -> dict:
+    return {k: attrs.get(k) for k in _RUN_KEYS}
+
+
+def _open_group(path: Path):
+    import zarr
+
+    try:
+        return zarr.open_group(str(path), mode="r")
+    except Exception as err:  # zarr raises several types for "not a group"
+        raise StoreError(f"{path} exists but is not a Zarr store ({type(err).__name__}: {err})") from err
+
+
+def _check_shapecube_store(path: Path):
+    if path.is_file():
+        raise StoreError(f"{path} is a file, not a shapecube Zarr store")
+    group = _open_group(path)
+    attrs = dict(group.attrs)
+    if attrs.get(STORE_MARKER) != STORE_FORMAT:
+        raise StoreError(f"{path} is a Zarr store, but not one written by shapecube (no '{STORE_MARKER}' attribute)")
+    if "status" not in group:
+        raise StoreError(f"{path}: the shapecube store lacks its 'status' array (corrupted or partial creation)")
+    return group, attrs
+
+
+def store_status(path) -> dict:
+    """Progress of a store: chunks done/total, galaxies done/total, timing so far."""
+    path = Path(path)
+    if not path.exists():
+        raise StoreError(f"{path} does not exist")
+    group, attrs = _check_shapecube_store(path)
+    status = np.asarray(group["status"][:])
+    chunk = int(attrs["chunk"])
+    n = status.size
+    starts = np.arange(0, n, chunk)
+    done_chunks = int(sum(bool(status[s]) and status[s : s + chunk].all() for s in starts))
+    log = json.loads(attrs.get("progress_log", "[]")) if isinstance(attrs.get("progress_log"), str) else []
+    return {"path": str(path), "chunks_done": done_chunks, "chunks_total": len(starts), "galaxies_done": int(status.sum()),
+            "galaxies_total": int(n), "chunk": chunk, "attrs": attrs, "log": log}
+
+
+def _chunk_slices(n: int, chunk: int):
+    return [slice(s, min(s + chunk, n)) for s in range(0, n, chunk)]
+
+
+def _write_chunk(block: xr.Dataset, path: str, start: int, stop: int) -> int:
+    """Write one computed chunk's variables into its region, then mark its galaxies done."""
+    region = {"galaxy": slice(start, stop)}
+    data = block.drop_vars([v for v in block.coords if v != "galaxy"] + ["status"], errors="ignore")
+    data = data.drop_vars("galaxy")
+    for v in data.variables.values():
+        v.encoding = {}
+    data.to_zarr(path, region=region, mode="r+", zarr_format=3, consolidated=False)
+    status = xr.Dataset({"status": ("galaxy", np.ones(stop - start, dtype=np.uint8))})
+    status.to_zarr(path, region=region, mode="r+", zarr_format=3, consolidated=False)
+    return stop - start
+
+
+def _encoding(ds: xr.Dataset, chunk: int) -> dict:
+    enc = {}
+    for name, var in ds.data_vars.items():
+        if "galaxy" in var.dims:
+            chunks = tuple(chunk if d == "galaxy" else var.sizes[d] for d in var.dims)
+            enc[name] = {"chunks": chunks}
+    return enc
+
+
+def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True) -> Path:
+    """Write the lazy cube to a Zarr v3 store chunk by chunk; resume an interrupted run.
+
+    A new store is created from the lazy cube (metadata only); an existing store must be a
+    shapecube store of the same run (same seed, galaxy count, simulation and fit configuration),
+    else StoreError and nothing is touched. Only chunks not marked done are computed.
+    scheduler: None (dask's default/local), a ``distributed.Client`` or its address.
+    """
+    import dask
+
+    path = Path(path)
+    if ds.chunks is None or "galaxy" not in ds.chunks:
+        raise CubeError("to_store() needs a dask-backed cube chunked along 'galaxy' (e.g. from sc.simulate)")
+    chunks = ds.chunks["galaxy"]
+    chunk = int(chunks[0])
+    if any(c != chunk for c in chunks[:-1]) or chunks[-1] > chunk:
+        raise CubeError(f"to_store() needs uniform galaxy chunks, got {chunks}")
+    attrs = dict(ds.attrs)
+    for k, v in list(attrs.items()):
+        if not isinstance(v, (str, int, float, bool)):
+            attrs[k] = json.dumps(v)
+    attrs.update({STORE_MARKER: STORE_FORMAT, "chunk": chunk})
+    if path.exists():
+        group, stored = _check_shapecube_store(path)
+        mine, theirs = _run_identity(attrs), _run_identity(stored)
+        diff = [k for k in _RUN_KEYS if mine[k] != theirs[k]] + (["chunk"] if stored.get("chunk") != chunk else [])
+        if diff:
+            raise StoreError(f"{path} holds a different run (differs in: {', '.join(diff)}); refusing to "
+                             "overwrite it. Use the same arguments to resume, or another --store path.")
+        missing = [v for v in ds.data_vars if v not in group]
+        if missing:
+            raise StoreError(f"{path} lacks variable(s) {', '.join(missing)} of this cube (written by another step?)")
+        status = np.asarray(group["status"][:])
+    else:
+        if not os.access(path.parent if path.parent.exists() else Path("."), os.W_OK):
+            raise StoreError(f"cannot create {path}: {path.parent} is not writable")
+        template = ds.copy()
+        template["status"] = xr.DataArray(
+            np.zeros(ds.sizes["galaxy"], dtype=np.uint8), dims="galaxy",
+            attrs={"long_name": "chunk write status", "units": "1", "flag_values": [0, 1], "flag_meanings": "pending done"})
+        template.attrs = attrs
+        try:
+            template.to_zarr(path, mode="w-", compute=False, zarr_format=3, consolidated=False,
+                             encoding=_encoding(template, chunk))
+        except PermissionError as err:
+            raise StoreError(f"cannot create {path}: {err}") from err
+        status = np.zeros(ds.sizes["galaxy"], dtype=np.uint8)
+    pending = [s for s in _chunk_slices(ds.sizes["galaxy"], chunk) if not status[s].all()]
+    tasks = [dask.delayed(_write_chunk)(ds.isel(galaxy=s), str(path), s.start, s.stop) for s in pending]
+    if tasks:
+        _compute(tasks, scheduler, progress)
+    return path
+
+
+def _compute(tasks, scheduler, progress: bool):
+    import dask
+
+    client = None
+    if scheduler is not None:
+        from distributed import Client
+
+        client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
+    if client is not None:
+        futures = client.compute(tasks)
+        if progress:
+            from distributed import progress as dprogress
+
+            dprogress(futures)
+        client.gather(futures)
+        return
+    if progress:
+        from dask.diagnostics import ProgressBar
+
+        with ProgressBar():
+            dask.compute(*tasks)
+    else:
+        dask.compute(*tasks)
+
+
+def open_cube(path) -> xr.Dataset:
+    """Open a shapecube store lazily (dask-backed). Raises StoreError for foreign stores."""
+    path = Path(path)
+    if not path.exists():
+        raise StoreError(f"{path} does not exist")
+    _check_shapecube_store(path)
+    ds = xr.open_zarr(path, consolidated=False, zarr_format=3)
+    return ds

@@ -1,0 +1,108 @@
+"""Packing of one galaxy's stamps (any subset of surveys) for the numba kernels, and the
+Python-level model / log-posterior entry points built on them."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .kernels import NGEOM, logpost_batch, render_flat, residuals_flat
+from .models import get_model, pixel_coords, psf_variance
+
+__all__ = ["StampSet", "model_image"]
+
+#: hard prior bounds (SPEC section 4)
+T_MAX = 1e5
+F_MAX = 1e7
+
+
+class StampSet:
+    """The stamps of one fit, packed flat, with geometry, model coefficients and priors.
+
+    images, weights: sequences of 2-D ``[y, x]`` arrays (surface brightness, inverse variance);
+    pixel_scales, psf_sigmas: per stamp (arcsec). The centre prior's sigma is half the angular
+    side of the FIRST stamp (LSST's and Euclid's stamps are both 6.4").
+    """
+
+    def __init__(self, images, weights, pixel_scales, psf_sigmas, model="exp",
+                 pixel_response=False, sigma_c=None):
+        self.pk, self.fk = get_model(model)
+        self.model = model
+        shapes = [np.shape(im) for im in images]
+        npix = [int(np.prod(s)) for s in shapes]
+        offs = np.concatenate([[0], np.cumsum(npix)]).astype(np.int64)
+        self.shapes = shapes
+        self.offsets = offs
+        self.data = np.empty(offs[-1])
+        self.wts = np.empty(offs[-1])
+        self.geoms = np.empty((len(shapes), NGEOM))
+        for s, (im, wt, h, ps) in enumerate(zip(images, weights, pixel_scales, psf_sigmas)):
+            ny, nx = shapes[s]
+            d = np.asarray(im, dtype=np.float64).ravel()
+            w = np.asarray(wt, dtype=np.float64).ravel()
+            self.data[offs[s]:offs[s + 1]] = d
+            self.wts[offs[s]:offs[s + 1]] = w
+            self.geoms[s] = (
+                ny, nx, offs[s], pixel_coords(nx, h)[0], pixel_coords(ny, h)[0], h,
+                psf_variance(ps, h, pixel_response), float(np.sum(w * d * d)),
+            )
+        self.sqrtw = np.sqrt(self.wts)
+        self.pixel_scales = [float(h) for h in pixel_scales]
+        self.psf_sigmas = [float(p) for p in psf_sigmas]
+        if sigma_c is None:
+            sigma_c = 0.5 * shapes[0][1] * self.pixel_scales[0]
+        self.prior = np.array([float(sigma_c), T_MAX, F_MAX])
+        self._model = np.empty(offs[-1])
+
+    @property
+    def npix(self) -> int:
+        return int(self.offsets[-1])
+
+    def log_posterior(self, pars) -> np.ndarray:
+        """(nw,) log-posterior (up to a constant) of a (nw, 6) batch of parameter vectors."""
+        pars = np.ascontiguousarray(np.atleast_2d(pars), dtype=np.float64)
+        out = np.empty(pars.shape[0])
+        logpost_batch(pars, self.data, self.wts, self.geoms, self.pk, self.fk, self.prior, out)
+        return out
+
+    def log_prior(self, pars) -> np.ndarray:
+        pars = np.atleast_2d(np.asarray(pars, dtype=np.float64))
+        c1, c2, e1, e2, T, F = pars.T
+        ok = (T >= 0) & (T <= T_MAX) & (F >= 0) & (F <= F_MAX) & (e1 * e1 + e2 * e2 < 1.0)
+        ok &= np.isfinite(c1) & np.isfinite(c2)
+        lp = -0.5 * (c1 * c1 + c2 * c2) / self.prior[0] ** 2
+        return np.where(ok, lp, -np.inf)
+
+    def model_flat(self, par) -> np.ndarray:
+        out = np.empty(self.npix)
+        if not render_flat(np.asarray(par, dtype=np.float64), self.geoms, self.pk, self.fk, out):
+            out[:] = np.nan
+        return out
+
+    def model_images(self, par) -> list:
+        flat = self.model_flat(par)
+        return [flat[self.offsets[s]:self.offsets[s + 1]].reshape(self.shapes[s])
+                for s in range(len(self.shapes))]
+
+    def residuals(self, par, out=None) -> np.ndarray:
+        """sqrt(w) (d - m) over all pixels (NaN-filled for an invalid parameter vector)."""
+        if out is None:
+            out = np.empty(self.npix)
+        if not residuals_flat(np.asarray(par, dtype=np.float64), self.data, self.sqrtw,
+                              self.geoms, self.pk, self.fk, self._model, out):
+            out[: self.npix] = np.nan
+        return out
+
+    def s2n(self, par) -> float:
+        """ngmix-style weighted S/N: sum(d m w) / sqrt(sum(m^2 w)) at ``par``."""
+        m = self.model_flat(par)
+        den = float(np.sum(m * m * self.wts))
+        if not (den > 0):
+            return np.nan
+        return float(np.sum(self.data * m * self.wts)) / np.sqrt(den)
+
+
+def model_image(params, shape, pixel_scale, psf_sigma, model="exp", pixel_response=False):
+    """The (fast, numba) model image of one stamp: surface brightness at pixel centres."""
+    ss = StampSet([np.zeros(shape)], [np.zeros(shape)], [pixel_scale], [psf_sigma], model,
+                  pixel_response)
+    return ss.model_images(params)[0]
