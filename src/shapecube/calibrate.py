@@ -23,13 +23,14 @@ How the calibration is computed (decisions, all visible in the result's ``attrs`
   precision calibration's ``delta_e`` mapped onto the galaxies (``weights="robust"``).
   e^true is the intrinsic ellipticity, so e^D - e^true is shape-noise free: (1+m) g + c + eta.
 * Bootstrap. sigma_g is the standard deviation (ddof=1) of g_obs over ``n_bootstrap``
-  resamplings, with replacement, of the entries of each shear bin. Vectorised: once per
-  replicate, every entry draws the position of an entry of its own bin (one uniform per entry,
-  so each bin is resampled multinomially to its own size); ``bincount`` turns these into
-  resampling counts and a segmented sum (``np.add.reduceat`` over the bin-sorted entries) gives
-  all 4 methods x all bins at once. The same resampling serves every method. One
-  ``numpy.random.Generator(PCG64(seed))`` draws everything in a fixed order, so the same seed
-  gives the same numbers, whatever the chunking of the input.
+  resamplings, with replacement, of the entries of each shear bin (:func:`bootstrap_bin_means`,
+  a numba kernel over the bin-sorted entries: each replicate of a bin draws as many entries as
+  the bin holds, uniformly among them, and sums w and w*y of all methods at once; the same
+  resampling serves every method). The uniforms come from a counter-based generator
+  (splitmix64 of seed, replicate and entry position), so the same seed gives the same numbers
+  whatever the chunking of the input or the order of evaluation. (A numpy version, one
+  ``bincount`` of resampling counts and a segmented ``np.add.reduceat`` per replicate, took
+  ~10 s for 2^20 galaxies; the kernel does the same work in about a second.)
 * Fit. Weighted least squares of g_obs = (1+m) g_true + c over the shear bins with weights
   1/sigma_g^2 (bins with sigma_g = 0 or non-finite are dropped); m_err, c_err are the square
   roots of the diagonal of the inverse normal matrix (not rescaled by the reduced chi^2).
@@ -54,6 +55,7 @@ from __future__ import annotations
 
 import numpy as np
 import xarray as xr
+from numba import njit
 
 from .errors import ConfigError, CubeError
 
@@ -65,6 +67,7 @@ __all__ = [
     "grid_edges",
     "cell_index",
     "calibrate_arrays",
+    "bootstrap_bin_means",
     "wls_line",
     "calibrate",
     "with_delta_e",
@@ -153,6 +156,52 @@ def _segment_sum(values, starts):
     return np.add.reduceat(values, starts, axis=0)
 
 
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+
+
+@njit(cache=True)
+def _splitmix64(x):
+    z = x + _GOLDEN
+    z = (z ^ (z >> np.uint64(30))) * _MIX1
+    z = (z ^ (z >> np.uint64(27))) * _MIX2
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(cache=True)
+def bootstrap_bin_means(vw, bin_start, bin_count, n_bootstrap, seed):
+    """Bootstrap weighted means of contiguous bins (numba kernel).
+
+    vw: (n_entries, 2k) with the weights w of k methods in columns [0, k) and w*y in [k, 2k);
+    bin_start, bin_count: the bins as contiguous runs of entries. Replicate b of bin j resamples
+    its ``bin_count[j]`` entries with replacement; draw r of it picks entry
+    ``start + floor(u * count)`` with u = splitmix64(splitmix64(seed + b) + start + r) / 2^64:
+    a counter-based stream, so every draw is fixed by (seed, replicate, entry position) alone.
+    Returns (n_bootstrap, n_bins, k): sum(w y)/sum(w) of each replicate (NaN where sum(w) = 0).
+    """
+    n_bins = bin_start.size
+    k = vw.shape[1] // 2
+    out = np.empty((n_bootstrap, n_bins, k))
+    acc = np.empty(2 * k)
+    scale = 1.0 / 9007199254740992.0  # 2^-53
+    for b in range(n_bootstrap):
+        base = _splitmix64(np.uint64(seed) * np.uint64(1000003) + np.uint64(b))
+        for j in range(n_bins):
+            s0 = bin_start[j]
+            n = bin_count[j]
+            acc[:] = 0.0
+            for r in range(n):
+                z = _splitmix64(base + np.uint64(s0 + r))
+                u = np.float64(z >> np.uint64(11)) * scale
+                p = s0 + np.int64(u * n)
+                for q in range(2 * k):
+                    acc[q] += vw[p, q]
+            for q in range(k):
+                out[b, j, q] = acc[k + q] / acc[q] if acc[q] > 0 else np.nan
+    return out
+
+
 def calibrate_arrays(
     cell,
     g_true,
@@ -232,21 +281,14 @@ def calibrate_arrays(
         go = swy / sw
         neff_bin = sw**2 / sw2
 
-    # bootstrap: multinomial resampling of each bin's entries via one uniform per entry
-    rng = np.random.Generator(np.random.PCG64(seed))
-    vw = np.concatenate([w, wy], axis=1)
-    start_e = bin_start[bin_of_entry]
-    count_e = bin_count[bin_of_entry].astype(float)
-    boot = np.empty((n_bootstrap, bins_present.size, k))
-    for b in range(n_bootstrap):
-        pick = start_e + (rng.random(n_ent) * count_e).astype(np.int64)
-        counts = np.bincount(pick, minlength=n_ent).astype(float)
-        s = _segment_sum(vw * counts[:, None], bin_start)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            boot[b] = s[:, k:] / s[:, :k]
+    # bootstrap: multinomial resampling of each bin's entries (numba kernel, counter-based RNG)
+    vw = np.ascontiguousarray(np.concatenate([w, wy], axis=1))
+    boot = bootstrap_bin_means(vw, bin_start.astype(np.int64), bin_count.astype(np.int64),
+                               int(n_bootstrap), int(seed))
     with np.errstate(invalid="ignore"):
-        sigma_g = np.nanstd(boot, axis=0, ddof=1) if n_bootstrap > 1 else np.full_like(go, np.nan)
-    sigma_g[np.sum(np.isfinite(boot), axis=0) < 2] = np.nan
+        finite = np.isfinite(boot).sum(axis=0)
+        sigma_g = np.nanstd(np.where(finite[None] >= 2, boot, 0.0), axis=0, ddof=1)
+    sigma_g[finite < 2] = np.nan
 
     # scatter into (cell, shear bin, method) and fit
     def dense(a):

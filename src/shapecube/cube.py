@@ -152,26 +152,59 @@ def store_status(path) -> dict:
     n = status.size
     starts = np.arange(0, n, chunk)
     done_chunks = int(sum(bool(status[s]) and status[s : s + chunk].all() for s in starts))
-    log = json.loads(attrs.get("progress_log", "[]")) if isinstance(attrs.get("progress_log"), str) else []
-    return {"path": str(path), "chunks_done": done_chunks, "chunks_total": len(starts), "galaxies_done": int(status.sum()),
-            "galaxies_total": int(n), "chunk": chunk, "attrs": attrs, "log": log}
+    done = status.astype(bool)
+    out = {"path": str(path), "chunks_done": done_chunks, "chunks_total": len(starts), "galaxies_done": int(done.sum()),
+           "galaxies_total": int(n), "chunk": chunk, "attrs": attrs, "galaxies_per_hour": None,
+           "galaxies_per_core_hour": None}
+    if done.any() and "done_at" in group:
+        # one entry per done chunk (every galaxy of a chunk carries the chunk's numbers)
+        firsts = np.array([s for s in starts if done[s]])
+        done_at = np.asarray(group["done_at"][:])[firsts]
+        secs = np.asarray(group["compute_seconds"][:])[firsts]
+        span = done_at.max() - (done_at - secs).min()
+        if span > 0:
+            out["galaxies_per_hour"] = 3600.0 * done.sum() / span
+        if secs.sum() > 0:
+            out["galaxies_per_core_hour"] = 3600.0 * done.sum() / secs.sum()
+    return out
 
 
 def _chunk_slices(n: int, chunk: int):
     return [slice(s, min(s + chunk, n)) for s in range(0, n, chunk)]
 
 
-def _write_chunk(block: xr.Dataset, path: str, start: int, stop: int) -> int:
-    """Write one computed chunk's variables into its region, then mark its galaxies done."""
+class _LazyChunk:
+    """Hides a lazy chunk from dask's argument traversal, so the task itself computes it
+    (synchronously, one chunk in memory per task) and can time it."""
+
+    def __init__(self, ds: xr.Dataset):
+        self.ds = ds
+
+
+def _write_chunk(lazy: _LazyChunk, path: str, start: int, stop: int) -> int:
+    """Compute one chunk, write its variables into its region, then mark its galaxies done."""
+    import time
+
+    t0 = time.time()
+    block = lazy.ds.compute(scheduler="synchronous")
     region = {"galaxy": slice(start, stop)}
-    data = block.drop_vars([v for v in block.coords if v != "galaxy"] + ["status"], errors="ignore")
+    data = block.drop_vars([v for v in block.coords if v != "galaxy"] + ["status", "done_at", "compute_seconds"],
+                           errors="ignore")
     data = data.drop_vars("galaxy")
     for v in data.variables.values():
         v.encoding = {}
     data.to_zarr(path, region=region, mode="r+", zarr_format=3, consolidated=False)
-    status = xr.Dataset({"status": ("galaxy", np.ones(stop - start, dtype=np.uint8))})
+    n = stop - start
+    now = time.time()
+    status = xr.Dataset({
+        "compute_seconds": ("galaxy", np.full(n, now - t0, dtype=np.float64)),
+        "done_at": ("galaxy", np.full(n, now, dtype=np.float64)),
+    })
     status.to_zarr(path, region=region, mode="r+", zarr_format=3, consolidated=False)
-    return stop - start
+    # the status flag goes last: a chunk killed part-way stays pending and is recomputed
+    xr.Dataset({"status": ("galaxy", np.ones(n, dtype=np.uint8))}).to_zarr(
+        path, region=region, mode="r+", zarr_format=3, consolidated=False)
+    return n
 
 
 def _encoding(ds: xr.Dataset, chunk: int) -> dict:
@@ -223,6 +256,10 @@ def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True) -> Pat
         template["status"] = xr.DataArray(
             np.zeros(ds.sizes["galaxy"], dtype=np.uint8), dims="galaxy",
             attrs={"long_name": "chunk write status", "units": "1", "flag_values": [0, 1], "flag_meanings": "pending done"})
+        template["compute_seconds"] = xr.DataArray(np.full(ds.sizes["galaxy"], np.nan), dims="galaxy", attrs={
+            "long_name": "wall time to compute and write this galaxy's chunk", "units": "s"})
+        template["done_at"] = xr.DataArray(np.full(ds.sizes["galaxy"], np.nan), dims="galaxy", attrs={
+            "long_name": "time this galaxy's chunk was written (Unix epoch)", "units": "s"})
         template.attrs = attrs
         try:
             template.to_zarr(path, mode="w-", compute=False, zarr_format=3, consolidated=False,
@@ -231,7 +268,8 @@ def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True) -> Pat
             raise StoreError(f"cannot create {path}: {err}") from err
         status = np.zeros(ds.sizes["galaxy"], dtype=np.uint8)
     pending = [s for s in _chunk_slices(ds.sizes["galaxy"], chunk) if not status[s].all()]
-    tasks = [dask.delayed(_write_chunk)(ds.isel(galaxy=s), str(path), s.start, s.stop) for s in pending]
+    tasks = [dask.delayed(_write_chunk, pure=False)(_LazyChunk(ds.isel(galaxy=s)), str(path), s.start, s.stop)
+             for s in pending]
     if tasks:
         _compute(tasks, scheduler, progress)
     return path

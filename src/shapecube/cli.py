@@ -1,0 +1,174 @@
+"""The ``shapecube`` command line: run, status, report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+#: name -> (galaxies, chunk, walkers, burn, steps)
+PRESETS = {
+    "quick": {"galaxies": 256, "chunk": 32, "walkers": 50, "burn": 300, "steps": 200},
+    "paper": {"galaxies": 1_048_576, "chunk": 256, "walkers": 50, "burn": 300, "steps": 200},
+}
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="shapecube",
+        description="LSST-like x Euclid-like galaxy shape measurement synergies (Schuhmann, Heymans & Zuntz 2019): "
+        "simulate, fit four ways, calibrate, report.",
+    )
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="simulate and fit galaxies into a Zarr store (resumes an interrupted run)",
+                         description="Simulate galaxies (GalSim) and fit them four ways into a Zarr store. Started "
+                         "again with the same arguments, it finishes the missing chunks only.")
+    run.add_argument("--preset", choices=sorted(PRESETS), default="quick",
+                     help="quick: %(q)s galaxies at the paper's chain settings (minutes on 2 cores); paper: 1,048,576 "
+                     "galaxies, 50 walkers x (300 + 200) steps" % {"q": PRESETS["quick"]["galaxies"]})
+    run.add_argument("--store", type=Path, default=Path("store/quick.zarr"), help="Zarr store path (default: %(default)s)")
+    run.add_argument("--galaxies", type=_positive_int, help="number of galaxies (overrides the preset)")
+    run.add_argument("--seed", type=_nonneg_int, default=1, help="master seed (default: %(default)s)")
+    run.add_argument("--chunk", type=_positive_int, help="galaxies per chunk (overrides the preset)")
+    run.add_argument("--walkers", type=_positive_int, help="emcee walkers (paper: 50)")
+    run.add_argument("--burn", type=_nonneg_int, help="burn-in steps (paper: 300)")
+    run.add_argument("--steps", type=_positive_int, help="sampling steps (paper: 200)")
+    run.add_argument("--scheduler", default="local",
+                     help="'local' (a LocalCluster of one single-threaded worker process per core; default), "
+                     "'threads', 'synchronous', or the address of a running dask scheduler (tcp://host:8786)")
+    run.add_argument("--workers", type=_positive_int, help="worker processes of the local cluster (default: cores)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    status = sub.add_parser("status", help="progress of a store: chunks done, rate, time left",
+                            description="Chunks done / total, galaxies per hour so far and the estimated time left.")
+    status.add_argument("path", type=Path)
+
+    report = sub.add_parser("report", help="the paper's figures and the headline table from a store",
+                            description="Write fig1..fig6 (PNG) and report.md (summary table) for a finished store.")
+    report.add_argument("path", type=Path)
+    report.add_argument("--out", type=Path, help="output folder (default: PATH without .zarr + '_report')")
+    return ap
+
+
+def _run_config(args) -> dict:
+    preset = PRESETS[args.preset]
+    return {
+        "galaxies": args.galaxies or preset["galaxies"],
+        "chunk": args.chunk or preset["chunk"],
+        "walkers": args.walkers or preset["walkers"],
+        "burn": preset["burn"] if args.burn is None else args.burn,
+        "steps": args.steps or preset["steps"],
+    }
+
+
+def _client(scheduler: str, workers: int | None):
+    """A distributed Client for 'local' or an address; None for dask's local schedulers."""
+    if scheduler in ("threads", "synchronous"):
+        import dask
+
+        dask.config.set(scheduler=scheduler)
+        return None
+    from distributed import Client, LocalCluster
+
+    if scheduler == "local":
+        n = workers or os.cpu_count() or 1
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                               env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"})
+        return Client(cluster)
+    return Client(scheduler)
+
+
+def cmd_run(args) -> int:
+    import shapecube as sc
+    from shapecube.cube import store_status, to_store
+
+    cfg = _run_config(args)
+    cube = sc.simulate(n_galaxies=cfg["galaxies"], seed=args.seed, chunk=min(cfg["chunk"], cfg["galaxies"]))
+    cube = cube.shapecube.fit(config=sc.FitConfig(nwalkers=cfg["walkers"], nburn=cfg["burn"], nsteps=cfg["steps"]))
+    print(f"shapecube run: {cfg['galaxies']} galaxies in chunks of {cfg['chunk']}, "
+          f"{cfg['walkers']} walkers x ({cfg['burn']} + {cfg['steps']}) steps, seed {args.seed} -> {args.store}")
+    client = _client(args.scheduler, args.workers)
+    t0 = time.time()
+    try:
+        to_store(cube, args.store, scheduler=client, progress=not args.no_progress)
+    finally:
+        if client is not None:
+            cluster = getattr(client, "cluster", None)
+            client.close()
+            if cluster is not None and args.scheduler == "local":
+                cluster.close()
+    st = store_status(args.store)
+    print(f"done: {st['chunks_done']}/{st['chunks_total']} chunks, {st['galaxies_done']} galaxies, "
+          f"{time.time() - t0:.1f} s this session")
+    from shapecube.cube import open_cube
+    from shapecube.summary import quick_summary
+
+    print(quick_summary(open_cube(args.store)))
+    return 0
+
+
+def cmd_status(args) -> int:
+    from shapecube.cube import store_status
+
+    st = store_status(args.path)
+    print(f"{st['path']}: {st['chunks_done']}/{st['chunks_total']} chunks done "
+          f"({st['galaxies_done']}/{st['galaxies_total']} galaxies, chunk {st['chunk']})")
+    rate = st.get("galaxies_per_hour")
+    if rate:
+        left = (st["galaxies_total"] - st["galaxies_done"]) / rate
+        print(f"rate so far: {rate:,.0f} galaxies/hour; estimated time left: {left:.2f} h")
+    else:
+        print("rate so far: not yet measured (no chunk timed)")
+    return 0 if st["chunks_done"] == st["chunks_total"] else 3
+
+
+def cmd_report(args) -> int:
+    from shapecube.cube import open_cube
+    from shapecube.report import write_report
+
+    out = args.out or args.path.with_name(args.path.stem + "_report")
+    path = write_report(open_cube(args.path), out)
+    print(f"wrote {path}")
+    return 0
+
+
+def main(argv=None) -> int:
+    from shapecube.errors import ShapecubeError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return {"run": cmd_run, "status": cmd_status, "report": cmd_report}[args.command](args)
+    except ShapecubeError as err:
+        print(f"shapecube {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"shapecube {args.command}: interrupted; finished chunks are kept, run again to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
