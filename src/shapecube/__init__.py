@@ -15,8 +15,9 @@ except PackageNotFoundError:  # running from a source tree
 from . import accessor as _accessor  # noqa: F401  (registers ds.shapecube)
 from .errors import CatalogueError, ConfigError, CubeError, ShapecubeError, StoreError
 from .survey import EUCLID, LSST, Survey
-
-METHODS = ("lsst", "euclid", "catcomb", "jointpix")
+from .cube import METHODS, open_cube
+from .simulate import SimConfig, simulate
+from .fit import FitConfig
 
 __all__ = [
     "__version__",
@@ -24,6 +25,10 @@ __all__ = [
     "LSST",
     "EUCLID",
     "Survey",
+    "SimConfig",
+    "FitConfig",
+    "simulate",
+    "open_cube",
     "ShapecubeError",
     "ConfigError",
     "CatalogueError",

@@ -41,10 +41,13 @@ How the calibration is computed (decisions, all visible in the result's ``attrs`
   parameters). Cross-check, ``delta_e_direct``: the per-entry calibrated residuals
   d = (e^D - e^true - c)/(1+m) - g, delta_e_direct^2 = sum(w^2 d^2) / sum(w^2) over the cell
   (w^2-weighted, because that is the average of delta_e_j^2 the shear-bin estimator measures).
-  Both are in *calibrated* units (the paper's "difference between the true and calibrated
-  shear", the error that matters for N_eff), i.e. std(eta)/|1+m|; ``residuals="observed"``
-  multiplies by |1+m| to give std(eta) of SPEC's model instead.
-* Cells holding fewer than ``n_shear_bins`` galaxies (2 entries per shear bin) give NaN; a cube
+  Units, decision: by default (``residuals="observed"``) both are std(eta) of SPEC's model
+  (the residuals are multiplied back by |1+m|), because in calibrated units (the paper's
+  literal "difference between the true and calibrated shear", ``residuals="calibrated"``,
+  = std(eta)/|1+m_hat|) the noise of m_hat enters delta_e: with the paper's numbers (~2900
+  galaxies per precision cell, shear rms 0.02, delta_e ~ 0.3) m_err ~ 0.2 per cell.
+* Cells holding fewer than ``n_shear_bins`` usable galaxies (2 entries per shear bin) give NaN,
+  shear bins with fewer than 2 usable entries are dropped from the fit; a cube
   with fewer galaxies in the grid than n_cells x n_shear_bins is refused (CubeError).
 
 Speed: the whole precision calibration of 2^20 galaxies x 4 methods x 50 bootstraps is a
@@ -55,23 +58,23 @@ from __future__ import annotations
 
 import numpy as np
 import xarray as xr
-from numba import njit
+from numba import njit, prange
 
 from .errors import ConfigError, CubeError
 
 __all__ = [
     "ACCURACY_MAG_EDGES",
     "ACCURACY_SIZE_EDGES",
-    "SIGMA_SN",
     "GRIDS",
-    "grid_edges",
-    "cell_index",
-    "calibrate_arrays",
+    "SIGMA_SN",
     "bootstrap_bin_means",
-    "wls_line",
     "calibrate",
-    "with_delta_e",
+    "calibrate_arrays",
+    "cell_index",
+    "grid_edges",
     "summary_table",
+    "with_delta_e",
+    "wls_line",
 ]
 
 #: Intrinsic shape noise per component (paper 2.3, measured from COSMOS).
@@ -169,7 +172,7 @@ def _splitmix64(x):
     return z ^ (z >> np.uint64(31))
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def bootstrap_bin_means(vw, bin_start, bin_count, n_bootstrap, seed):
     """Bootstrap weighted means of contiguous bins (numba kernel).
 
@@ -183,16 +186,18 @@ def bootstrap_bin_means(vw, bin_start, bin_count, n_bootstrap, seed):
     n_bins = bin_start.size
     k = vw.shape[1] // 2
     out = np.empty((n_bootstrap, n_bins, k))
-    acc = np.empty(2 * k)
     scale = 1.0 / 9007199254740992.0  # 2^-53
+    bases = np.empty(n_bootstrap, dtype=np.uint64)
     for b in range(n_bootstrap):
-        base = _splitmix64(np.uint64(seed) * np.uint64(1000003) + np.uint64(b))
-        for j in range(n_bins):
-            s0 = bin_start[j]
-            n = bin_count[j]
+        bases[b] = _splitmix64(np.uint64(seed) * np.uint64(1000003) + np.uint64(b))
+    for j in prange(n_bins):  # bins are independent: parallel, and still deterministic
+        s0 = bin_start[j]
+        n = bin_count[j]
+        acc = np.empty(2 * k)
+        for b in range(n_bootstrap):
             acc[:] = 0.0
             for r in range(n):
-                z = _splitmix64(base + np.uint64(s0 + r))
+                z = _splitmix64(bases[b] + np.uint64(s0 + r))
                 u = np.float64(z >> np.uint64(11)) * scale
                 p = s0 + np.int64(u * n)
                 for q in range(2 * k):
@@ -214,7 +219,7 @@ def calibrate_arrays(
     n_bootstrap: int = 50,
     n_shear_bins: int = 20,
     seed: int = 0,
-    residuals: str = "calibrated",
+    residuals: str = "observed",
 ):
     """The calibration kernel (pure numpy); see the module docstring for the method.
 
@@ -245,15 +250,25 @@ def calibrate_arrays(
     )
     usable_cell = n_cell_all >= nsb  # >= 2 entries per shear bin
 
-    # entries: (galaxy, component); keep those of usable cells, sort by (cell, g)
-    gal = np.flatnonzero(inside & usable_cell[np.where(inside, cell, 0)])
-    gal2 = np.repeat(gal, 2)
-    comp = np.tile(np.array([0, 1]), gal.size)
-    ecell = cell[gal2]
-    g = g_true[gal2, comp]
-    order = np.lexsort((g, ecell))
-    gal2, comp, ecell, g = gal2[order], comp[order], ecell[order], g[order]
-    n_ent = gal2.size
+    # entries: (galaxy, component) as row 2*j + alpha; per-entry columns built in natural
+    # order and gathered once into (cell, g) order (one random gather instead of several)
+    with np.errstate(invalid="ignore"):
+        w_gal = np.where(good, 1.0 / (err**2 + sigma_sn**2), 0.0)  # (n, k)
+    y_ent = np.where(np.repeat(good, 2, axis=0),
+                     e.transpose(0, 2, 1).reshape(2 * n, k) - e_true.reshape(-1)[:, None], 0.0)
+    keep = np.repeat(inside & usable_cell[np.where(inside, cell, 0)], 2)
+    rows = np.flatnonzero(keep)
+    g_all = g_true.reshape(-1)[rows]
+    # sort by (cell, g): a stable sort on g, then a stable (radix) sort on the small cell ids
+    o1 = np.argsort(g_all, kind="stable")
+    cell_dtype = np.int16 if n_cells < 2**15 else np.int64
+    ecell_unsorted = cell[rows >> 1].astype(cell_dtype)
+    order = o1[np.argsort(ecell_unsorted[o1], kind="stable")]
+    rows = rows[order]
+    gal2 = rows >> 1
+    ecell = ecell_unsorted[order].astype(np.int64)
+    g = g_all[order]
+    n_ent = rows.size
 
     # equal-count shear bins by rank inside each cell
     cell_count = np.bincount(ecell, minlength=n_cells)
@@ -261,19 +276,18 @@ def calibrate_arrays(
     rank = np.arange(n_ent) - cell_start[ecell]
     sb = rank * nsb // cell_count[ecell]
     ebin = ecell * nsb + sb  # global shear-bin id, non-decreasing along the entries
-    bins_present, bin_start = np.unique(ebin, return_index=True)
+    first = np.flatnonzero(np.r_[True, ebin[1:] != ebin[:-1]]) if n_ent else np.zeros(0, int)
+    bins_present, bin_start = ebin[first], first
     bin_count = np.diff(np.append(bin_start, n_ent))
-    bin_of_entry = np.repeat(np.arange(bins_present.size), bin_count)
 
-    # per-entry weights and shape-noise-free observed shear, all methods side by side
     egood = good[gal2]
-    with np.errstate(invalid="ignore"):
-        w = np.where(egood, 1.0 / (err[gal2] ** 2 + sigma_sn**2), 0.0)
-    y = np.where(egood, e[gal2, :, comp] - e_true[gal2, comp][:, None], 0.0)
+    w = w_gal[gal2]
+    y = y_ent[rows]
     wy = w * y
 
     sw = _segment_sum(w, bin_start)
     sw2 = _segment_sum(w * w, bin_start)
+    n_good_bin = _segment_sum(egood.astype(np.int64), bin_start)
     swx = _segment_sum(w * g[:, None], bin_start)
     swy = _segment_sum(wy, bin_start)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -288,7 +302,8 @@ def calibrate_arrays(
     with np.errstate(invalid="ignore"):
         finite = np.isfinite(boot).sum(axis=0)
         sigma_g = np.nanstd(np.where(finite[None] >= 2, boot, 0.0), axis=0, ddof=1)
-    sigma_g[finite < 2] = np.nan
+    # a bin needs two usable entries for a meaningful bootstrap error
+    sigma_g[(finite < 2) | (n_good_bin < 2)] = np.nan
 
     # scatter into (cell, shear bin, method) and fit
     def dense(a):
@@ -315,14 +330,13 @@ def calibrate_arrays(
         den = np.stack([np.bincount(ecell, weights=w2[:, i], minlength=n_cells)
                         for i in range(k)], axis=1)
         delta_e_direct = np.sqrt(num / den)
-    if residuals == "observed":
+    if residuals == "observed":  # std(eta) of the model, free of the noise of m_hat
         delta_e = delta_e * np.abs(slope)
         delta_e_direct = delta_e_direct * np.abs(slope)
-    bad = ~np.isfinite(m) | (n_used < 3)
-    out = dict(m=m, m_err=np.sqrt(var_m), c=c, c_err=np.sqrt(var_c), mc_cov=cov,
-               delta_e=delta_e, delta_e_direct=delta_e_direct)
-    for key in out:
-        out[key] = np.where(bad, np.nan, out[key])
+    bad = ~np.isfinite(m) | (n_used < 3) | (n_good < nsb)
+    fitted = {"m": m, "m_err": np.sqrt(var_m), "c": c, "c_err": np.sqrt(var_c), "mc_cov": cov,
+              "delta_e": delta_e, "delta_e_direct": delta_e_direct}
+    out = {key: np.where(bad, np.nan, val) for key, val in fitted.items()}
     out["n_galaxies"] = n_good
     out["n_excluded"] = n_cell_all[:, None] - n_good
     out["n_shear_bins_used"] = np.where(bad, 0, n_used)
@@ -386,7 +400,7 @@ def calibrate(
     seed: int = 0,
     methods=None,
     edges=None,
-    residuals: str = "calibrated",
+    residuals: str = "observed",
 ) -> xr.Dataset:
     """Shear calibration of a cube: m, c and the robust error delta_e per cell and method.
 
@@ -396,7 +410,7 @@ def calibrate(
     grid: ``"precision"`` (30 x 12) or ``"accuracy"`` (4 x 6). weights: ``"fitter"`` (Delta_e =
     ``e_err``) or ``"robust"`` (Delta_e = ``delta_e``, see :func:`with_delta_e`).
     edges: optional ``(mag_edges, size_edges)`` (mag, arcsec) replacing the grid's edges.
-    residuals: ``"calibrated"`` (default, delta_e in calibrated units) or ``"observed"``.
+    residuals: ``"observed"`` (default: delta_e = std(eta)) or ``"calibrated"`` (std(eta)/|1+m|).
 
     Returns a Dataset over (mag_bin, size_bin, method) with m, m_err, c, c_err, mc_cov,
     delta_e, delta_e_direct, n_galaxies, n_excluded, n_shear_bins_used; numeric bin midpoints
@@ -414,7 +428,7 @@ def calibrate(
     names = ["mag", "size", "g_true", "e_true", "e", err_name]
     if "fit_flags" in ds:
         names.append("fit_flags")
-    sub = ds[names].sel(method=methods).sel(component=[1, 2]).compute()
+    sub = ds[names].sel({"method": methods}).sel(component=[1, 2]).compute()
 
     mag = sub["mag"].values.astype(float)
     size = sub["size"].values.astype(float)

@@ -62,10 +62,13 @@ def build_parser() -> argparse.ArgumentParser:
                      "'threads', 'synchronous', or the address of a running dask scheduler (tcp://host:8786)")
     run.add_argument("--workers", type=_positive_int, help="worker processes of the local cluster (default: cores)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument("--verify", action="store_true",
+                     help="before resuming, re-read every finished chunk and recompute corrupted ones")
 
     status = sub.add_parser("status", help="progress of a store: chunks done, rate, time left",
                             description="Chunks done / total, galaxies per hour so far and the estimated time left.")
     status.add_argument("path", type=Path)
+    status.add_argument("--verify", action="store_true", help="re-read every finished chunk and report corrupted ones")
 
     report = sub.add_parser("report", help="the paper's figures and the headline table from a store",
                             description="Write fig1..fig6 (PNG) and report.md (summary table) for a finished store.")
@@ -104,17 +107,21 @@ def _client(scheduler: str, workers: int | None):
 
 def cmd_run(args) -> int:
     import shapecube as sc
-    from shapecube.cube import store_status, to_store
+    from shapecube.cube import check_store, store_status, to_store
 
     cfg = _run_config(args)
     cube = sc.simulate(n_galaxies=cfg["galaxies"], seed=args.seed, chunk=min(cfg["chunk"], cfg["galaxies"]))
     cube = cube.shapecube.fit(config=sc.FitConfig(nwalkers=cfg["walkers"], nburn=cfg["burn"], nsteps=cfg["steps"]))
     print(f"shapecube run: {cfg['galaxies']} galaxies in chunks of {cfg['chunk']}, "
           f"{cfg['walkers']} walkers x ({cfg['burn']} + {cfg['steps']}) steps, seed {args.seed} -> {args.store}")
+    state = check_store(cube, args.store)  # refuse before starting any worker
+    if state == "resume":
+        st = store_status(args.store)
+        print(f"resuming: {st['chunks_done']}/{st['chunks_total']} chunks already done")
     client = _client(args.scheduler, args.workers)
     t0 = time.time()
     try:
-        to_store(cube, args.store, scheduler=client, progress=not args.no_progress)
+        to_store(cube, args.store, scheduler=client, progress=not args.no_progress, verify=args.verify)
     finally:
         if client is not None:
             cluster = getattr(client, "cluster", None)
@@ -132,9 +139,17 @@ def cmd_run(args) -> int:
 
 
 def cmd_status(args) -> int:
-    from shapecube.cube import store_status
+    from shapecube.cube import store_status, verify_store
 
     st = store_status(args.path)
+    if args.verify:
+        bad = verify_store(args.path)
+        if bad:
+            print(f"{args.path}: {len(bad)} finished chunk(s) are corrupted or incomplete, starting at galaxies "
+                  f"{', '.join(map(str, bad[:20]))}{' ...' if len(bad) > 20 else ''}; "
+                  "`shapecube run --verify` with the same arguments recomputes them")
+            return 4
+        print(f"{args.path}: every finished chunk verified")
     print(f"{st['path']}: {st['chunks_done']}/{st['chunks_total']} chunks done "
           f"({st['galaxies_done']}/{st['galaxies_total']} galaxies, chunk {st['chunk']})")
     rate = st.get("galaxies_per_hour")

@@ -17,9 +17,12 @@ import xarray as xr
 
 from .errors import ConfigError, CubeError, StoreError
 
-__all__ = ["METHODS", "FIT_VARIABLES", "fit_cube", "fit_block", "to_store", "open_cube", "store_status"]
+__all__ = ["METHODS", "FIT_VARIABLES", "fit_cube", "fit_block", "to_store", "open_cube", "store_status",
+           "verify_store", "check_store"]
 
 METHODS = ("lsst", "euclid", "catcomb", "jointpix")
+#: object dtype: Zarr v3 stores it as variable-length UTF-8 (fixed-width strings have no v3 spec)
+_METHOD_COORD = np.array(METHODS, dtype=object)
 STORE_MARKER = "shapecube_store"
 STORE_FORMAT = 1
 
@@ -65,7 +68,7 @@ def fit_block(block: xr.Dataset, seed: int, config_json: str) -> xr.Dataset:
     weights = {s: block[f"weight_{s}"].values for s in ("lsst", "euclid")}
     res = fit_galaxies(images, weights, block["e_lensed"].values, block["galaxy"].values, seed, config=config,
                        surveys={"lsst": sim.lsst, "euclid": sim.euclid})
-    out = xr.Dataset(coords={"galaxy": block["galaxy"], "method": list(METHODS), "component": block["component"]})
+    out = xr.Dataset(coords={"galaxy": block["galaxy"], "method": _METHOD_COORD, "component": block["component"]})
     for name, (dims, dtype, _, _) in FIT_VARIABLES.items():
         out[name] = xr.Variable(("galaxy",) + dims, np.asarray(res[name], dtype=dtype), _fit_attrs(name))
     return out
@@ -76,7 +79,7 @@ def _fit_template(ds: xr.Dataset) -> xr.Dataset:
 
     chunks = ds.chunks["galaxy"]
     n = ds.sizes["galaxy"]
-    out = xr.Dataset(coords={"galaxy": ds["galaxy"], "method": list(METHODS), "component": ds["component"]})
+    out = xr.Dataset(coords={"galaxy": ds["galaxy"], "method": _METHOD_COORD, "component": ds["component"]})
     for name, (dims, dtype, _, _) in FIT_VARIABLES.items():
         shape = (n,) + tuple(len(METHODS) if d == "method" else 2 for d in dims)
         out[name] = xr.Variable(("galaxy",) + dims, da.empty(shape, chunks=(chunks,) + shape[1:], dtype=dtype), _fit_attrs(name))
@@ -216,7 +219,90 @@ def _encoding(ds: xr.Dataset, chunk: int) -> dict:
     return enc
 
 
-def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True) -> Path:
+def _check_writable(directory: Path, what: str):
+    """Refuse early, with a clear message, where a write would fail part-way."""
+    probe = directory / f".shapecube-write-probe-{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise StoreError(f"{what}: {directory} is not writable ({err.strerror or err})") from err
+
+
+def verify_store(path) -> list[int]:
+    """Check every chunk marked done: each variable's chunk exists and decodes, and the
+    stamps and truth are finite. Returns the start indices of the bad chunks (empty: healthy)."""
+    import zarr
+
+    path = Path(path)
+    group, attrs = _check_shapecube_store(path)
+    chunk = int(attrs["chunk"])
+    status = np.asarray(group["status"][:])
+    n = status.size
+    bad = []
+    names = [k for k, a in group.arrays() if k not in ("status",) and a.ndim >= 1 and a.shape[0] == n
+             and k not in ("galaxy",)]
+    must_be_finite = set(STAMP_VARIABLES) | {"mag", "size", "e_true", "g_true", "e_lensed"}
+    for start in range(0, n, chunk):
+        if not status[start]:
+            continue
+        k = start // chunk
+        for name in names:
+            arr = group[name]
+            key = "/".join(["c", str(k)] + ["0"] * (arr.ndim - 1))
+            # zarr skips chunks equal to the fill value (all-zero flags...): only the stamps
+            # and the truth are sure to have a chunk file
+            if name in must_be_finite and not (path / name / key).exists():
+                bad.append(start)
+                break
+            try:
+                block = np.asarray(arr[start : start + chunk])
+            except Exception:  # undecodable chunk
+                bad.append(start)
+                break
+            if name in must_be_finite and not np.isfinite(block).all():
+                bad.append(start)
+                break
+    del zarr
+    return bad
+
+
+def check_store(ds: xr.Dataset, path) -> str:
+    """Pre-flight of ``to_store`` without side effects: "new" (would be created), "resume" (a
+    store of this same run) or a StoreError saying why the path cannot take this cube."""
+    path = Path(path)
+    attrs = _store_attrs(ds)
+    if not path.exists():
+        if not path.parent.exists():
+            raise StoreError(f"cannot create {path}: folder {path.parent} does not exist")
+        _check_writable(path.parent, f"cannot create {path}")
+        return "new"
+    group, stored = _check_shapecube_store(path)
+    mine, theirs = _run_identity(attrs), _run_identity(stored)
+    diff = [k for k in _RUN_KEYS if mine[k] != theirs[k]] + (["chunk"] if stored.get("chunk") != attrs["chunk"] else [])
+    if diff:
+        raise StoreError(f"{path} holds a different run (differs in: {', '.join(diff)}); refusing to "
+                         "overwrite it. Use the same arguments to resume, or another --store path.")
+    missing = [v for v in ds.data_vars if v not in group]
+    if missing:
+        raise StoreError(f"{path} lacks variable(s) {', '.join(missing)} of this cube (written by another step?)")
+    _check_writable(path, f"cannot resume {path}")
+    return "resume"
+
+
+def _store_attrs(ds: xr.Dataset) -> dict:
+    if ds.chunks is None or "galaxy" not in ds.chunks:
+        raise CubeError("to_store() needs a dask-backed cube chunked along 'galaxy' (e.g. from sc.simulate)")
+    chunks = ds.chunks["galaxy"]
+    chunk = int(chunks[0])
+    if any(c != chunk for c in chunks[:-1]) or chunks[-1] > chunk:
+        raise CubeError(f"to_store() needs uniform galaxy chunks, got {chunks}")
+    attrs = {k: (v if isinstance(v, (str, int, float, bool)) else json.dumps(v)) for k, v in ds.attrs.items()}
+    attrs.update({STORE_MARKER: STORE_FORMAT, "chunk": chunk})
+    return attrs
+
+
+def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True, verify: bool = False) -> Path:
     """Write the lazy cube to a Zarr v3 store chunk by chunk; resume an interrupted run.
 
     A new store is created from the lazy cube (metadata only); an existing store must be a
@@ -227,31 +313,17 @@ def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True) -> Pat
     import dask
 
     path = Path(path)
-    if ds.chunks is None or "galaxy" not in ds.chunks:
-        raise CubeError("to_store() needs a dask-backed cube chunked along 'galaxy' (e.g. from sc.simulate)")
-    chunks = ds.chunks["galaxy"]
-    chunk = int(chunks[0])
-    if any(c != chunk for c in chunks[:-1]) or chunks[-1] > chunk:
-        raise CubeError(f"to_store() needs uniform galaxy chunks, got {chunks}")
-    attrs = dict(ds.attrs)
-    for k, v in list(attrs.items()):
-        if not isinstance(v, (str, int, float, bool)):
-            attrs[k] = json.dumps(v)
-    attrs.update({STORE_MARKER: STORE_FORMAT, "chunk": chunk})
-    if path.exists():
-        group, stored = _check_shapecube_store(path)
-        mine, theirs = _run_identity(attrs), _run_identity(stored)
-        diff = [k for k in _RUN_KEYS if mine[k] != theirs[k]] + (["chunk"] if stored.get("chunk") != chunk else [])
-        if diff:
-            raise StoreError(f"{path} holds a different run (differs in: {', '.join(diff)}); refusing to "
-                             "overwrite it. Use the same arguments to resume, or another --store path.")
-        missing = [v for v in ds.data_vars if v not in group]
-        if missing:
-            raise StoreError(f"{path} lacks variable(s) {', '.join(missing)} of this cube (written by another step?)")
-        status = np.asarray(group["status"][:])
+    attrs = _store_attrs(ds)
+    chunk = attrs["chunk"]
+    if check_store(ds, path) == "resume":
+        status = np.asarray(_open_group(path)["status"][:])
+        if verify:
+            for start in verify_store(path):
+                stop = min(start + chunk, status.size)
+                status[start:stop] = 0  # marked pending in the store first, then recomputed below
+                xr.Dataset({"status": ("galaxy", np.zeros(stop - start, dtype=np.uint8))}).to_zarr(
+                    path, region={"galaxy": slice(start, stop)}, mode="r+", zarr_format=3, consolidated=False)
     else:
-        if not os.access(path.parent if path.parent.exists() else Path("."), os.W_OK):
-            raise StoreError(f"cannot create {path}: {path.parent} is not writable")
         template = ds.copy()
         template["status"] = xr.DataArray(
             np.zeros(ds.sizes["galaxy"], dtype=np.uint8), dims="galaxy",
@@ -264,7 +336,7 @@ def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True) -> Pat
         try:
             template.to_zarr(path, mode="w-", compute=False, zarr_format=3, consolidated=False,
                              encoding=_encoding(template, chunk))
-        except PermissionError as err:
+        except OSError as err:
             raise StoreError(f"cannot create {path}: {err}") from err
         status = np.zeros(ds.sizes["galaxy"], dtype=np.uint8)
     pending = [s for s in _chunk_slices(ds.sizes["galaxy"], chunk) if not status[s].all()]

@@ -344,7 +344,7 @@ def _lm_on_stampset(ss: StampSet, guess, config: FitConfig):
         x = res.x
         ok = bool(res.status > 0) and bool(np.all(np.isfinite(x))) and bool(np.isfinite(res.cost))
         ok = ok and res.cost < 1e90
-    except Exception as exc:  # pragma: no cover - defensive
+    except Exception as exc:
         log.warning("LM raised %r", exc)
         ok = False
         x = np.asarray(guess, dtype=np.float64)

@@ -12,7 +12,7 @@ import contextlib
 import numpy as np
 import xarray as xr
 
-__all__ = ["METHODS", "synthetic_cube", "raise_if_dask_computes", "poison_stamps"]
+__all__ = ["METHODS", "poison_stamps", "raise_if_dask_computes", "synthetic_cube"]
 
 METHODS = ("lsst", "euclid", "catcomb", "jointpix")
 
@@ -51,7 +51,7 @@ def synthetic_cube(
     per component; e_lensed by the complex lensing formula.
     Estimates per method D: e = e_true + (1 + m) g + c + N(0, noise) per component;
     e_err = e_err_scale * noise (the "fitter's" error, mis-scaled when e_err_scale != 1);
-    s2n = 1 / noise scaled by a magnitude term (catcomb: sqrt(s2n_L^2 + s2n_E^2));
+    s2n = 20 (0.2 / noise) 10^(-0.4 (mag - 24.5)) (catcomb: sqrt(s2n_L^2 + s2n_E^2));
     fit_flags: 0, except a random ``flag_fraction`` set to 1 with e = NaN.
     m, c, noise, e_err_scale: scalars, callables f(mag, size) -> per-galaxy arrays (e.g.
     piecewise constant on a calibration grid), or dicts of those per method.
@@ -79,13 +79,13 @@ def synthetic_cube(
     e_err = np.empty((n, k))
     s2n = np.empty((n, k))
     flags = np.zeros((n, k), dtype=np.int32)
-    depth = 10 ** (-0.4 * (mag - 25.2))
+    depth = 10 ** (-0.4 * (mag - 24.5))  # S/N ~ 20 at m = 24.5 for noise 0.2
     for i, meth in enumerate(methods):
         mi, ci, si = (_per_method(v, meth, mag, size) for v in (m, c, noise))
         scale = _per_method(e_err_scale, meth, mag, size)
         e[:, i, :] = e_true + (1 + mi)[:, None] * g + ci[:, None] + si[:, None] * rng.normal(size=(n, 2))
         e_err[:, i] = scale * si
-        s2n[:, i] = 5.0 * depth / np.maximum(si, 1e-3) * 0.1 * (1 + i)
+        s2n[:, i] = 20.0 * depth * 0.2 / np.maximum(si, 1e-3)
         if flag_fraction > 0:
             f = rng.random(n) < flag_fraction
             flags[f, i] = 1

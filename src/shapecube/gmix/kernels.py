@@ -31,7 +31,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["CHI2_CUT", "logpost_batch", "render_flat", "residuals_flat", "NGEOM"]
+__all__ = ["CHI2_CUT", "logpost_batch", "render_flat", "residuals_flat", "vexp", "NGEOM"]
 
 #: components are evaluated where chi^2 < CHI2_CUT, i.e. value > exp(-CHI2_CUT/2) ~ 1e-16 peak
 CHI2_CUT = 73.7
@@ -71,59 +71,150 @@ def _setup(e1, e2, T, F, psf_var, h, pk, fk, A, B, C, Syy, norm, q):
     return True
 
 
-@njit(**_JIT)
-def _row_range(k, dy, dy2, c1, x0, h, nx, A, B, Syy):
-    """First and last pixel of a row where component k exceeds the cut (jlo > jhi: none)."""
-    my = dy2 / Syy[k]  # min over x of the quadratic form on this row
-    if my >= CHI2_CUT:
-        return 1, 0
-    Ak = A[k]
-    hw = math.sqrt((CHI2_CUT - my) / Ak)
-    xc = c1 - B[k] * dy / Ak
-    flo = math.ceil((xc - hw - x0) / h)
-    fhi = math.floor((xc + hw - x0) / h)
-    if flo < 0.0:
-        flo = 0.0
-    if fhi > nx - 1.0:
-        fhi = nx - 1.0
-    if flo > fhi:
-        return 1, 0
-    return int(flo), int(fhi)
+_LOG2E = 1.4426950408889634
+_LN2_HI = 6.93147180369123816490e-01  # Cody & Waite split of ln 2 (fdlibm's constants)
+_LN2_LO = 1.90821492927058770002e-10
+# Taylor coefficients 1/n! of exp on |r| <= ln2/2 (degree 12: truncation < 2e-16 relative)
+_C = (1.0, 1.0, 1 / 2, 1 / 6, 1 / 24, 1 / 120, 1 / 720, 1 / 5040, 1 / 40320, 1 / 362880,
+      1 / 3628800, 1 / 39916800, 1 / 479001600)
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def vexp(x, bits, n):
+    """x[:n] = exp(x[:n]) in place, as a loop LLVM can vectorise (numba's math.exp is a scalar
+    libm call, ~14 ns here): Cody-Waite range reduction x = k ln2 + r, degree-12 Taylor
+    polynomial for exp(r), 2^k built from its IEEE bits (``bits``: int64 scratch of size >= n).
+    Arguments are clamped to [-700, 700]; accuracy ~2 ulp (tested against math.exp)."""
+    for t in range(n):
+        v = x[t]
+        v = min(max(v, -700.0), 700.0)
+        k = np.floor(v * _LOG2E + 0.5)
+        r = (v - k * _LN2_HI) - k * _LN2_LO
+        p = _C[12]
+        p = p * r + _C[11]
+        p = p * r + _C[10]
+        p = p * r + _C[9]
+        p = p * r + _C[8]
+        p = p * r + _C[7]
+        p = p * r + _C[6]
+        p = p * r + _C[5]
+        p = p * r + _C[4]
+        p = p * r + _C[3]
+        p = p * r + _C[2]
+        p = p * r + _C[1]
+        p = p * r + _C[0]
+        x[t] = p
+        bits[t] = (np.int64(k) + 1023) << 52
+    scale = bits.view(np.float64)
+    for t in range(n):
+        x[t] *= scale[t]
 
 
 @njit(**_JIT)
-def _accumulate_row(k, jlo, dy, dy2, c1, x0, h, A, B, C, norm, q, buf, jhi):
-    """buf[jlo..jhi] += component k on this row, by the geometric recurrence."""
-    Ak = A[k]
-    Bk = B[k]
-    dx = x0 + jlo * h - c1
-    val = norm[k] * math.exp(-0.5 * (Ak * dx * dx + 2.0 * Bk * dx * dy + C[k] * dy2))
-    r = math.exp(-0.5 * (Ak * (2.0 * dx * h + h * h) + 2.0 * Bk * h * dy))
-    qk = q[k]
-    for j in range(jlo, jhi + 1):
-        buf[j] += val
-        val *= r
-        r *= qk
+def _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits):
+    """For every (component k, row i): the pixel range [jlo, jhi] where the component exceeds
+    the cut (jlo > jhi: none; the range is where the row's chi^2 = A (dx - dx*)^2 + dy^2/Syy
+    is < CHI2_CUT), and exp of the value at jlo and of the ratio to the next pixel, in
+    ex[2 (k ny + i)], ex[2 (k ny + i) + 1]. All loops branch-free (vectorisable)."""
+    for k in range(ncomp):
+        Ak = A[k]
+        Bk = B[k]
+        Ck = C[k]
+        iS = 1.0 / Syy[k]
+        iA = 1.0 / Ak
+        for i in range(ny):
+            t = k * ny + i
+            dy = y0 + i * h - c2
+            my = dy * dy * iS
+            hw = math.sqrt(max(CHI2_CUT - my, 0.0) * iA)
+            xc = c1 - Bk * dy * iA
+            flo = max(np.ceil((xc - hw - x0) / h), 0.0)
+            fhi = min(np.floor((xc + hw - x0) / h), nx - 1.0)
+            flo = min(flo, nx - 1.0)
+            fhi = max(fhi, -1.0)
+            if my >= CHI2_CUT:
+                fhi = -1.0
+            jlo[t] = np.int64(flo)
+            jhi[t] = np.int64(fhi)
+            dx = x0 + flo * h - c1
+            ex[2 * t] = -0.5 * (Ak * dx * dx + 2.0 * Bk * dx * dy + Ck * dy * dy)
+            ex[2 * t + 1] = -0.5 * (Ak * (2.0 * dx * h + h * h) + 2.0 * Bk * h * dy)
+    vexp(ex, bits, 2 * ncomp * ny)
 
 
 @njit(**_JIT)
-def _stamp_cross(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q, buf):
+def _accumulate_row(buf, lo, hi, v0, r0, q):
+    """buf[lo..hi] += v0 * prod of ratios (r0, r0 q, r0 q^2, ...): the component on one row.
+    Four interleaved chains (pixels j, j+1, j+2, j+3; ratio over 4 pixels r^4 q^(4m+6),
+    updated by q^16) break the multiply latency chain; narrow components (A h^2 > 40, where
+    q^16 could underflow and r0^4 overflow; such ranges span <= 3 pixels) and short ranges use
+    the plain two-multiply recurrence."""
+    n = hi - lo + 1
+    if n < 8 or q < 1e-17:
+        val = v0
+        r = r0
+        for j in range(lo, hi + 1):
+            buf[j] += val
+            val *= r
+            r *= q
+        return
+    q2 = q * q
+    q4 = q2 * q2
+    q16 = q4 * q4
+    q16 = q16 * q16
+    a = v0
+    b = a * r0
+    c = b * r0 * q
+    d = c * r0 * q2
+    r4 = r0 * r0
+    r4 = r4 * r4
+    Ra = r4 * q4 * q2
+    Rb = Ra * q4
+    Rc = Rb * q4
+    Rd = Rc * q4
+    j = lo
+    while j + 3 <= hi:
+        buf[j] += a
+        buf[j + 1] += b
+        buf[j + 2] += c
+        buf[j + 3] += d
+        a *= Ra
+        b *= Rb
+        c *= Rc
+        d *= Rd
+        Ra *= q16
+        Rb *= q16
+        Rc *= q16
+        Rd *= q16
+        j += 4
+    if j <= hi:
+        buf[j] += a
+    if j + 1 <= hi:
+        buf[j + 1] += b
+    if j + 2 <= hi:
+        buf[j + 2] += c
+
+
+@njit(**_JIT)
+def _stamp_cross(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q, buf,
+                 jlo, jhi, ex, bits):
     """sum over the stamp of w m (m - 2 d) (chi^2 minus sum w d^2)."""
+    _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits)
     acc = 0.0
     for i in range(ny):
-        dy = y0 + i * h - c2
-        dy2 = dy * dy
         ulo = nx
         uhi = -1
         for k in range(ncomp):
-            jlo, jhi = _row_range(k, dy, dy2, c1, x0, h, nx, A, B, Syy)
-            if jlo > jhi:
+            t = k * ny + i
+            lo = jlo[t]
+            hi = jhi[t]
+            if lo > hi:
                 continue
-            _accumulate_row(k, jlo, dy, dy2, c1, x0, h, A, B, C, norm, q, buf, jhi)
-            if jlo < ulo:
-                ulo = jlo
-            if jhi > uhi:
-                uhi = jhi
+            _accumulate_row(buf, lo, hi, norm[k] * ex[2 * t], ex[2 * t + 1], q[k])
+            if lo < ulo:
+                ulo = lo
+            if hi > uhi:
+                uhi = hi
         base = off + i * nx
         for j in range(ulo, uhi + 1):
             m = buf[j]
@@ -133,17 +224,29 @@ def _stamp_cross(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy,
 
 
 @njit(**_JIT)
-def _render_stamp(c1, c2, out, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q):
+def _render_stamp(c1, c2, out, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q,
+                  jlo, jhi, ex, bits):
     """out[off + i*nx + j] += model (out must be zeroed by the caller)."""
+    _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits)
     for i in range(ny):
-        dy = y0 + i * h - c2
-        dy2 = dy * dy
         row = out[off + i * nx: off + (i + 1) * nx]
         for k in range(ncomp):
-            jlo, jhi = _row_range(k, dy, dy2, c1, x0, h, nx, A, B, Syy)
-            if jlo > jhi:
+            t = k * ny + i
+            if jlo[t] > jhi[t]:
                 continue
-            _accumulate_row(k, jlo, dy, dy2, c1, x0, h, A, B, C, norm, q, row, jhi)
+            _accumulate_row(row, jlo[t], jhi[t], norm[k] * ex[2 * t], ex[2 * t + 1], q[k])
+
+
+@njit(**_JIT)
+def _workspace(geoms, ncomp):
+    maxnx = 1
+    maxny = 1
+    for s in range(geoms.shape[0]):
+        maxny = max(maxny, int(geoms[s, 0]))
+        maxnx = max(maxnx, int(geoms[s, 1]))
+    m = ncomp * maxny
+    return (np.zeros(maxnx), np.empty(m, np.int64), np.empty(m, np.int64), np.empty(2 * m),
+            np.empty(2 * m, np.int64))
 
 
 @njit(**_JIT)
@@ -163,11 +266,7 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, out):
     Syy = np.empty(ncomp)
     norm = np.empty(ncomp)
     q = np.empty(ncomp)
-    maxnx = 1
-    for s in range(nst):
-        if geoms[s, 1] > maxnx:
-            maxnx = int(geoms[s, 1])
-    buf = np.zeros(maxnx)
+    buf, jlo, jhi, ex, bits = _workspace(geoms, ncomp)
     isc2 = 1.0 / (prior[0] * prior[0])
     tmax = prior[1]
     fmax = prior[2]
@@ -197,7 +296,7 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, out):
                 break
             chi2 += geoms[s, 7] + _stamp_cross(
                 c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,
-                ncomp, A, B, C, Syy, norm, q, buf,
+                ncomp, A, B, C, Syy, norm, q, buf, jlo, jhi, ex, bits,
             )
         out[iw] = lp - 0.5 * chi2 if ok else -np.inf
 
@@ -213,6 +312,7 @@ def render_flat(par, geoms, pk, fk, out):
     Syy = np.empty(ncomp)
     norm = np.empty(ncomp)
     q = np.empty(ncomp)
+    buf, jlo, jhi, ex, bits = _workspace(geoms, ncomp)
     out[:] = 0.0
     for s in range(geoms.shape[0]):
         h = geoms[s, 5]
@@ -220,7 +320,7 @@ def render_flat(par, geoms, pk, fk, out):
             return False
         _render_stamp(
             par[0], par[1], out, int(geoms[s, 2]), int(geoms[s, 0]), int(geoms[s, 1]),
-            geoms[s, 3], geoms[s, 4], h, ncomp, A, B, C, Syy, norm, q,
+            geoms[s, 3], geoms[s, 4], h, ncomp, A, B, C, Syy, norm, q, jlo, jhi, ex, bits,
         )
     return True
 

@@ -1,0 +1,123 @@
+"""Benchmark of the fitting engine (not a test): likelihood evaluation, LM, emcee, per galaxy.
+
+Run single-threaded:  NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 python benchmarks/bench_fit.py
+Options: --quick (fewer repetitions), --galaxies N (galaxies in the per-galaxy timing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import time
+
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from shapecube.fit import FitConfig, fit_galaxies, fit_one, make_stampset, start_point, _lm_on_stampset  # noqa: E402
+from shapecube.gmix import model_image  # noqa: E402
+from shapecube.survey import EUCLID, LSST  # noqa: E402
+
+SURVEYS = {"lsst": LSST, "euclid": EUCLID}
+
+
+def cpu_model() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def make_galaxy(truth, rng, snr=20.0):
+    ims, wts = {}, {}
+    for name, s in SURVEYS.items():
+        m = model_image(truth, (s.stamp_size,) * 2, s.pixel_scale, s.psf_sigma)
+        sig = m.max() / snr
+        ims[name] = m + rng.normal(0, sig, m.shape)
+        wts[name] = np.full(m.shape, sig**-2)
+    return ims, wts
+
+
+def timeit(fn, n, repeat=5):
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--galaxies", type=int, default=10)
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    truth = np.array([0.02, -0.03, 0.2, -0.1, 0.3, 2.0])
+    ims, wts = make_galaxy(truth, rng)
+    cfg = FitConfig()
+    sets = {
+        "LSST 32x32": ["lsst"],
+        "Euclid 64x64": ["euclid"],
+        "joint": ["lsst", "euclid"],
+    }
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores; NUMBA_NUM_THREADS="
+          f"{os.environ['NUMBA_NUM_THREADS']}; galaxy T=0.3 arcsec^2 (hlr~0.38\"), e=(0.2,-0.1)")
+    print()
+    print(f"{'stamps':<14}{'us/eval single':>16}{'us/eval b=25':>14}{'us/eval b=50':>14}"
+          f"{'ms/LM':>8}{'s/emcee':>9}")
+    nrep = 200 if args.quick else 1000
+    for label, names in sets.items():
+        ss = make_stampset({n: ims[n] for n in names}, {n: wts[n] for n in names}, SURVEYS, cfg)
+        guess = start_point(ss, truth[2:4])
+        p, cov, fl = _lm_on_stampset(ss, guess, cfg)
+        walkers = p + rng.standard_normal((50, 6)) @ np.linalg.cholesky(cov).T
+        w1 = walkers[:1].copy()
+        w25 = walkers[:25].copy()
+        ss.log_posterior(walkers)
+        t1 = timeit(lambda: ss.log_posterior(w1), nrep)
+        t25 = timeit(lambda: ss.log_posterior(w25), nrep // 5) / 25
+        t50 = timeit(lambda: ss.log_posterior(walkers), nrep // 10) / 50
+        tlm = timeit(lambda: _lm_on_stampset(ss, guess, cfg), 3 if args.quick else 10, 3)
+        method = "jointpix" if len(names) == 2 else names[0]
+        tmc = timeit(lambda: fit_one({n: ims[n] for n in names}, {n: wts[n] for n in names},
+                                     truth[2:4], 1, 1, method, cfg), 1, 2 if args.quick else 3) - tlm
+        print(f"{label:<14}{t1 * 1e6:>16.2f}{t25 * 1e6:>14.2f}{t50 * 1e6:>14.2f}"
+              f"{tlm * 1e3:>8.2f}{tmc:>9.3f}")
+    # per galaxy: the three fits + catcomb through the batch entry point
+    n = args.galaxies
+    gl = {"lsst": [], "euclid": []}
+    wl = {"lsst": [], "euclid": []}
+    es = []
+    for g in range(n):
+        t = truth.copy()
+        t[2:4] = rng.uniform(-0.4, 0.4, 2)
+        t[4] = np.exp(rng.uniform(np.log(0.05), np.log(2.0)))
+        t[5] = np.exp(rng.uniform(np.log(0.5), np.log(20.0)))
+        im, wt = make_galaxy(t, rng, snr=rng.uniform(5, 50))
+        for k in gl:
+            gl[k].append(im[k])
+            wl[k].append(wt[k])
+        es.append(t[2:4])
+    images = {k: np.array(v) for k, v in gl.items()}
+    weights = {k: np.array(v) for k, v in wl.items()}
+    t0 = time.perf_counter()
+    res = fit_galaxies(images, weights, np.array(es), np.arange(n), 7, cfg)
+    dt = (time.perf_counter() - t0) / n
+    print()
+    print(f"per galaxy (3 fits + catcomb, paper settings 50 walkers x (300+200) steps, "
+          f"{n} random galaxies): {dt:.3f} s; flags: {np.unique(res['fit_flags'])}")
+
+
+if __name__ == "__main__":
+    main()

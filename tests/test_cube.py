@@ -1,0 +1,205 @@
+"""The cube at scale: lazy map_blocks fits, the resumable store, distributed, the CLI."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import dask
+import numpy as np
+import pytest
+import xarray as xr
+
+import shapecube as sc
+from shapecube.cube import FIT_VARIABLES, open_cube, store_status, to_store, verify_store
+from shapecube.fit import fit_galaxies
+
+FAST = sc.FitConfig(nwalkers=12, nburn=10, nsteps=10)  # what RUN_ARGS ask the CLI for
+TIMING = ["compute_seconds", "done_at"]
+
+
+class CountingScheduler:
+    """A dask scheduler that counts how often it is asked to compute (flox's guard)."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def __call__(self, dsk, keys, **kwargs):
+        self.calls += 1
+        return dask.get(dsk, keys, **kwargs)
+
+
+def test_fit_graph_is_lazy():
+    counter = CountingScheduler()
+    with dask.config.set(scheduler=counter):
+        cube = sc.simulate(16, seed=2, chunk=8).shapecube.fit(config=FAST)
+    assert counter.calls == 0
+    for name, (dims, dtype, _, _) in FIT_VARIABLES.items():
+        var = cube[name]
+        assert var.dims == ("galaxy",) + dims and var.dtype == dtype
+        assert var.chunks[0] == (8, 8) and all(len(c) == 1 for c in var.chunks[1:])
+        assert var.attrs["units"] and var.attrs["long_name"]
+    assert list(cube.method.values) == ["lsst", "euclid", "catcomb", "jointpix"]
+    assert sc.FitConfig.from_dict(__import__("json").loads(cube.attrs["fit_config"])) == FAST
+
+
+def test_map_blocks_equals_plain_loop():
+    cube = sc.simulate(6, seed=3, chunk=4)
+    fitted = cube.shapecube.fit(config=FAST).compute()
+    truth = cube.compute()
+    for g in range(6):
+        images = {s: truth[f"image_{s}"].values[g : g + 1] for s in ("lsst", "euclid")}
+        weights = {s: truth[f"weight_{s}"].values[g : g + 1] for s in ("lsst", "euclid")}
+        res = fit_galaxies(images, weights, truth.e_lensed.values[g : g + 1], np.array([g]), 3, config=FAST)
+        for name in FIT_VARIABLES:
+            np.testing.assert_array_equal(fitted[name].values[g], res[name][0], err_msg=name)
+
+
+def _cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "shapecube.cli", *args], capture_output=True, text=True, **kw)
+
+
+RUN_ARGS = ["run", "--galaxies", "24", "--chunk", "4", "--walkers", "12", "--burn", "10", "--steps", "10",
+            "--seed", "7", "--no-progress"]
+
+
+def _assert_same_store(a, b):
+    da, db = open_cube(a).drop_vars(TIMING).compute(), open_cube(b).drop_vars(TIMING).compute()
+    assert set(da.variables) == set(db.variables)
+    for v in da.variables:
+        np.testing.assert_array_equal(da[v].values, db[v].values, err_msg=v)
+
+
+@pytest.fixture(scope="module")
+def reference_store(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ref") / "ref.zarr"
+    r = _cli(*RUN_ARGS, "--scheduler", "synchronous", "--store", str(path))
+    assert r.returncode == 0, r.stderr
+    return path
+
+
+def test_kill_and_resume(tmp_path, reference_store):
+    path = tmp_path / "run.zarr"
+    proc = subprocess.Popen([sys.executable, "-m", "shapecube.cli", *RUN_ARGS, "--scheduler", "synchronous",
+                             "--store", str(path)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    done = 0
+    while time.time() < deadline:
+        if path.exists() and (path / "status").exists():
+            try:
+                done = store_status(path)["chunks_done"]
+            except sc.StoreError:
+                done = 0
+            if done >= 2:
+                break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    st = store_status(path)
+    assert 2 <= st["chunks_done"] < st["chunks_total"], "the kill should land part-way"
+    before = open_cube(path).compute()
+    finished = before.status.values.astype(bool)
+    r = _cli(*RUN_ARGS, "--scheduler", "synchronous", "--store", str(path))
+    assert r.returncode == 0, r.stderr
+    after = open_cube(path).compute()
+    # finished chunks were not recomputed: their write times are unchanged
+    np.testing.assert_array_equal(after.done_at.values[finished], before.done_at.values[finished])
+    _assert_same_store(path, reference_store)
+
+
+def test_local_cluster_matches_local_scheduler(tmp_path, reference_store):
+    path = tmp_path / "dist.zarr"
+    r = _cli(*RUN_ARGS, "--scheduler", "local", "--workers", "2", "--store", str(path))
+    assert r.returncode == 0, r.stderr
+    _assert_same_store(path, reference_store)
+
+
+def test_different_arguments_refused(tmp_path, reference_store):
+    before = open_cube(reference_store).compute()
+    r = _cli(*[a if a != "7" else "8" for a in RUN_ARGS], "--store", str(reference_store))
+    assert r.returncode == 2 and "different run" in r.stderr and "seed" in r.stderr
+    r = _cli(*[a if a != "12" else "14" for a in RUN_ARGS], "--store", str(reference_store))
+    assert r.returncode == 2 and "fit_config" in r.stderr
+    xr.testing.assert_identical(open_cube(reference_store).compute(), before)
+
+
+def test_store_of_something_else_via_cli(tmp_path):
+    other = tmp_path / "other.zarr"
+    xr.Dataset({"x": ("a", np.arange(3))}).to_zarr(other, zarr_format=3)
+    r = _cli(*RUN_ARGS, "--store", str(other))
+    assert r.returncode == 2 and "not one written by shapecube" in r.stderr
+    assert xr.open_zarr(other).x.values.tolist() == [0, 1, 2]
+
+
+class read_only:
+    """Make a folder read-only even for root (whose writes ignore permission bits): chattr +i."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def __enter__(self):
+        if os.geteuid() != 0:
+            os.chmod(self.path, 0o555)
+            return self.path
+        r = subprocess.run(["chattr", "+i", str(self.path)], capture_output=True, text=True)
+        if r.returncode != 0:
+            pytest.skip(f"cannot make a folder read-only for root here: {r.stderr.strip()}")
+        return self.path
+
+    def __exit__(self, *exc):
+        if os.geteuid() == 0:
+            subprocess.run(["chattr", "-i", str(self.path)], check=True)
+        else:
+            os.chmod(self.path, 0o755)
+
+
+def test_read_only_paths(tmp_path, reference_store):
+    import shutil
+
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    cube = sc.simulate(24, seed=7, chunk=4).shapecube.fit(config=FAST)
+    with read_only(ro):
+        with pytest.raises(sc.StoreError, match="not writable"):
+            cube.shapecube.to_store(ro / "run.zarr", progress=False)
+    assert not (ro / "run.zarr").exists()
+    # an existing store that cannot be written: refused before any work, data untouched
+    copy = tmp_path / "copy.zarr"
+    shutil.copytree(reference_store, copy)
+    before = open_cube(copy).compute()
+    with read_only(copy):
+        with pytest.raises(sc.StoreError, match="not writable"):
+            cube.shapecube.to_store(copy, progress=False)
+    xr.testing.assert_identical(open_cube(copy).compute(), before)
+
+
+def test_corrupted_chunk_detected_and_repaired(tmp_path, reference_store):
+    import shutil
+
+    path = tmp_path / "copy.zarr"
+    shutil.copytree(reference_store, path)
+    assert verify_store(path) == []
+    victim = path / "image_lsst" / "c" / "2" / "0" / "0"
+    assert victim.exists()
+    victim.unlink()
+    assert verify_store(path) == [8]
+    r = _cli("status", str(path), "--verify")
+    assert r.returncode == 4 and "corrupted" in r.stdout
+    r = _cli(*RUN_ARGS, "--scheduler", "synchronous", "--store", str(path), "--verify")
+    assert r.returncode == 0, r.stderr
+    assert verify_store(path) == []
+    _assert_same_store(path, reference_store)
+
+
+def test_cli_help_and_status(reference_store):
+    for args in ([], ["run"], ["status"], ["report"]):
+        r = _cli(*args, "--help")
+        assert r.returncode == 0 and "usage: shapecube" in r.stdout
+    r = _cli("status", str(reference_store))
+    assert r.returncode == 0 and "6/6 chunks done" in r.stdout and "galaxies/hour" in r.stdout
+    r = _cli("run", "--galaxies", "0")
+    assert r.returncode == 2 and "positive integer" in r.stderr
+    r = _cli("status", "/nonexistent/store.zarr")
+    assert r.returncode == 2 and "does not exist" in r.stderr
