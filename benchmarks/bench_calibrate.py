@@ -16,6 +16,7 @@ import subprocess
 import tempfile
 import time
 import tracemalloc
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,7 @@ NEEDED = ["mag", "size", "g_true", "e_true", "e", "e_err", "fit_flags"]
 
 def cpu_model() -> str:
     try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
         for line in out.splitlines():
             if line.startswith("Model name"):
                 return line.split(":", 1)[1].strip()
@@ -38,14 +39,18 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def measure(fn):
+def measure(fn, repeat=2):
+    """(result, first-call seconds, best seconds, tracemalloc peak GiB of a separate call)."""
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
     tracemalloc.start()
-    t0 = time.perf_counter()
-    out = fn()
-    dt = time.perf_counter() - t0
+    fn()
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    return out, dt, peak / 2**30
+    return out, times[0], min(times), peak / 2**30
 
 
 def main():
@@ -61,22 +66,24 @@ def main():
     calibrate.calibrate(ds.isel(galaxy=slice(0, 20000)), grid="accuracy", n_bootstrap=2)
 
     rows = []
-    cal_mem, dt, peak = measure(lambda: calibrate.calibrate(ds, n_bootstrap=args.bootstrap))
-    rows.append(("in memory", dt, peak))
+    cal_mem, first, best, peak = measure(lambda: calibrate.calibrate(ds, n_bootstrap=args.bootstrap))
+    rows.append(("in memory", first, best, peak))
     with tempfile.TemporaryDirectory() as tmp:
         store = Path(tmp) / "cube.zarr"
-        ds[NEEDED].chunk({"galaxy": args.chunk}).to_zarr(store, zarr_format=3, mode="w")
+        with warnings.catch_warnings():  # zarr v3: fixed-length strings, consolidated metadata
+            warnings.simplefilter("ignore")
+            ds[NEEDED].chunk({"galaxy": args.chunk}).to_zarr(store, zarr_format=3, mode="w")
         lazy = xr.open_zarr(store)
-        cal_lazy, dt, peak = measure(lambda: calibrate.calibrate(lazy, n_bootstrap=args.bootstrap))
-        rows.append((f"lazy from Zarr v3 (chunk {args.chunk})", dt, peak))
+        cal_lazy, first, best, peak = measure(lambda: calibrate.calibrate(lazy, n_bootstrap=args.bootstrap))
+        rows.append((f"lazy from Zarr v3 (chunk {args.chunk})", first, best, peak))
     same = bool(xr.Dataset.identical(cal_mem.drop_attrs(), cal_lazy.drop_attrs()))
     maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
     print(f"machine: {cpu_model()}, {__import__('os').cpu_count()} cores")
     print(f"galaxies {args.galaxies}, precision grid 30 x 12, 4 methods, {args.bootstrap} bootstraps")
-    print(f"{'case':<36} {'time (s)':>9} {'peak traced (GiB)':>18}")
-    for name, t, p in rows:
-        print(f"{name:<36} {t:>9.2f} {p:>18.2f}")
+    print(f"{'case':<36} {'first (s)':>9} {'best (s)':>9} {'peak traced (GiB)':>18}")
+    for name, t1, t, p in rows:
+        print(f"{name:<36} {t1:>9.2f} {t:>9.2f} {p:>18.2f}")
     print(f"process max RSS (GiB): {maxrss:.2f}; lazy result identical to in-memory: {same}")
     print(f"finite cells: {int(np.isfinite(cal_mem.m).sum())} of {cal_mem.m.size}")
 

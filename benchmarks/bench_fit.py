@@ -48,13 +48,29 @@ def make_galaxy(truth, rng, snr=20.0):
 
 
 def timeit(fn, n, repeat=5):
+    """Best-of-``repeat`` CPU time (process_time: the machine is shared) per call."""
     best = np.inf
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(n):
             fn()
-        best = min(best, (time.perf_counter() - t0) / n)
+        best = min(best, (time.process_time() - t0) / n)
     return best
+
+
+def emcee_overhead(cfg):
+    """CPU seconds of one emcee run at ``cfg``'s settings with a trivial vectorised log-prob."""
+    import emcee
+
+    def lp(x):
+        return -0.5 * np.sum(x * x, axis=1)
+
+    def run():
+        s = emcee.EnsembleSampler(cfg.nwalkers, 6, lp, vectorize=True)
+        s.run_mcmc(np.random.default_rng(0).standard_normal((cfg.nwalkers, 6)),
+                   cfg.nburn + cfg.nsteps, skip_initial_state_check=True)
+
+    return timeit(run, 1, 3)
 
 
 def main():
@@ -71,11 +87,11 @@ def main():
         "Euclid 64x64": ["euclid"],
         "joint": ["lsst", "euclid"],
     }
-    print(f"machine: {cpu_model()}, {os.cpu_count()} cores; NUMBA_NUM_THREADS="
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores (CPU times); NUMBA_NUM_THREADS="
           f"{os.environ['NUMBA_NUM_THREADS']}; galaxy T=0.3 arcsec^2 (hlr~0.38\"), e=(0.2,-0.1)")
     print()
     print(f"{'stamps':<14}{'us/eval single':>16}{'us/eval b=25':>14}{'us/eval b=50':>14}"
-          f"{'ms/LM':>8}{'s/emcee':>9}")
+          f"{'ms/LM':>8}{'s/emcee':>9}{'s/stretch':>11}")
     nrep = 200 if args.quick else 1000
     for label, names in sets.items():
         ss = make_stampset({n: ims[n] for n in names}, {n: wts[n] for n in names}, SURVEYS, cfg)
@@ -92,8 +108,11 @@ def main():
         method = "jointpix" if len(names) == 2 else names[0]
         tmc = timeit(lambda: fit_one({n: ims[n] for n in names}, {n: wts[n] for n in names},
                                      truth[2:4], 1, 1, method, cfg), 1, 2 if args.quick else 3) - tlm
+        tst = timeit(lambda: fit_one({n: ims[n] for n in names}, {n: wts[n] for n in names},
+                                     truth[2:4], 1, 1, method, cfg.replace(sampler="stretch")),
+                     1, 2 if args.quick else 3) - tlm
         print(f"{label:<14}{t1 * 1e6:>16.2f}{t25 * 1e6:>14.2f}{t50 * 1e6:>14.2f}"
-              f"{tlm * 1e3:>8.2f}{tmc:>9.3f}")
+              f"{tlm * 1e3:>8.2f}{tmc:>9.3f}{tst:>11.3f}")
     # per galaxy: the three fits + catcomb through the batch entry point
     n = args.galaxies
     gl = {"lsst": [], "euclid": []}
@@ -111,12 +130,17 @@ def main():
         es.append(t[2:4])
     images = {k: np.array(v) for k, v in gl.items()}
     weights = {k: np.array(v) for k, v in wl.items()}
-    t0 = time.perf_counter()
-    res = fit_galaxies(images, weights, np.array(es), np.arange(n), 7, cfg)
-    dt = (time.perf_counter() - t0) / n
     print()
-    print(f"per galaxy (3 fits + catcomb, paper settings 50 walkers x (300+200) steps, "
-          f"{n} random galaxies): {dt:.3f} s; flags: {np.unique(res['fit_flags'])}")
+    print(f"emcee's own overhead per run (trivial log-prob, same settings): {emcee_overhead(cfg):.3f} s")
+    for sampler in ("emcee", "stretch"):
+        c = cfg.replace(sampler=sampler)
+        fit_galaxies({k: v[:1] for k, v in images.items()}, {k: v[:1] for k, v in weights.items()},
+                     np.array(es[:1]), np.arange(1), 7, c)  # warm-up (numba cache load)
+        t0 = time.process_time()
+        res = fit_galaxies(images, weights, np.array(es), np.arange(n), 7, c)
+        dt = (time.process_time() - t0) / n
+        print(f"per galaxy, sampler={sampler!r} (3 fits + catcomb, 50 walkers x (300+200) steps, "
+              f"{n} random galaxies): {dt:.3f} s; flags: {np.unique(res['fit_flags'])}")
 
 
 if __name__ == "__main__":

@@ -83,7 +83,7 @@ def test_fitconfig_defaults_and_roundtrip():
 @pytest.mark.parametrize("field,value", [
     ("nwalkers", 11), ("nwalkers", 13), ("nwalkers", 20.5), ("nburn", -1), ("nsteps", 0),
     ("thin", 0), ("thin", 500), ("model", "dev"), ("repeat", -2), ("pixel_response", "yes"),
-    ("lm_ftol", 0.0), ("min_acceptance", 1.5), ("stretch_a", 1.0),
+    ("lm_ftol", 0.0), ("min_acceptance", 1.5), ("stretch_a", 1.0), ("sampler", "zeus"),
 ])
 def test_fitconfig_validation_names_field(field, value):
     with pytest.raises(ConfigError, match=field if field != "thin" or value == 0 else "thin"):
@@ -226,11 +226,12 @@ def _scatter_experiment(nreal, config, seed):
     return np.std(np.hypot(es[:, 0], es[:, 1]), ddof=1), np.std(es[:, 0], ddof=1), np.mean(errs)
 
 
-def test_e_err_matches_noise_scatter_quick():
+@pytest.mark.parametrize("sampler", ["emcee", "stretch"])
+def test_e_err_matches_noise_scatter_quick(sampler):
     """Delta_e vs the scatter of e over 80 noise realisations (reduced sampler). The sample std
     of 80 values has a relative error 1/sqrt(2*79) = 8%, the chain estimates of 20x20 thinned
     samples each ~ 16% (averaging over 80 makes it < 2%): a 25% tolerance is > 3 sigma."""
-    cfg = FitConfig(nwalkers=20, nburn=100, nsteps=100, thin=5)
+    cfg = FitConfig(nwalkers=20, nburn=100, nsteps=100, thin=5, sampler=sampler)
     scat_abs, scat_e1, mean_err = _scatter_experiment(80, cfg, 1234)
     assert 0.01 < mean_err < 0.1
     assert mean_err == pytest.approx(scat_abs, rel=0.25)
@@ -242,6 +243,28 @@ def test_e_err_matches_noise_scatter_paper_settings():
     """The same at the paper's settings over 300 realisations (std relative error 4%): 10%."""
     scat_abs, scat_e1, mean_err = _scatter_experiment(300, FitConfig(), 99)
     assert mean_err == pytest.approx(scat_abs, rel=0.10)
+
+
+def test_stretch_sampler_matches_emcee():
+    """Our numba stretch move samples the same posterior as emcee (paper settings)."""
+    rng = np.random.default_rng(21)
+    truth = np.array([0.01, -0.02, 0.25, -0.15, 0.35, 2.0])
+    ims, wts = noisy(truth, rng, {"lsst": 0.25}, surveys=("lsst",))
+    r = {s: fit_one(ims, wts, truth[2:4], 3, 8, "lsst", FitConfig(sampler=s), SURVEYS,
+                    return_chain=True) for s in ("emcee", "stretch")}
+    a, b = r["emcee"], r["stretch"]
+    assert a["fit_flags"] == b["fit_flags"] == 0
+    assert np.all(np.abs(a["e"] - b["e"]) < 0.3 * a["e_err"])
+    assert b["e_err"] == pytest.approx(a["e_err"], rel=0.2)
+    assert b["T"] == pytest.approx(a["T"], abs=0.3 * a["T_err"])
+    assert b["acceptance"] == pytest.approx(a["acceptance"], abs=0.05)
+    assert not np.array_equal(a["chain"], b["chain"])
+    ch = b["chain"]
+    assert np.all(np.hypot(ch[..., 2], ch[..., 3]) < 1)
+    # reproducible
+    b2 = fit_one(ims, wts, truth[2:4], 3, 8, "lsst", FitConfig(sampler="stretch"), SURVEYS,
+                 return_chain=True)
+    assert np.array_equal(b2["chain"], ch)
 
 
 # --- batch, catcomb, flags, seeds ---------------------------------------------------------------

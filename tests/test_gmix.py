@@ -208,3 +208,13 @@ def test_residuals_and_s2n():
     assert np.allclose(r, (np.sqrt(w) * (d - m)).ravel(), rtol=0, atol=1e-12 * np.abs(r).max())
     s2n = ss.s2n(truth)
     assert s2n == pytest.approx(np.sum(d * m * w) / np.sqrt(np.sum(m * m * w)), rel=1e-12)
+
+
+def test_vexp_accuracy():
+    from shapecube.gmix.kernels import vexp
+
+    x = np.concatenate([np.linspace(-745, 710, 20001), np.random.default_rng(0).uniform(-50, 50, 5000)])
+    y = x.copy()
+    vexp(y, np.empty(x.size, np.int64), x.size)
+    ref = np.exp(np.clip(x, -700, 700))
+    assert np.all(np.abs(y / ref - 1) < 5e-16 * 4)

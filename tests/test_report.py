@@ -45,3 +45,16 @@ def test_write_report(tmp_path):
         png = tmp_path / "rep" / f"fig{n}.png"
         assert png.exists() and png.stat().st_size > 1000
         assert f"fig{n}.png" in text
+
+
+def test_summary_shrinkage_follows_injected_noise():
+    """The shrinkage rows compare methods (a regression guard: a selection that silently ignored
+    the method would give exactly 1)."""
+    from shapecube.report import summary_table
+    from shapecube.testing import synthetic_cube
+
+    noise = {"lsst": 0.2, "euclid": 0.1, "catcomb": 0.06, "jointpix": 0.05}
+    table = summary_table(synthetic_cube(40000, seed=2, noise=noise)).set_index("quantity")
+    for d in ("lsst", "euclid", "catcomb"):
+        ours = float(table.loc[f"mean shrinkage delta_e^{d} / delta_e^jointpix", "ours"])
+        assert ours == pytest.approx(noise[d] / noise["jointpix"], rel=0.1)

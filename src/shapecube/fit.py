@@ -113,6 +113,8 @@ E_MAX_START = 0.99
 T_START_FLOOR_PIXELS = 2.0
 T_START_MAX = 100.0
 
+SAMPLERS = ("emcee", "stretch")
+
 _OUTPUT_KEYS_F = ("e_err", "s2n", "T", "T_err", "F", "F_err", "acceptance")
 
 
@@ -134,7 +136,10 @@ class FitConfig:
     chain for e_err. pixel_response: add pixel_scale^2/12 to the PSF variance. model: "exp" or
     "gauss". repeat: mixed into the MCMC seed stream (Gelman-Rubin repeats). lm_max_nfev,
     lm_ftol, lm_xtol: least_squares settings. min_acceptance: FLAG_LOW_ACCEPTANCE threshold.
-    stretch_a: emcee's stretch-move scale.
+    stretch_a: the stretch-move scale a. sampler: "emcee" (emcee.EnsembleSampler, vectorised:
+    the paper's/ngmix's sampler, default) or "stretch" (our numba implementation of the same
+    Goodman & Weare stretch move, ``gmix.kernels.stretch_run``: the same algorithm without
+    emcee's ~0.1 s of Python per run; different random streams, hence other chains).
     """
 
     nwalkers: int = 50
@@ -149,6 +154,7 @@ class FitConfig:
     lm_xtol: float = 1e-10
     min_acceptance: float = 0.1
     stretch_a: float = 2.0
+    sampler: str = "emcee"
 
     def __post_init__(self):
         def _int(name, lo):
@@ -186,6 +192,8 @@ class FitConfig:
         _pos("min_acceptance", allow_zero=True)
         if self.min_acceptance >= 1:
             raise ConfigError(f"FitConfig.min_acceptance must be < 1, got {self.min_acceptance!r}")
+        if self.sampler not in SAMPLERS:
+            raise ConfigError(f"FitConfig.sampler must be one of {SAMPLERS}, got {self.sampler!r}")
         _pos("stretch_a")
         if self.stretch_a <= 1:
             raise ConfigError(f"FitConfig.stretch_a must be > 1, got {self.stretch_a!r}")
@@ -430,9 +438,19 @@ def _initial_walkers(ss: StampSet, centre, cov, nwalkers, rng):
 def run_mcmc(ss: StampSet, centre, cov, rng: np.random.Generator, config: FitConfig):
     """emcee sampling of one StampSet. Returns (chain (nsteps, nwalkers, 6), acceptance per walker
     during the sampling phase)."""
+    p0 = _initial_walkers(ss, centre, cov, config.nwalkers, rng)
+    if config.sampler == "stretch":
+        from .gmix.kernels import stretch_run
+
+        ntot = config.nburn + config.nsteps
+        uz, uj, ua = (rng.random((ntot, config.nwalkers)) for _ in range(3))
+        chain = np.empty((config.nsteps, config.nwalkers, 6))
+        nacc = np.zeros(config.nwalkers, dtype=np.int64)
+        stretch_run(p0, config.nburn, config.nsteps, config.stretch_a, uz, uj, ua, ss.data,
+                    ss.wts, ss.geoms, ss.pk, ss.fk, ss.prior, chain, nacc)
+        return chain, nacc / config.nsteps
     import emcee
 
-    p0 = _initial_walkers(ss, centre, cov, config.nwalkers, rng)
     seed = rng.integers(0, 2**32, size=8, dtype=np.uint64).astype(np.uint32)
     sampler = emcee.EnsembleSampler(config.nwalkers, 6, ss.log_posterior, vectorize=True,
                                     moves=emcee.moves.StretchMove(a=config.stretch_a))
