@@ -5,6 +5,7 @@ import matplotlib
 matplotlib.use("Agg")
 
 import numpy as np
+import pytest
 
 from shapecube import calibrate, report
 from shapecube.testing import synthetic_cube
