@@ -17,18 +17,25 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from shapecube.fit import FitConfig, fit_galaxies, fit_one, make_stampset, start_point, _lm_on_stampset  # noqa: E402
-from shapecube.gmix import model_image  # noqa: E402
-from shapecube.survey import EUCLID, LSST  # noqa: E402
+from shapecube.fit import (
+    FitConfig,
+    _lm_on_stampset,
+    fit_galaxies,
+    fit_one,
+    make_stampset,
+    start_point,
+)
+from shapecube.gmix import model_image
+from shapecube.survey import EUCLID, LSST
 
 SURVEYS = {"lsst": LSST, "euclid": EUCLID}
 
 
 def cpu_model() -> str:
     try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
         for line in out.splitlines():
             if line.startswith("Model name"):
                 return line.split(":", 1)[1].strip()

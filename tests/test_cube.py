@@ -13,7 +13,7 @@ import pytest
 import xarray as xr
 
 import shapecube as sc
-from shapecube.cube import FIT_VARIABLES, open_cube, store_status, to_store, verify_store
+from shapecube.cube import FIT_VARIABLES, open_cube, store_status, verify_store
 from shapecube.fit import fit_galaxies
 
 FAST = sc.FitConfig(nwalkers=12, nburn=10, nsteps=10)  # what RUN_ARGS ask the CLI for

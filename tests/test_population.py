@@ -1,11 +1,9 @@
+import galsim
 import numpy as np
 import pytest
 
-galsim = pytest.importorskip("galsim")
-
 import shapecube as sc
-from shapecube.population import (clip_sersic_n, draw_population, lens, load_default_catalogue,
-                                  load_galsim_catalogue)
+from shapecube.population import clip_sersic_n, draw_population, lens, load_default_catalogue, load_galsim_catalogue
 
 
 @pytest.fixture(scope="module")

@@ -62,5 +62,7 @@ def test_bad_survey_refused(field, value):
 
 
 def test_surveys_are_immutable():
-    with pytest.raises(Exception):
+    import dataclasses
+
+    with pytest.raises(dataclasses.FrozenInstanceError):
         sc.LSST.pixel_scale = 0.3

@@ -13,11 +13,11 @@ except PackageNotFoundError:  # running from a source tree
     __version__ = "0+unknown"
 
 from . import accessor as _accessor  # noqa: F401  (registers ds.shapecube)
-from .errors import CatalogueError, ConfigError, CubeError, ShapecubeError, StoreError
-from .survey import EUCLID, LSST, Survey
 from .cube import METHODS, open_cube
-from .simulate import SimConfig, simulate
+from .errors import CatalogueError, ConfigError, CubeError, ShapecubeError, StoreError
 from .fit import FitConfig
+from .simulate import SimConfig, simulate
+from .survey import EUCLID, LSST, Survey
 
 __all__ = [
     "__version__",

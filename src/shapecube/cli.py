@@ -48,8 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Simulate galaxies (GalSim) and fit them four ways into a Zarr store. Started "
                          "again with the same arguments, it finishes the missing chunks only.")
     run.add_argument("--preset", choices=sorted(PRESETS), default="quick",
-                     help="quick: %(q)s galaxies at the paper's chain settings (minutes on 2 cores); paper: 1,048,576 "
-                     "galaxies, 50 walkers x (300 + 200) steps" % {"q": PRESETS["quick"]["galaxies"]})
+                     help=f"quick: {PRESETS['quick']['galaxies']} galaxies at the paper's chain settings (minutes on 2 "
+                     "cores); paper: 1,048,576 galaxies, 50 walkers x (300 + 200) steps")
     run.add_argument("--store", type=Path, default=Path("store/quick.zarr"), help="Zarr store path (default: %(default)s)")
     run.add_argument("--galaxies", type=_positive_int, help="number of galaxies (overrides the preset)")
     run.add_argument("--seed", type=_nonneg_int, default=1, help="master seed (default: %(default)s)")
@@ -74,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
                             description="Write fig1..fig6 (PNG) and report.md (summary table) for a finished store.")
     report.add_argument("path", type=Path)
     report.add_argument("--out", type=Path, help="output folder (default: PATH without .zarr + '_report')")
+    report.add_argument("--gelman-rubin", nargs=2, type=_positive_int, metavar=("GALAXIES", "REPEATS"),
+                        help="also refit the first GALAXIES galaxies REPEATS times from different walker starts "
+                        "(the run's chain settings) and report Gelman-Rubin R (paper: 1024 x 32)")
     return ap
 
 
@@ -166,9 +169,50 @@ def cmd_report(args) -> int:
     from shapecube.report import write_report
 
     out = args.out or args.path.with_name(args.path.stem + "_report")
-    path = write_report(open_cube(args.path), out)
+    cube = open_cube(args.path)
+    gr = None
+    if args.gelman_rubin:
+        from shapecube.fit import FitConfig
+        from shapecube.validate import gelman_rubin
+
+        config = FitConfig.from_dict(json.loads(cube.attrs["fit_config"])) if "fit_config" in cube.attrs else None
+        galaxies, repeats = args.gelman_rubin
+        print(f"Gelman-Rubin: {galaxies} galaxies x {repeats} repeats ...", flush=True)
+        gr = gelman_rubin(cube, galaxies=galaxies, repeats=repeats, config=config)
+    cal, cal_acc, note = _grids_for(cube)
+    if note:
+        print(note)
+    path = write_report(cube, out, cal=cal, cal_acc=cal_acc, gr=gr)
     print(f"wrote {path}")
     return 0
+
+
+#: galaxies per cell below which the report coarsens the grids (20 shear bins x ~10 galaxies)
+MIN_PER_CELL = 200
+
+
+def _grids_for(cube):
+    """The paper's grids when the cube is big enough; otherwise coarser grids (with a note) so
+    that a quick run still gets a report: precision n_mag x n_size with >= MIN_PER_CELL
+    galaxies per cell, accuracy 2 x 2 (edges 20, 24, 25.2 and 0.05", 0.4", 3")."""
+    import numpy as np
+
+    from shapecube.calibrate import calibrate, grid_edges, with_delta_e
+
+    n = cube.sizes["galaxy"]
+    if n >= 360 * MIN_PER_CELL:
+        return None, None, ""
+    n_mag = max(1, min(30, int(np.sqrt(n / MIN_PER_CELL * 30 / 12))))
+    n_size = max(1, min(12, int(n / MIN_PER_CELL / n_mag)))
+    truth = cube[["mag", "size"]].compute()
+    cal = calibrate(cube, edges=grid_edges("precision", truth.mag.values, truth["size"].values, n_mag, n_size))
+    cal_acc = None
+    if n < 24 * MIN_PER_CELL:
+        cal_acc = calibrate(with_delta_e(cube, cal), grid="accuracy", weights="robust",
+                            edges=(np.array([20.0, 24.0, 25.2]), np.array([0.05, 0.4, 3.0])))
+    note = (f"note: {n} galaxies are too few for the paper's 30 x 12 precision grid; using {n_mag} x {n_size}"
+            + (" and a 2 x 2 accuracy grid" if cal_acc is not None else ""))
+    return cal, cal_acc, note
 
 
 def main(argv=None) -> int:

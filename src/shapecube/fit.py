@@ -45,33 +45,35 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError
-from .gmix import MODELS, F_MAX, T_MAX, StampSet
+from .gmix import F_MAX, MODELS, T_MAX, StampSet
 from .seeds import galaxy_rng
 from .survey import EUCLID, LSST
 
 __all__ = [
-    "METHODS",
     "FIT_METHODS",
-    "FitConfig",
     "FLAG_BAD_INPUT",
-    "FLAG_LM_FAILED",
-    "FLAG_LM_COV_BAD",
     "FLAG_LM_AT_BOUND",
+    "FLAG_LM_COV_BAD",
+    "FLAG_LM_FAILED",
     "FLAG_LOW_ACCEPTANCE",
-    "FLAG_STUCK_WALKERS",
-    "FLAG_NONFINITE",
     "FLAG_MCMC_FAILED",
     "FLAG_NAMES",
+    "FLAG_NONFINITE",
+    "FLAG_STUCK_WALKERS",
+    "METHODS",
+    "FitConfig",
+    "catcomb",
     "decode_flags",
-    "make_stampset",
-    "start_point",
+    "fit_galaxies",
+    "fit_one",
     "lm_fit",
     "log_posterior",
-    "run_mcmc",
-    "fit_one",
-    "catcomb",
-    "fit_galaxies",
+    "make_stampset",
+    "stamp_ok",
+    "SAMPLERS",
     "mcmc_stream",
+    "run_mcmc",
+    "start_point",
 ]
 
 log = logging.getLogger(__name__)
@@ -125,7 +127,7 @@ def decode_flags(flags: int) -> list[str]:
 
 def mcmc_stream(method: str, repeat: int = 0) -> str:
     """Name of the MCMC random stream of ``method`` (``repeat`` > 0 for Gelman-Rubin repeats)."""
-    return "mcmc:" + method + (":%d" % repeat if repeat else "")
+    return "mcmc:" + method + (f":{int(repeat)}" if repeat else "")
 
 
 @dataclass(frozen=True)
@@ -202,14 +204,14 @@ class FitConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "FitConfig":
+    def from_dict(cls, d: dict) -> FitConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:
             raise ConfigError(f"FitConfig: unknown field(s) {sorted(unknown)}")
         return cls(**d)
 
-    def replace(self, **kw) -> "FitConfig":
+    def replace(self, **kw) -> FitConfig:
         names = {f.name for f in dataclasses.fields(self)}
         unknown = set(kw) - names
         if unknown:
@@ -352,7 +354,7 @@ def _lm_on_stampset(ss: StampSet, guess, config: FitConfig):
         x = res.x
         ok = bool(res.status > 0) and bool(np.all(np.isfinite(x))) and bool(np.isfinite(res.cost))
         ok = ok and res.cost < 1e90
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - a failed fit is flagged, never kills the batch
         log.warning("LM raised %r", exc)
         ok = False
         x = np.asarray(guess, dtype=np.float64)
@@ -502,7 +504,7 @@ def fit_one(images: dict, weights: dict, e_start, galaxy_index: int, master_seed
     rng = galaxy_rng(master_seed, int(galaxy_index), mcmc_stream(method, config.repeat))
     try:
         chain, acc = run_mcmc(ss, centre, mcov, rng, config)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - a failed fit is flagged, never kills the batch
         log.warning("MCMC of galaxy %s (%s) failed: %r", galaxy_index, method, exc)
         out["fit_flags"] |= FLAG_MCMC_FAILED
         return out

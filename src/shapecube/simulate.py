@@ -69,7 +69,7 @@ class SimConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "SimConfig":
+    def from_dict(cls, d: dict) -> SimConfig:
         d = dict(d)
         d["lsst"] = Survey.from_dict(d["lsst"])
         d["euclid"] = Survey.from_dict(d["euclid"])

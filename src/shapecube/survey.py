@@ -136,7 +136,7 @@ class Survey:
         """AB magnitude giving 1 e-/s."""
         return self.m0 + 2.5 * math.log10(self.s0)
 
-    def replace(self, **changes) -> "Survey":
+    def replace(self, **changes) -> Survey:
         """A copy with some fields changed (validated)."""
         return dataclasses.replace(self, **changes)
 
@@ -144,7 +144,7 @@ class Survey:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Survey":
+    def from_dict(cls, d: dict) -> Survey:
         return cls(**d)
 
 

@@ -31,14 +31,14 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["CHI2_CUT", "logpost_batch", "render_flat", "residuals_flat", "vexp", "stretch_run", "NGEOM"]
+__all__ = ["CHI2_CUT", "NGEOM", "logpost_batch", "render_flat", "residuals_flat", "stretch_run", "vexp"]
 
 #: components are evaluated where chi^2 < CHI2_CUT, i.e. value > exp(-CHI2_CUT/2) ~ 1e-16 peak
 CHI2_CUT = 73.7
 NGEOM = 8
 
 _FM = {"nsz", "arcp", "contract", "afn", "reassoc"}
-_JIT = dict(fastmath=_FM, cache=True, nogil=True)
+_JIT = {"fastmath": _FM, "cache": True, "nogil": True}
 _TWO_PI = 2.0 * math.pi
 
 
@@ -211,10 +211,8 @@ def _stamp_cross(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy,
             if lo > hi:
                 continue
             _accumulate_row(buf, lo, hi, norm[k] * ex[2 * t], ex[2 * t + 1], q[k])
-            if lo < ulo:
-                ulo = lo
-            if hi > uhi:
-                uhi = hi
+            ulo = min(ulo, lo)
+            uhi = max(uhi, hi)
         base = off + i * nx
         for j in range(ulo, uhi + 1):
             m = buf[j]

@@ -26,16 +26,16 @@ import math
 import numpy as np
 
 __all__ = [
-    "EXP_P",
     "EXP_F",
+    "EXP_P",
     "MODELS",
-    "get_model",
     "distortion_from_e",
+    "get_model",
+    "mixture_T_over_rhalf2",
+    "model_image_reference",
     "moments_from_e",
     "pixel_coords",
     "psf_variance",
-    "model_image_reference",
-    "mixture_T_over_rhalf2",
 ]
 
 #: Hogg & Lang (2013) Table 1, "exp" M = 6, normalised per SPEC section 4: amplitudes p_k.
