@@ -307,6 +307,32 @@ def check_lm(ngmix, gals, cfg):
     return out
 
 
+def check_lm_noisy(ngmix, gals, cfg):
+    """LM on the simulated noisy stamps from the same start: per fit, max over galaxies of
+    max_k |p_sc - p_ng|_k / err_sc,k and of max_k |err_ng,k / err_sc,k - 1|, with err_ng from
+    ngmix's UNSCALED covariance pars_cov0 (its pars_cov is multiplied by chi^2/dof)."""
+    prior = ngmix_prior(ngmix)
+    rows = []
+    for fit, names in FITS.items():
+        dp, de, nfl = [], [], 0
+        for g in gals:
+            ims = {n: g["images"][n] for n in names}
+            wts = {n: g["weights"][n] for n in names}
+            guess = start_point(make_stampset(ims, wts, SURVEYS, cfg), g["e_lensed"])
+            p_sc, cov_sc, fl_sc = lm_fit(ims, wts, SURVEYS, e_start=g["e_lensed"], config=cfg)
+            p_ng, _, fl_ng, res = ngmix_lm(ngmix, ngmix_obslist(ngmix, ims, wts, names), guess, prior)
+            if fl_sc or fl_ng:
+                nfl += 1
+                continue
+            err_sc = np.sqrt(np.diag(cov_sc))
+            idx = [1, 0, 2, 3, 4, 5]
+            err_ng = np.sqrt(np.diag(np.asarray(res["pars_cov0"])[np.ix_(idx, idx)]))
+            dp.append(np.max(np.abs(p_sc - p_ng) / err_sc))
+            de.append(np.max(np.abs(err_ng / err_sc - 1)))
+        rows.append((fit, nfl, max(dp), max(de)))
+    return rows
+
+
 # --- (c) MCMC -------------------------------------------------------------------------------------
 def chain_stats(chain, thin):
     """Posterior summaries as fit_one computes them, from (nsteps, nwalkers, 6) in shapecube order."""
@@ -499,6 +525,11 @@ def main(argv=None):
     print(md_table(["fit", "shapecube", "ngmix"],
                    [(fit, f"{1e3 * np.mean([r['t_sc'] for r in recs]):.2f}",
                      f"{1e3 * np.mean([r['t_ng'] for r in recs]):.2f}") for fit, recs in lm.items()]))
+
+    print("\nLM on the simulated noisy stamps, same start (ngmix ftol=xtol=1e-10):\n")
+    print(md_table(["fit", "fits flagged (either code)", "max |p_sc - p_ng| / err", "max |err_ng / err_sc - 1|"],
+                   [(r[0], r[1], f"{r[2]:.1e}", f"{r[3]:.1e}") for r in check_lm_noisy(ngmix, gals, cfg)]))
+    print("\n(err_sc: sqrt diag of shapecube's (J^T J)^-1; err_ng: of ngmix's unscaled pars_cov0.)")
 
     # (d) likelihood timing
     print("\n### (d) CPU time per log-posterior evaluation (us), galaxy 0\n")

@@ -203,3 +203,17 @@ def test_cli_help_and_status(reference_store):
     assert r.returncode == 2 and "positive integer" in r.stderr
     r = _cli("status", "/nonexistent/store.zarr")
     assert r.returncode == 2 and "does not exist" in r.stderr
+
+
+def test_shipped_chunk_does_not_grow_with_the_run():
+    """What a worker receives per chunk is culled to that chunk: its size is independent of the
+    number of galaxies (memory and traffic stay flat at survey scale)."""
+    import cloudpickle
+
+    from shapecube.cube import _prepared_chunk
+
+    sizes = []
+    for n in (1024, 65536):
+        cube = sc.simulate(n, seed=1, chunk=256).shapecube.fit()
+        sizes.append(len(cloudpickle.dumps(_prepared_chunk(cube, slice(256, 512)))))
+    assert sizes[1] < 1.2 * sizes[0] and sizes[1] < 500_000, sizes

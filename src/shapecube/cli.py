@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--walkers", type=_positive_int, help="emcee walkers (paper: 50)")
     run.add_argument("--burn", type=_nonneg_int, help="burn-in steps (paper: 300)")
     run.add_argument("--steps", type=_positive_int, help="sampling steps (paper: 200)")
+    run.add_argument("--sampler", choices=["emcee", "stretch"], default="emcee",
+                     help="MCMC sampler: emcee's EnsembleSampler (the paper's; default) or shapecube's numba "
+                     "implementation of the same stretch move (faster; statistically equivalent, not bit-equal)")
     run.add_argument("--scheduler", default="local",
                      help="'local' (a LocalCluster of one single-threaded worker process per core; default), "
                      "'threads', 'synchronous', or the address of a running dask scheduler (tcp://host:8786)")
@@ -114,7 +117,8 @@ def cmd_run(args) -> int:
 
     cfg = _run_config(args)
     cube = sc.simulate(n_galaxies=cfg["galaxies"], seed=args.seed, chunk=min(cfg["chunk"], cfg["galaxies"]))
-    cube = cube.shapecube.fit(config=sc.FitConfig(nwalkers=cfg["walkers"], nburn=cfg["burn"], nsteps=cfg["steps"]))
+    cube = cube.shapecube.fit(config=sc.FitConfig(nwalkers=cfg["walkers"], nburn=cfg["burn"], nsteps=cfg["steps"],
+                                                  thin=min(10, cfg["steps"]), sampler=args.sampler))
     print(f"shapecube run: {cfg['galaxies']} galaxies in chunks of {cfg['chunk']}, "
           f"{cfg['walkers']} walkers x ({cfg['burn']} + {cfg['steps']}) steps, seed {args.seed} -> {args.store}")
     state = check_store(cube, args.store)  # refuse before starting any worker

@@ -308,10 +308,9 @@ def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True, verify
     A new store is created from the lazy cube (metadata only); an existing store must be a
     shapecube store of the same run (same seed, galaxy count, simulation and fit configuration),
     else StoreError and nothing is touched. Only chunks not marked done are computed.
-    scheduler: None (dask's default/local), a ``distributed.Client`` or its address.
+    scheduler: None (threads of this process; dask's configured "synchronous" scheduler is
+    honoured), a ``distributed.Client`` or its address.
     """
-    import dask
-
     path = Path(path)
     attrs = _store_attrs(ds)
     chunk = attrs["chunk"]
@@ -340,36 +339,83 @@ def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True, verify
             raise StoreError(f"cannot create {path}: {err}") from err
         status = np.zeros(ds.sizes["galaxy"], dtype=np.uint8)
     pending = [s for s in _chunk_slices(ds.sizes["galaxy"], chunk) if not status[s].all()]
-    tasks = [dask.delayed(_write_chunk, pure=False)(_LazyChunk(ds.isel(galaxy=s)), str(path), s.start, s.stop)
-             for s in pending]
-    if tasks:
-        _compute(tasks, scheduler, progress)
+    if pending:
+        _run_chunks(ds, path, pending, scheduler, progress)
     return path
 
 
-def _compute(tasks, scheduler, progress: bool):
+def _prepared_chunk(ds: xr.Dataset, sl: slice) -> _LazyChunk:
+    """One chunk's lazy cube with its graph culled to that chunk (a few tens of kB to ship to a
+    worker, instead of the whole run's graph and truth arrays)."""
     import dask
+
+    (chunk,) = dask.optimize(ds.isel(galaxy=sl))
+    return _LazyChunk(chunk)
+
+
+def _run_chunks(ds: xr.Dataset, path: Path, pending: list, scheduler, progress: bool):
+    """Compute and write the pending chunks, keeping a bounded number in flight.
+
+    Chunks are prepared just in time and submitted as earlier ones finish, so the client's
+    memory and the scheduler's task count stay flat whatever the number of galaxies.
+    scheduler: None (threads of this process, or dask's configured "synchronous"), a
+    ``distributed.Client`` or a scheduler address.
+    """
+    import concurrent.futures as cf
+
+    import dask
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=sum(s.stop - s.start for s in pending), unit="gal", desc="shapecube", disable=not progress,
+               smoothing=0.05)
+    todo = iter(pending)
+
+    def submit(pool, sl):
+        return pool.submit(_write_chunk, _prepared_chunk(ds, sl), str(path), sl.start, sl.stop)
 
     client = None
     if scheduler is not None:
         from distributed import Client
 
         client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
-    if client is not None:
-        futures = client.compute(tasks)
-        if progress:
-            from distributed import progress as dprogress
-
-            dprogress(futures)
-        client.gather(futures)
+    if client is None and dask.config.get("scheduler", None) in ("synchronous", "sync", "single-threaded"):
+        for sl in todo:
+            bar.update(_write_chunk(_prepared_chunk(ds, sl), str(path), sl.start, sl.stop))
+        bar.close()
         return
-    if progress:
-        from dask.diagnostics import ProgressBar
+    if client is not None:
+        from distributed import as_completed
 
-        with ProgressBar():
-            dask.compute(*tasks)
-    else:
-        dask.compute(*tasks)
+        slots = 2 * max(1, sum(client.nthreads().values()))
+        first = [client.submit(_write_chunk, _prepared_chunk(ds, sl), str(path), sl.start, sl.stop, pure=False)
+                 for sl in _take(todo, slots)]
+        done = as_completed(first)
+        for fut in done:
+            bar.update(fut.result())
+            for sl in _take(todo, 1):
+                done.add(client.submit(_write_chunk, _prepared_chunk(ds, sl), str(path), sl.start, sl.stop,
+                                       pure=False))
+        bar.close()
+        return
+    workers = os.cpu_count() or 1
+    with cf.ThreadPoolExecutor(workers) as pool:
+        running = {submit(pool, sl) for sl in _take(todo, 2 * workers)}
+        while running:
+            finished, running = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+            for fut in finished:
+                bar.update(fut.result())
+                running |= {submit(pool, sl) for sl in _take(todo, 1)}
+    bar.close()
+
+
+def _take(it, n: int) -> list:
+    out = []
+    for _ in range(n):
+        try:
+            out.append(next(it))
+        except StopIteration:
+            break
+    return out
 
 
 def open_cube(path) -> xr.Dataset:

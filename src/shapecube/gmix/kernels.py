@@ -148,13 +148,14 @@ def _accumulate_row(buf, lo, hi, v0, r0, q):
     Four interleaved chains (pixels j, j+1, j+2, j+3; ratio over 4 pixels r^4 q^(4m+6),
     updated by q^16) break the multiply latency chain; narrow components (A h^2 > 40, where
     q^16 could underflow and r0^4 overflow; such ranges span <= 3 pixels) and short ranges use
-    the plain two-multiply recurrence."""
+    the plain two-multiply recurrence. Indices are unsigned (lo >= 0 always): numba then emits
+    no negative-index wraparound per access (measured 1.6x on this loop)."""
     n = hi - lo + 1
     if n < 8 or q < 1e-17:
         val = v0
         r = r0
         for j in range(lo, hi + 1):
-            buf[j] += val
+            buf[np.uint64(j)] += val
             val *= r
             r *= q
         return
@@ -172,12 +173,17 @@ def _accumulate_row(buf, lo, hi, v0, r0, q):
     Rb = Ra * q4
     Rc = Rb * q4
     Rd = Rc * q4
-    j = lo
-    while j + 3 <= hi:
+    j = np.uint64(lo)
+    end = np.uint64(hi + 1)
+    one = np.uint64(1)
+    two = np.uint64(2)
+    three = np.uint64(3)
+    four = np.uint64(4)
+    while j + four <= end:
         buf[j] += a
-        buf[j + 1] += b
-        buf[j + 2] += c
-        buf[j + 3] += d
+        buf[j + one] += b
+        buf[j + two] += c
+        buf[j + three] += d
         a *= Ra
         b *= Rb
         c *= Rc
@@ -186,13 +192,13 @@ def _accumulate_row(buf, lo, hi, v0, r0, q):
         Rb *= q16
         Rc *= q16
         Rd *= q16
-        j += 4
-    if j <= hi:
+        j += four
+    if j < end:
         buf[j] += a
-    if j + 1 <= hi:
-        buf[j + 1] += b
-    if j + 2 <= hi:
-        buf[j + 2] += c
+    if j + one < end:
+        buf[j + one] += b
+    if j + two < end:
+        buf[j + two] += c
 
 
 @njit(**_JIT)
@@ -218,6 +224,145 @@ def _stamp_cross(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy,
             m = buf[j]
             acc += wts[base + j] * m * (m - 2.0 * data[base + j])
             buf[j] = 0.0
+    return acc
+
+
+#: column kernel applicability (see _stamp_cols): |correlation| of each component <= RHO_MAX
+#: and A h^2, C h^2 <= NARROW_MAX; otherwise the stamp goes through the row kernel.
+RHO_MAX = 0.85
+NARROW_MAX = 50.0
+NEX_COL = 8
+
+
+@njit(**_JIT)
+def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q,
+                mbuf, v, w, S, Si, ex, bits, box):
+    """Same quantity as ``_stamp_cross`` (sum over the stamp of w m (m - 2 d)), computed with
+    SIMD-friendly column recurrences; returns NaN (and touches nothing) where not applicable.
+
+    Component k is evaluated over the bounding box (clipped to the stamp) of its ellipse
+    chi^2 < CHI2_CUT, i.e. |dx| <= sqrt(CHI2_CUT Sxx), |dy| <= sqrt(CHI2_CUT Syy): a superset
+    of the row kernel's pixels, so the dropped model is again < exp(-CHI2_CUT/2) of each
+    component's peak (the extra box pixels are simply evaluated). From row i to row i+1 the
+    exponent changes by -B h dx_j - C h (dy_i + h/2): the value of column j is multiplied by
+    S_j T_i with S_j = exp(-B h dx_j) (fixed per column) and T_i (T_{i+1} = T_i exp(-C h^2)),
+    so a whole box row is v[:] *= S[:] * T_i; mbuf_row[:] += v[:] (independent across j:
+    vectorised by LLVM). The recurrence starts on the box row nearest the centre (values from
+    the row recurrence along it) and runs down, then up (factors 1/S_j, 1/T_{i-1}).
+
+    Range safety: in the box chi^2 <= 2 CHI2_CUT / (1 - |rho|) (box corners), rho the
+    component's correlation coefficient, so with |rho| <= RHO_MAX every box value is
+    >= exp(-CHI2_CUT / (1 - RHO_MAX)) ~ 1e-214 of the peak (no underflow to 0 or denormals);
+    the per-row/per-column factors are bounded by exp(sqrt(NARROW_MAX CHI2_CUT / (1 - rho^2)))
+    < 1e33 (no overflow). Rounding: <= ~2 multiplies per row step (<= ny steps): relative error
+    ~ 4 ny eps of the value (tested against the exact model)."""
+    h2 = h * h
+    uilo = ny
+    uihi = -1
+    ujlo = nx
+    ujhi = -1
+    for k in range(ncomp):
+        Ak = A[k]
+        Bk = B[k]
+        Ck = C[k]
+        if not (Bk * Bk <= RHO_MAX * RHO_MAX * Ak * Ck and Ak * h2 <= NARROW_MAX
+                and Ck * h2 <= NARROW_MAX):
+            return np.nan
+        idet = Ak * Ck - Bk * Bk
+        hx = math.sqrt(CHI2_CUT * Ck / idet)
+        hy = math.sqrt(CHI2_CUT * Syy[k])
+        fjlo = min(max(np.ceil((c1 - hx - x0) / h), 0.0), nx * 1.0)
+        fjhi = max(min(np.floor((c1 + hx - x0) / h), nx - 1.0), -1.0)
+        film = min(max(np.ceil((c2 - hy - y0) / h), 0.0), ny * 1.0)
+        fihi = max(min(np.floor((c2 + hy - y0) / h), ny - 1.0), -1.0)
+        fic = min(max(np.floor((c2 - y0) / h + 0.5), film), max(fihi, film))
+        jlo = int(fjlo)
+        jhi = int(fjhi)
+        ilo = int(film)
+        ihi = int(fihi)
+        if jlo > jhi or ilo > ihi:
+            box[4 * k] = 1
+            box[4 * k + 1] = 0
+            continue
+        box[4 * k] = ilo
+        box[4 * k + 1] = ihi
+        box[4 * k + 2] = jlo
+        box[4 * k + 3] = jhi
+        uilo = min(uilo, ilo)
+        uihi = max(uihi, ihi)
+        ujlo = min(ujlo, jlo)
+        ujhi = max(ujhi, jhi)
+        dy = y0 + fic * h - c2
+        dx = x0 + fjlo * h - c1
+        t = NEX_COL * k
+        ex[t] = -0.5 * (Ak * dx * dx + 2.0 * Bk * dx * dy + Ck * dy * dy)
+        ex[t + 1] = -0.5 * (Ak * (2.0 * dx * h + h2) + 2.0 * Bk * h * dy)
+        ex[t + 2] = -Bk * h * dx
+        ex[t + 3] = -Bk * h2
+        ex[t + 4] = -0.5 * Ck * (2.0 * dy * h + h2)
+        ex[t + 5] = -Ck * h2
+        ex[t + 6] = 0.5 * Ck * (2.0 * dy * h - h2)
+        ex[t + 7] = 0.0
+    if uihi < 0:
+        return 0.0
+    vexp(ex, bits, NEX_COL * ncomp)
+    for k in range(ncomp):
+        ilo = box[4 * k]
+        ihi = box[4 * k + 1]
+        if ilo > ihi:
+            continue
+        jlo = box[4 * k + 2]
+        jhi = box[4 * k + 3]
+        nb = jhi - jlo + 1
+        t = NEX_COL * k
+        c2i = (c2 - y0) / h + 0.5
+        ic = int(min(max(np.floor(c2i), ilo * 1.0), ihi * 1.0))
+        # centre row: plain two-multiply recurrence along the row; column factors
+        val = norm[k] * ex[t]
+        r = ex[t + 1]
+        qk = q[k]
+        sv = ex[t + 2]
+        sr = ex[t + 3]
+        for j in range(nb):
+            v[j] = val
+            w[j] = val
+            S[j] = sv
+            val *= r
+            r *= qk
+            sv *= sr
+        for j in range(nb):
+            Si[j] = 1.0 / S[j]
+        row = mbuf[ic * nx + jlo: ic * nx + jlo + nb]
+        for j in range(nb):
+            row[j] += v[j]
+        T = ex[t + 4]
+        qc = ex[t + 5]
+        for i in range(ic + 1, ihi + 1):
+            row = mbuf[i * nx + jlo: i * nx + jlo + nb]
+            for j in range(nb):
+                x = v[j] * (S[j] * T)
+                v[j] = x
+                row[j] += x
+            T *= qc
+        U = ex[t + 6]
+        for i in range(ic - 1, ilo - 1, -1):
+            row = mbuf[i * nx + jlo: i * nx + jlo + nb]
+            for j in range(nb):
+                x = w[j] * (Si[j] * U)
+                w[j] = x
+                row[j] += x
+            U *= qc
+    acc = 0.0
+    n = ujhi - ujlo + 1
+    for i in range(uilo, uihi + 1):
+        b = i * nx + ujlo
+        mrow = mbuf[b: b + n]
+        drow = data[off + b: off + b + n]
+        wrow = wts[off + b: off + b + n]
+        for j in range(n):
+            m = mrow[j]
+            acc += wrow[j] * m * (m - 2.0 * drow[j])
+            mrow[j] = 0.0
     return acc
 
 
@@ -265,6 +410,18 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, out):
     norm = np.empty(ncomp)
     q = np.empty(ncomp)
     buf, jlo, jhi, ex, bits = _workspace(geoms, ncomp)
+    maxnx = buf.size
+    maxpix = 1
+    for s in range(nst):
+        maxpix = max(maxpix, int(geoms[s, 0]) * int(geoms[s, 1]))
+    mbuf = np.zeros(maxpix)
+    cv = np.empty(maxnx)
+    cw = np.empty(maxnx)
+    cS = np.empty(maxnx)
+    cSi = np.empty(maxnx)
+    cex = np.empty(NEX_COL * ncomp)
+    cbits = np.empty(NEX_COL * ncomp, np.int64)
+    box = np.empty(4 * ncomp, np.int64)
     isc2 = 1.0 / (prior[0] * prior[0])
     tmax = prior[1]
     fmax = prior[2]
@@ -292,10 +449,14 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, out):
             if not _setup(e1, e2, T, F, geoms[s, 6], h, pk, fk, A, B, C, Syy, norm, q):
                 ok = False
                 break
-            chi2 += geoms[s, 7] + _stamp_cross(
-                c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,
-                ncomp, A, B, C, Syy, norm, q, buf, jlo, jhi, ex, bits,
-            )
+            cr = _stamp_cols(c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,
+                             ncomp, A, B, C, Syy, norm, q, mbuf, cv, cw, cS, cSi, cex, cbits, box)
+            if cr != cr:  # column kernel not applicable (very elongated / narrow component)
+                cr = _stamp_cross(
+                    c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,
+                    ncomp, A, B, C, Syy, norm, q, buf, jlo, jhi, ex, bits,
+                )
+            chi2 += geoms[s, 7] + cr
         out[iw] = lp - 0.5 * chi2 if ok else -np.inf
 
 
