@@ -98,7 +98,7 @@ def ngmix_commit(path: str | None) -> str:
             return out.stdout.strip()
     except OSError:
         pass
-    return "unknown (not a git checkout; tested with %s)" % NGMIX_COMMIT_TESTED
+    return f"unknown (not a git checkout; tested with {NGMIX_COMMIT_TESTED})"
 
 
 def sc_to_ng(p):
@@ -516,7 +516,7 @@ def main(argv=None):
         rel = np.array([(r["sc"] - r["ng"])[4:] / r["truth"][4:] for r in recs])
         zsc = max(np.max(np.abs(r["sc"] - r["truth"]) / r["err_sc"]) for r in recs)
         zng = max(np.max(np.abs(r["ng"] - r["truth"]) / r["err_sc"]) for r in recs)
-        fl = "%d/%d" % (sum(r["fl_sc"] != 0 for r in recs), sum(r["fl_ng"] != 0 for r in recs))
+        fl = f"{sum(r['fl_sc'] != 0 for r in recs)}/{sum(r['fl_ng'] != 0 for r in recs)}"
         trows.append([fit, fl] + [f"{v:.1e}" for v in np.max(np.abs(d), axis=0)]
                      + [f"{v:.1e}" for v in np.max(np.abs(rel), axis=0)] + [f"{zsc:.1e}", f"{zng:.1e}"])
     print(md_table(hdr, trows))
@@ -546,7 +546,7 @@ def main(argv=None):
     allz = []
     for fit, per_gal in mc.items():
         for q in QUANT:
-            z, s = mcmc_z(per_gal, q)
+            z, _ = mcmc_z(per_gal, q)
             allz.append(z)
             rows.append((fit, q, f"{np.mean(z):+.2f}", f"{np.sqrt(np.mean(z**2)):.2f}", f"{np.max(np.abs(z)):.2f}"))
     print(md_table(["fit", "quantity", "mean z", "rms z", "max |z|"], rows))

@@ -217,3 +217,20 @@ def test_shipped_chunk_does_not_grow_with_the_run():
         cube = sc.simulate(n, seed=1, chunk=256).shapecube.fit()
         sizes.append(len(cloudpickle.dumps(_prepared_chunk(cube, slice(256, 512)))))
     assert sizes[1] < 1.2 * sizes[0] and sizes[1] < 500_000, sizes
+
+
+def test_report_command(tmp_path):
+    """`shapecube report` on a store: six figures, the table, the cost; small cubes get coarser
+    grids, and say so."""
+    from shapecube.testing import synthetic_cube
+
+    store = tmp_path / "syn.zarr"
+    cube = synthetic_cube(3000, seed=4, noise=0.1, chunk=500)
+    cube.shapecube.to_store(store, progress=False)
+    out = tmp_path / "rep"
+    r = _cli("report", str(store), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "too few for the paper's 30 x 12" in r.stdout
+    text = (out / "report.md").read_text()
+    assert "mean shrinkage delta_e^lsst / delta_e^jointpix" in text and "core-hours" in text
+    assert all((out / f"fig{n}.png").stat().st_size > 10_000 for n in range(1, 7))

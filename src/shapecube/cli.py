@@ -77,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
                             description="Write fig1..fig6 (PNG) and report.md (summary table) for a finished store.")
     report.add_argument("path", type=Path)
     report.add_argument("--out", type=Path, help="output folder (default: PATH without .zarr + '_report')")
+    report.add_argument("--precision-grid", nargs=2, type=_positive_int, metavar=("NMAG", "NSIZE"),
+                        help="precision grid size (paper: 30 12; default: the paper's when the cube has >= "
+                        f"{MIN_PER_CELL} galaxies per cell, else coarser)")
     report.add_argument("--gelman-rubin", nargs=2, type=_positive_int, metavar=("GALAXIES", "REPEATS"),
                         help="also refit the first GALAXIES galaxies REPEATS times from different walker starts "
                         "(the run's chain settings) and report Gelman-Rubin R (paper: 1024 x 32)")
@@ -169,7 +172,7 @@ def cmd_status(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from shapecube.cube import open_cube
+    from shapecube.cube import open_cube, store_status
     from shapecube.report import write_report
 
     out = args.out or args.path.with_name(args.path.stem + "_report")
@@ -183,10 +186,20 @@ def cmd_report(args) -> int:
         galaxies, repeats = args.gelman_rubin
         print(f"Gelman-Rubin: {galaxies} galaxies x {repeats} repeats ...", flush=True)
         gr = gelman_rubin(cube, galaxies=galaxies, repeats=repeats, config=config)
-    cal, cal_acc, note = _grids_for(cube)
+    cal, cal_acc, note = _grids_for(cube, args.precision_grid)
     if note:
         print(note)
     path = write_report(cube, out, cal=cal, cal_acc=cal_acc, gr=gr)
+    st = store_status(args.path)
+    secs = _compute_seconds(args.path)
+    with open(path, "a") as fh:
+        fh.write("\n## Cost\n\n")
+        fh.write(f"{st['galaxies_done']:,} of {st['galaxies_total']:,} galaxies done; compute {secs / 3600:.2f} "
+                 f"core-hours ({secs / max(st['galaxies_done'], 1):.3f} core-seconds per galaxy: simulation, three "
+                 "fits, catalogue combination and writing)")
+        if note:
+            fh.write(f"\n\n{note}")
+        fh.write("\n")
     print(f"wrote {path}")
     return 0
 
@@ -195,7 +208,20 @@ def cmd_report(args) -> int:
 MIN_PER_CELL = 200
 
 
-def _grids_for(cube):
+def _compute_seconds(path) -> float:
+    """Worker seconds spent on the store's finished chunks (each chunk counted once)."""
+    import numpy as np
+    import zarr
+
+    group = zarr.open_group(str(path), mode="r")
+    status = np.asarray(group["status"][:]).astype(bool)
+    chunk = int(group.attrs["chunk"])
+    secs = np.asarray(group["compute_seconds"][:])
+    firsts = [s for s in range(0, status.size, chunk) if status[s]]
+    return float(np.nansum(secs[firsts]))
+
+
+def _grids_for(cube, precision_grid=None):
     """The paper's grids when the cube is big enough; otherwise coarser grids (with a note) so
     that a quick run still gets a report: precision n_mag x n_size with >= MIN_PER_CELL
     galaxies per cell, accuracy 2 x 2 (edges 20, 24, 25.2 and 0.05", 0.4", 3")."""
@@ -204,18 +230,25 @@ def _grids_for(cube):
     from shapecube.calibrate import calibrate, grid_edges, with_delta_e
 
     n = cube.sizes["galaxy"]
-    if n >= 360 * MIN_PER_CELL:
+    if precision_grid is None and n >= 360 * MIN_PER_CELL:
         return None, None, ""
-    n_mag = max(1, min(30, int(np.sqrt(n / MIN_PER_CELL * 30 / 12))))
-    n_size = max(1, min(12, int(n / MIN_PER_CELL / n_mag)))
+    if precision_grid is not None:
+        n_mag, n_size = precision_grid
+    else:
+        n_mag = max(1, min(30, int(np.sqrt(n / MIN_PER_CELL * 30 / 12))))
+        n_size = max(1, min(12, int(n / MIN_PER_CELL / n_mag)))
     truth = cube[["mag", "size"]].compute()
     cal = calibrate(cube, edges=grid_edges("precision", truth.mag.values, truth["size"].values, n_mag, n_size))
     cal_acc = None
     if n < 24 * MIN_PER_CELL:
         cal_acc = calibrate(with_delta_e(cube, cal), grid="accuracy", weights="robust",
                             edges=(np.array([20.0, 24.0, 25.2]), np.array([0.05, 0.4, 3.0])))
-    note = (f"note: {n} galaxies are too few for the paper's 30 x 12 precision grid; using {n_mag} x {n_size}"
-            + (" and a 2 x 2 accuracy grid" if cal_acc is not None else ""))
+    if precision_grid is not None:
+        note = f"note: precision grid {n_mag} x {n_size} as asked ({n / (n_mag * n_size):.0f} galaxies per cell)"
+    else:
+        note = (f"note: {n} galaxies are too few for the paper's 30 x 12 precision grid; using {n_mag} x {n_size}")
+    if cal_acc is not None:
+        note += " and a 2 x 2 accuracy grid (too few galaxies for the paper's 4 x 6)"
     return cal, cal_acc, note
 
 

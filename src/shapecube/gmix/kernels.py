@@ -305,64 +305,103 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
         ex[t + 7] = 0.0
     if uihi < 0:
         return 0.0
+    ic = int(min(max(np.floor((c2 - y0) / h + 0.5), 0.0), ny - 1.0))
+    for k in range(ncomp):  # the centre row lies in every non-empty box (nearest row to c2)
+        if box[4 * k] <= box[4 * k + 1] and not (box[4 * k] <= ic and ic <= box[4 * k + 1]):
+            return np.nan
     vexp(ex, bits, NEX_COL * ncomp)
+    # centre row: plain recurrence along it (start values of the column recurrences), and the
+    # column factors S_j, 1/S_j
     for k in range(ncomp):
-        ilo = box[4 * k]
-        ihi = box[4 * k + 1]
-        if ilo > ihi:
+        if box[4 * k] > box[4 * k + 1]:
             continue
-        jlo = box[4 * k + 2]
-        jhi = box[4 * k + 3]
-        nb = jhi - jlo + 1
+        nb = box[4 * k + 3] - box[4 * k + 2] + 1
         t = NEX_COL * k
-        c2i = (c2 - y0) / h + 0.5
-        ic = int(min(max(np.floor(c2i), ilo * 1.0), ihi * 1.0))
-        # centre row: plain two-multiply recurrence along the row; column factors
         val = norm[k] * ex[t]
         r = ex[t + 1]
         qk = q[k]
         sv = ex[t + 2]
         sr = ex[t + 3]
+        vk = v[k]
+        wk = w[k]
+        Sk = S[k]
         for j in range(nb):
-            v[j] = val
-            w[j] = val
-            S[j] = sv
+            vk[j] = val
+            wk[j] = val
+            Sk[j] = sv
             val *= r
             r *= qk
             sv *= sr
+        Sik = Si[k]
         for j in range(nb):
-            Si[j] = 1.0 / S[j]
-        row = mbuf[ic * nx + jlo: ic * nx + jlo + nb]
-        for j in range(nb):
-            row[j] += v[j]
-        T = ex[t + 4]
-        qc = ex[t + 5]
-        for i in range(ic + 1, ihi + 1):
-            row = mbuf[i * nx + jlo: i * nx + jlo + nb]
-            for j in range(nb):
-                x = v[j] * (S[j] * T)
-                v[j] = x
-                row[j] += x
-            T *= qc
-        U = ex[t + 6]
-        for i in range(ic - 1, ilo - 1, -1):
-            row = mbuf[i * nx + jlo: i * nx + jlo + nb]
-            for j in range(nb):
-                x = w[j] * (Si[j] * U)
-                w[j] = x
-                row[j] += x
-            U *= qc
+            Sik[j] = 1.0 / Sk[j]
+    rowb = mbuf
     acc = 0.0
-    n = ujhi - ujlo + 1
-    for i in range(uilo, uihi + 1):
-        b = i * nx + ujlo
-        mrow = mbuf[b: b + n]
-        drow = data[off + b: off + b + n]
-        wrow = wts[off + b: off + b + n]
-        for j in range(n):
-            m = mrow[j]
-            acc += wrow[j] * m * (m - 2.0 * drow[j])
-            mrow[j] = 0.0
+    # rows ic, ic+1, ..., uihi (down), then ic-1, ..., uilo (up); each row's model is complete
+    # after its pass over the components, so it is reduced at once (row buffer stays in L1)
+    for i in range(ic, uihi + 1):
+        rlo = nx
+        rhi = -1
+        for k in range(ncomp):
+            if i > box[4 * k + 1] or box[4 * k] > box[4 * k + 1]:
+                continue
+            jlo = box[4 * k + 2]
+            nb = box[4 * k + 3] - jlo + 1
+            rlo = min(rlo, jlo)
+            rhi = max(rhi, jlo + nb - 1)
+            row = rowb[jlo: jlo + nb]
+            vk = v[k]
+            if i == ic:
+                for j in range(nb):
+                    row[j] += vk[j]
+            else:
+                t = NEX_COL * k
+                T = ex[t + 4]
+                Sk = S[k]
+                for j in range(nb):
+                    x = vk[j] * (Sk[j] * T)
+                    vk[j] = x
+                    row[j] += x
+                ex[t + 4] = T * ex[t + 5]
+        acc += _reduce_row(rowb, data, wts, off + i * nx, rlo, rhi)
+    for i in range(ic - 1, uilo - 1, -1):
+        rlo = nx
+        rhi = -1
+        for k in range(ncomp):
+            if i < box[4 * k] or box[4 * k] > box[4 * k + 1]:
+                continue
+            jlo = box[4 * k + 2]
+            nb = box[4 * k + 3] - jlo + 1
+            rlo = min(rlo, jlo)
+            rhi = max(rhi, jlo + nb - 1)
+            row = rowb[jlo: jlo + nb]
+            wk = w[k]
+            t = NEX_COL * k
+            U = ex[t + 6]
+            Sik = Si[k]
+            for j in range(nb):
+                x = wk[j] * (Sik[j] * U)
+                wk[j] = x
+                row[j] += x
+            ex[t + 6] = U * ex[t + 5]
+        acc += _reduce_row(rowb, data, wts, off + i * nx, rlo, rhi)
+    return acc
+
+
+@njit(**_JIT)
+def _reduce_row(rowb, data, wts, base, rlo, rhi):
+    """sum_j w m (m - 2 d) over rowb[rlo..rhi] (the model of one stamp row), zeroing rowb."""
+    if rhi < rlo:
+        return 0.0
+    n = rhi - rlo + 1
+    mrow = rowb[rlo: rlo + n]
+    drow = data[base + rlo: base + rlo + n]
+    wrow = wts[base + rlo: base + rlo + n]
+    acc = 0.0
+    for j in range(n):
+        m = mrow[j]
+        acc += wrow[j] * m * (m - 2.0 * drow[j])
+        mrow[j] = 0.0
     return acc
 
 
@@ -411,14 +450,11 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, out):
     q = np.empty(ncomp)
     buf, jlo, jhi, ex, bits = _workspace(geoms, ncomp)
     maxnx = buf.size
-    maxpix = 1
-    for s in range(nst):
-        maxpix = max(maxpix, int(geoms[s, 0]) * int(geoms[s, 1]))
-    mbuf = np.zeros(maxpix)
-    cv = np.empty(maxnx)
-    cw = np.empty(maxnx)
-    cS = np.empty(maxnx)
-    cSi = np.empty(maxnx)
+    mbuf = np.zeros(maxnx)
+    cv = np.empty((ncomp, maxnx))
+    cw = np.empty((ncomp, maxnx))
+    cS = np.empty((ncomp, maxnx))
+    cSi = np.empty((ncomp, maxnx))
     cex = np.empty(NEX_COL * ncomp)
     cbits = np.empty(NEX_COL * ncomp, np.int64)
     box = np.empty(4 * ncomp, np.int64)
