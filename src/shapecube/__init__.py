@@ -16,6 +16,7 @@ from . import accessor as _accessor  # noqa: F401  (registers ds.shapecube)
 from .cube import METHODS, open_cube
 from .errors import CatalogueError, ConfigError, CubeError, ShapecubeError, StoreError
 from .fit import FitConfig
+from . import validate  # noqa: E402  (sc.validate.gelman_rubin)
 from .simulate import SimConfig, simulate
 from .survey import EUCLID, LSST, Survey
 
@@ -29,6 +30,7 @@ __all__ = [
     "FitConfig",
     "simulate",
     "open_cube",
+    "validate",
     "ShapecubeError",
     "ConfigError",
     "CatalogueError",
