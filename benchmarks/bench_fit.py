@@ -20,6 +20,7 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 import numpy as np
 
 from shapecube.fit import (
+    MCMC_LOGL_TOL,
     FitConfig,
     _lm_on_stampset,
     fit_galaxies,
@@ -98,7 +99,9 @@ def main():
           f"{os.environ['NUMBA_NUM_THREADS']}; galaxy T=0.3 arcsec^2 (hlr~0.38\"), e=(0.2,-0.1)")
     print()
     print(f"{'stamps':<14}{'us/eval single':>16}{'us/eval b=25':>14}{'us/eval b=50':>14}"
-          f"{'ms/LM':>8}{'s/emcee':>9}{'s/stretch':>11}")
+          f"{'MCMC b=25':>11}{'ms/LM':>8}{'s/emcee':>9}{'s/stretch':>11}")
+    print("(us/eval: the exact log_posterior; 'MCMC b=25': the truncated log-prob emcee calls,"
+          f" tol = {MCMC_LOGL_TOL:g})")
     nrep = 200 if args.quick else 1000
     for label, names in sets.items():
         ss = make_stampset({n: ims[n] for n in names}, {n: wts[n] for n in names}, SURVEYS, cfg)
@@ -111,6 +114,8 @@ def main():
         t1 = timeit(lambda: ss.log_posterior(w1), nrep)
         t25 = timeit(lambda: ss.log_posterior(w25), nrep // 5) / 25
         t50 = timeit(lambda: ss.log_posterior(walkers), nrep // 10) / 50
+        lpf = ss.log_prob_fn(MCMC_LOGL_TOL)
+        tm25 = timeit(lambda: lpf(w25), nrep // 5) / 25
         tlm = timeit(lambda: _lm_on_stampset(ss, guess, cfg), 3 if args.quick else 10, 3)
         method = "jointpix" if len(names) == 2 else names[0]
         tmc = timeit(lambda: fit_one({n: ims[n] for n in names}, {n: wts[n] for n in names},
@@ -119,7 +124,7 @@ def main():
                                      truth[2:4], 1, 1, method, cfg.replace(sampler="stretch")),
                      1, 2 if args.quick else 3) - tlm
         print(f"{label:<14}{t1 * 1e6:>16.2f}{t25 * 1e6:>14.2f}{t50 * 1e6:>14.2f}"
-              f"{tlm * 1e3:>8.2f}{tmc:>9.3f}{tst:>11.3f}")
+              f"{tm25 * 1e6:>11.2f}{tlm * 1e3:>8.2f}{tmc:>9.3f}{tst:>11.3f}")
     # per galaxy: the three fits + catcomb through the batch entry point
     n = args.galaxies
     gl = {"lsst": [], "euclid": []}

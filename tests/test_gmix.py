@@ -218,3 +218,68 @@ def test_vexp_accuracy():
     vexp(y, np.empty(x.size, np.int64), x.size)
     ref = np.exp(np.clip(x, -700, 700))
     assert np.all(np.abs(y / ref - 1) < 5e-16 * 4)
+
+
+@pytest.mark.parametrize("surveys", [[LSST], [EUCLID], [LSST, EUCLID]], ids=["lsst", "euclid", "joint"])
+@pytest.mark.parametrize("tol", [1e-6, 1e-3, 1e-1])
+def test_truncated_loglike_within_bound(surveys, tol):
+    """log_posterior(tol) differs from the exact one by <= tol (the proven bound of the
+    noise-scaled truncation, kernels docstring), for random parameters (incl. very elongated,
+    narrow, off-centre and faint ones) on noisy stamps with masked pixels; and it does
+    truncate (not identical for all)."""
+    rng = np.random.default_rng(11)
+    truth = np.array([0.03, -0.02, 0.2, 0.1, 0.25, 3.0])
+    stamps = random_stamps(rng, surveys, truth)
+    ss = StampSet([s[0] for s in stamps], [s[1] for s in stamps], [s[2] for s in stamps],
+                  [s[3] for s in stamps])
+    nw = 400
+    pars = np.column_stack([
+        rng.normal(0, 0.3, nw), rng.normal(0, 0.3, nw), rng.uniform(-0.7, 0.7, nw),
+        rng.uniform(-0.7, 0.7, nw), np.exp(rng.uniform(np.log(1e-3), np.log(5.0), nw)),
+        np.exp(rng.uniform(np.log(1e-2), np.log(100.0), nw)),
+    ])
+    pars[:20, 2] = 0.0
+    pars[:20, 3] = 0.97  # |rho| > RHO_MAX: row kernel
+    pars[20:30, 0] = 4.0  # centre outside the stamps
+    exact = ss.log_posterior(pars)
+    trunc = ss.log_posterior(pars, tol=tol)
+    fin = np.isfinite(exact)
+    assert np.array_equal(fin, np.isfinite(trunc))
+    d = np.abs(trunc[fin] - exact[fin])
+    assert np.all(d <= tol)
+    assert np.any(d > 0)
+    # the emcee entry point equals log_posterior(tol) bit for bit
+    assert np.array_equal(ss.log_prob_fn(tol)(pars[fin]), trunc[fin])
+
+
+def test_column_kernel_equals_row_kernel():
+    """The column-recurrence kernel (default) and the row kernel (fallback) agree to rounding."""
+    from shapecube.gmix.kernels import CHI2_CUT, _setup, _stamp_cols, _stamp_cross, _workspace
+
+    rng = np.random.default_rng(2)
+    truth = np.array([0.0, 0.0, 0.3, -0.2, 0.4, 5.0])
+    d, w, h, ps = random_stamps(rng, [EUCLID], truth)[0]
+    ss = StampSet([d], [w], [h], [ps])
+    g = ss.geoms[0]
+    ny, nx = int(g[0]), int(g[1])
+    nc = ss.pk.size
+    A, B, C, Syy, norm, q = (np.empty(nc) for _ in range(6))
+    buf, jlo, jhi, ex, bits = _workspace(ss.geoms, nc)
+    cut = np.full(nc, CHI2_CUT)
+    mb = np.zeros(nx * ny)
+    vv = [np.empty(nx) for _ in range(4)]
+    nfall = 0
+    for par in truth + rng.normal(0, 1, (30, 6)) * np.array([0.3, 0.3, 0.2, 0.2, 0.2, 1.0]):
+        par[4] = abs(par[4])
+        assert _setup(par[2], par[3], par[4], par[5], g[6], h, ss.pk, ss.fk, A, B, C, Syy, norm, q)
+        a = _stamp_cols(par[0], par[1], ss.data, ss.wts, 0, ny, nx, g[3], g[4], h, nc, A, B, C,
+                        Syy, norm, q, mb, *vv, np.empty(8 * nc), np.empty(8 * nc, np.int64),
+                        np.empty(4 * nc, np.int64), cut)
+        b = _stamp_cross(par[0], par[1], ss.data, ss.wts, 0, ny, nx, g[3], g[4], h, nc, A, B, C,
+                         Syy, norm, q, buf, jlo, jhi, ex, bits, cut)
+        assert not mb.any()  # the model buffer is left zeroed
+        if np.isnan(a):  # not applicable (|rho| > RHO_MAX): the row kernel is used instead
+            nfall += 1
+            continue
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-9)
+    assert nfall < 10

@@ -112,7 +112,7 @@ def test_reproduce_the_paper(tmp_path, monkeypatch):
 def test_scale_out(tmp_path, monkeypatch):
     nb = run_notebook("03-scale-out.ipynb", tmp_path, monkeypatch, SHAPECUBE_NB_GALAXIES=32,
                       SHAPECUBE_NB_CHUNK=8, SHAPECUBE_NB_CLI_GALAXIES=32, SHAPECUBE_NB_OUTDIR=tmp_path)
-    assert "4/4 chunks, 32/32 galaxies" in text(cell(nb, "cluster-write"))
+    assert "32/32" in text(cell(nb, "cluster-write"))  # the progress bar reached the end
     assert "'chunks_done': 4" in text(cell(nb, "status"))
     assert "SIGKILL" in text(cell(nb, "kill"))
     done = re.search(r"(\d+)/8 chunks done", text(cell(nb, "status-after-kill")))

@@ -478,7 +478,8 @@ def calibrate(
         data_vars,
         coords=_bin_coords(mag_edges, size_edges, methods),
         attrs={
-            "grid": grid,
+            "grid": grid if edges is None else "custom",
+            "grid_base": grid,
             "weights": weights,
             "sigma_sn": float(sigma_sn),
             "seed": int(seed),

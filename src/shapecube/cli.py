@@ -98,12 +98,10 @@ def _run_config(args) -> dict:
 
 
 def _client(scheduler: str, workers: int | None):
-    """A distributed Client for 'local' or an address; None for dask's local schedulers."""
+    """A distributed Client for 'local' or an address; the string itself for 'threads' and
+    'synchronous' (handled by ``to_store``)."""
     if scheduler in ("threads", "synchronous"):
-        import dask
-
-        dask.config.set(scheduler=scheduler)
-        return None
+        return scheduler
     from distributed import Client, LocalCluster
 
     if scheduler == "local":
@@ -133,7 +131,7 @@ def cmd_run(args) -> int:
     try:
         to_store(cube, args.store, scheduler=client, progress=not args.no_progress, verify=args.verify)
     finally:
-        if client is not None:
+        if not isinstance(client, str):
             cluster = getattr(client, "cluster", None)
             client.close()
             if cluster is not None and args.scheduler == "local":

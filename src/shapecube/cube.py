@@ -308,8 +308,8 @@ def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True, verify
     A new store is created from the lazy cube (metadata only); an existing store must be a
     shapecube store of the same run (same seed, galaxy count, simulation and fit configuration),
     else StoreError and nothing is touched. Only chunks not marked done are computed.
-    scheduler: None (threads of this process; dask's configured "synchronous" scheduler is
-    honoured), a ``distributed.Client`` or its address.
+    scheduler: "threads", "synchronous", "local" (a temporary process LocalCluster), a
+    ``distributed.Client`` or its address; None follows dask's configured scheduler.
     """
     path = Path(path)
     attrs = _store_attrs(ds)
@@ -358,8 +358,10 @@ def _run_chunks(ds: xr.Dataset, path: Path, pending: list, scheduler, progress: 
 
     Chunks are prepared just in time and submitted as earlier ones finish, so the client's
     memory and the scheduler's task count stay flat whatever the number of galaxies.
-    scheduler: None (threads of this process, or dask's configured "synchronous"), a
-    ``distributed.Client`` or a scheduler address.
+    scheduler: "threads" (this process), "synchronous", "local" (a temporary LocalCluster of
+    one single-threaded worker process per core: the fastest here, since emcee's Python loop
+    holds the GIL; see benchmarks/RESULTS.md), a ``distributed.Client`` or a scheduler address;
+    None follows dask's configured scheduler ("processes" -> "local"), else "threads".
     """
     import concurrent.futures as cf
 
@@ -373,12 +375,23 @@ def _run_chunks(ds: xr.Dataset, path: Path, pending: list, scheduler, progress: 
     def submit(pool, sl):
         return pool.submit(_write_chunk, _prepared_chunk(ds, sl), str(path), sl.start, sl.stop)
 
+    if scheduler is None:
+        scheduler = {"processes": "local", "synchronous": "synchronous", "sync": "synchronous",
+                     "single-threaded": "synchronous"}.get(dask.config.get("scheduler", None), "threads")
+    if scheduler == "local":
+        from distributed import Client, LocalCluster
+
+        with LocalCluster(n_workers=os.cpu_count() or 1, threads_per_worker=1, processes=True,
+                          dashboard_address=None, env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}) as cluster, \
+                Client(cluster) as client:
+            bar.close()
+            return _run_chunks(ds, path, pending, client, progress)
     client = None
-    if scheduler is not None:
+    if scheduler not in ("threads", "synchronous"):
         from distributed import Client
 
         client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
-    if client is None and dask.config.get("scheduler", None) in ("synchronous", "sync", "single-threaded"):
+    if scheduler == "synchronous":
         for sl in todo:
             bar.update(_write_chunk(_prepared_chunk(ds, sl), str(path), sl.start, sl.stop))
         bar.close()

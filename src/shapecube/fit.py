@@ -16,8 +16,11 @@ Per galaxy and fit (``fit_one``):
    best point is projected onto the support (flag FLAG_LM_AT_BOUND if it had to be moved). Its
    covariance is (J^T J)^-1 with J the central-difference Jacobian of all residuals (prior
    rows included) at the best point.
-3. MCMC: emcee.EnsembleSampler(nwalkers, 6, log_posterior, vectorize=True) — one numba call
-   per half-step for all walkers; walkers drawn from Normal(LM point, LM covariance) with the
+3. MCMC: emcee.EnsembleSampler(nwalkers, 6, log_prob, vectorize=True) — one numba call
+   per half-step for all walkers (``StampSet.log_prob_fn``: the log-posterior with the model
+   truncated at a noise-scaled level that provably changes the log-likelihood by at most
+   MCMC_LOGL_TOL = 1e-3, see ``gmix.kernels``; LM, s2n and ``log_posterior`` use the exact
+   model); walkers drawn from Normal(LM point, LM covariance) with the
    per-galaxy Generator ``galaxy_rng(master_seed, index, "mcmc:<method>[:<repeat>]")``, walkers
    outside the prior redrawn (up to 100 rounds, then a small ball); emcee's RandomState seeded
    from the same Generator, so results are bit-reproducible and independent of batching.
@@ -116,6 +119,11 @@ T_START_FLOOR_PIXELS = 2.0
 T_START_MAX = 100.0
 
 SAMPLERS = ("emcee", "stretch")
+
+#: bound on |log-likelihood - exact log-likelihood| of the model truncation used by the MCMC
+#: (``StampSet.log_posterior(tol)``, proof in ``gmix.kernels``): a change of at most
+#: exp(2 MCMC_LOGL_TOL) - 1 = 0.2% in any acceptance ratio, far below the Monte Carlo noise.
+MCMC_LOGL_TOL = 1e-3
 
 _OUTPUT_KEYS_F = ("e_err", "s2n", "T", "T_err", "F", "F_err", "acceptance")
 
@@ -449,13 +457,13 @@ def run_mcmc(ss: StampSet, centre, cov, rng: np.random.Generator, config: FitCon
         chain = np.empty((config.nsteps, config.nwalkers, 6))
         nacc = np.zeros(config.nwalkers, dtype=np.int64)
         stretch_run(p0, config.nburn, config.nsteps, config.stretch_a, uz, uj, ua, ss.data,
-                    ss.wts, ss.geoms, ss.pk, ss.fk, ss.prior, chain, nacc)
+                    ss.wts, ss.geoms, ss.pk, ss.fk, ss.prior, MCMC_LOGL_TOL, chain, nacc)
         return chain, nacc / config.nsteps
     import emcee
 
     seed = rng.integers(0, 2**32, size=8, dtype=np.uint64).astype(np.uint32)
-    sampler = emcee.EnsembleSampler(config.nwalkers, 6, ss.log_posterior, vectorize=True,
-                                    moves=emcee.moves.StretchMove(a=config.stretch_a))
+    sampler = emcee.EnsembleSampler(config.nwalkers, 6, ss.log_prob_fn(MCMC_LOGL_TOL),
+                                    vectorize=True, moves=emcee.moves.StretchMove(a=config.stretch_a))
     sampler.random_state = np.random.RandomState(seed).get_state()
     state = p0
     if config.nburn > 0:

@@ -3,24 +3,50 @@
 Stamps are passed packed: all pixels of all stamps of one fit in one flat float64 array
 (``data``, ``wts``), and one row of ``geoms`` per stamp:
 
-    geoms[s] = (ny, nx, offset, x0, y0, h, psf_var, sum_w_d2)
+    geoms[s] = (ny, nx, offset, x0, y0, h, psf_var, sum_w_d2, sum_w_absd, sum_w)
 
 (x0, y0) the sky position (arcsec) of pixel (0, 0), h the pixel scale, psf_var the per-axis PSF
-variance added to each component, sum_w_d2 = sum(w d^2) of the stamp (precomputed once).
+variance added to each component, sum_w_d2 = sum(w d^2), sum_w_absd = sum(w |d|), sum_w =
+sum(w) of the stamp (precomputed once).
 
 Speed (see benchmarks/RESULTS.md):
-* no exp per pixel: along a pixel row a Gaussian is a geometric recurrence,
-  g_{j+1} = g_j r_j, r_{j+1} = r_j q with q = exp(-A h^2) — two multiplies per pixel and
-  component, plus two exps per row and component to start it;
-* each component is evaluated only over the pixels of each row where its value exceeds
-  exp(-CHI2_CUT / 2) = 1e-16 of its own peak (ranges computed analytically from the row's
-  conditional Gaussian, so no underflow/overflow in the recurrence). The model value ignored
-  at any pixel is < 1e-16 of the sum of the component peaks, i.e. at the float64 rounding
-  level of the model itself; the chi^2 is written as sum(w d^2) + sum_{model>0} w m (m - 2 d),
-  so pixels where the model is negligible cost nothing;
+* no exp per pixel. Log-posterior (``_stamp_cols``, the default): over the bounding box of a
+  component's ellipse, row i+1 of the component is row i times S_j T_i, with S_j =
+  exp(-B h dx_j) per column and T_{i+1} = T_i exp(-C h^2): one vectorisable loop per box row,
+  v[:] *= S[:] T_i; model_row[:] += v[:] (two multiplies and an add per pixel and component,
+  4 pixels per AVX2 instruction); it starts on the centre row (row recurrence along it, below)
+  and runs down, then up. Components with |correlation| > RHO_MAX or A h^2, C h^2 > NARROW_MAX
+  (range safety, see ``_stamp_cols``) send their stamp to the row kernel (``_stamp_cross``):
+  along a pixel row a Gaussian is a geometric recurrence, g_{j+1} = g_j r_j, r_{j+1} = r_j q
+  with q = exp(-A h^2) — two multiplies per pixel and component, plus two exps per row and
+  component to start it (model images, residuals: always the row kernel);
+* exact mode (tol = 0): each component is evaluated where its value exceeds
+  exp(-CHI2_CUT / 2) = 1e-16 of its own peak (row kernel: ranges computed analytically from
+  the row's conditional Gaussian, so no underflow/overflow in the recurrence; column kernel:
+  the ellipse's bounding box, a superset). The model value ignored at any pixel is < 1e-16 of
+  the sum of the component peaks, i.e. at the float64 rounding level of the model itself; the
+  chi^2 is written as sum(w d^2) + sum_{model>0} w m (m - 2 d), so pixels where the model is
+  negligible cost nothing;
+* truncated mode (tol > 0, used by the MCMC, ``fit.MCMC_LOGL_TOL``): see "Truncation";
 * one kernel call evaluates a whole batch of parameter vectors (all emcee walkers of a
   half-step), priors included, so Python is entered once per half-step;
 * single-threaded (``nogil``): parallelism is over galaxies.
+
+Truncation (``logpost_batch(..., tol)``, ``_cuts``). Per stamp (tol_s = tol / n_stamps),
+K = number of components, M = sum_k norm_k (>= the model's maximum: every component is <=
+its peak norm_k), SW = sum w, SWD = sum w |d|; tau = min(tol_s / (2 K (SWD + M SW)),
+sqrt(tol_s / SW) / K). Component k is evaluated wherever norm_k exp(-chi^2/2) >= tau, i.e.
+chi^2 < cut_k = 2 ln(norm_k / tau) (capped at CHI2_CUT, the exact mode's level; no pixel at
+all if norm_k <= tau). Claim: |loglike_trunc - loglike_exact| <= tol_s per stamp, so <= tol
+in all. Proof: at every pixel p the dropped model delta_p = m_p - t_p (t the truncated model)
+is a sum over dropped components of values < tau each, so 0 <= delta_p < K tau, and
+0 <= t_p <= m_p <= M. With L(x) = -1/2 sum w (d - x)^2,
+  L(t) - L(m) = sum_p w_p delta_p (t_p - d_p) + 1/2 sum_p w_p delta_p^2,
+  |L(t) - L(m)| <= K tau (sum w |d| + M sum w) + 1/2 K^2 tau^2 sum w
+               <= tol_s / 2 + tol_s / 2.
+(Pixels dropped only by the CHI2_CUT cap belong to the exact model's own 1e-16 truncation.)
+Tested on noisy, masked stamps for random parameters (tests/test_gmix.py). The bound is
+conservative: measured differences at tol = 1e-3 are ~1e-8.
 fastmath omits 'nnan'/'ninf' so the prior's NaN/inf checks stay valid.
 """
 
@@ -35,7 +61,7 @@ __all__ = ["CHI2_CUT", "NGEOM", "logpost_batch", "render_flat", "residuals_flat"
 
 #: components are evaluated where chi^2 < CHI2_CUT, i.e. value > exp(-CHI2_CUT/2) ~ 1e-16 peak
 CHI2_CUT = 73.7
-NGEOM = 8
+NGEOM = 10
 
 _FM = {"nsz", "arcp", "contract", "afn", "reassoc"}
 _JIT = {"fastmath": _FM, "cache": True, "nogil": True}
@@ -111,10 +137,10 @@ def vexp(x, bits, n):
 
 
 @njit(**_JIT)
-def _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits):
+def _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits, cut):
     """For every (component k, row i): the pixel range [jlo, jhi] where the component exceeds
     the cut (jlo > jhi: none; the range is where the row's chi^2 = A (dx - dx*)^2 + dy^2/Syy
-    is < CHI2_CUT), and exp of the value at jlo and of the ratio to the next pixel, in
+    is < cut[k]), and exp of the value at jlo and of the ratio to the next pixel, in
     ex[2 (k ny + i)], ex[2 (k ny + i) + 1]. All loops branch-free (vectorisable)."""
     for k in range(ncomp):
         Ak = A[k]
@@ -122,17 +148,18 @@ def _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits)
         Ck = C[k]
         iS = 1.0 / Syy[k]
         iA = 1.0 / Ak
+        ck = cut[k]
         for i in range(ny):
             t = k * ny + i
             dy = y0 + i * h - c2
             my = dy * dy * iS
-            hw = math.sqrt(max(CHI2_CUT - my, 0.0) * iA)
+            hw = math.sqrt(max(ck - my, 0.0) * iA)
             xc = c1 - Bk * dy * iA
             flo = max(np.ceil((xc - hw - x0) / h), 0.0)
             fhi = min(np.floor((xc + hw - x0) / h), nx - 1.0)
             flo = min(flo, nx - 1.0)
             fhi = max(fhi, -1.0)
-            if my >= CHI2_CUT:
+            if not (my < ck):
                 fhi = -1.0
             jlo[t] = np.int64(flo)
             jhi[t] = np.int64(fhi)
@@ -203,9 +230,9 @@ def _accumulate_row(buf, lo, hi, v0, r0, q):
 
 @njit(**_JIT)
 def _stamp_cross(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q, buf,
-                 jlo, jhi, ex, bits):
+                 jlo, jhi, ex, bits, cut):
     """sum over the stamp of w m (m - 2 d) (chi^2 minus sum w d^2)."""
-    _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits)
+    _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits, cut)
     acc = 0.0
     for i in range(ny):
         ulo = nx
@@ -236,7 +263,7 @@ NEX_COL = 8
 
 @njit(**_JIT)
 def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q,
-                mbuf, v, w, S, Si, ex, bits, box):
+                mbuf, v, w, S, Si, ex, bits, box, cut):
     """Same quantity as ``_stamp_cross`` (sum over the stamp of w m (m - 2 d)), computed with
     SIMD-friendly column recurrences; returns NaN (and touches nothing) where not applicable.
 
@@ -268,9 +295,14 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
         if not (Bk * Bk <= RHO_MAX * RHO_MAX * Ak * Ck and Ak * h2 <= NARROW_MAX
                 and Ck * h2 <= NARROW_MAX):
             return np.nan
+        ck = cut[k]
+        if not (ck > 0.0):  # component below the truncation level everywhere
+            box[4 * k] = 1
+            box[4 * k + 1] = 0
+            continue
         idet = Ak * Ck - Bk * Bk
-        hx = math.sqrt(CHI2_CUT * Ck / idet)
-        hy = math.sqrt(CHI2_CUT * Syy[k])
+        hx = math.sqrt(ck * Ck / idet)
+        hy = math.sqrt(ck * Syy[k])
         fjlo = min(max(np.ceil((c1 - hx - x0) / h), 0.0), nx * 1.0)
         fjhi = max(min(np.floor((c1 + hx - x0) / h), nx - 1.0), -1.0)
         film = min(max(np.ceil((c2 - hy - y0) / h), 0.0), ny * 1.0)
@@ -305,111 +337,101 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
         ex[t + 7] = 0.0
     if uihi < 0:
         return 0.0
-    ic = int(min(max(np.floor((c2 - y0) / h + 0.5), 0.0), ny - 1.0))
-    for k in range(ncomp):  # the centre row lies in every non-empty box (nearest row to c2)
-        if box[4 * k] <= box[4 * k + 1] and not (box[4 * k] <= ic and ic <= box[4 * k + 1]):
-            return np.nan
     vexp(ex, bits, NEX_COL * ncomp)
-    # centre row: plain recurrence along it (start values of the column recurrences), and the
-    # column factors S_j, 1/S_j
     for k in range(ncomp):
-        if box[4 * k] > box[4 * k + 1]:
+        ilo = box[4 * k]
+        ihi = box[4 * k + 1]
+        if ilo > ihi:
             continue
-        nb = box[4 * k + 3] - box[4 * k + 2] + 1
+        jlo = box[4 * k + 2]
+        jhi = box[4 * k + 3]
+        nb = jhi - jlo + 1
         t = NEX_COL * k
+        c2i = (c2 - y0) / h + 0.5
+        ic = int(min(max(np.floor(c2i), ilo * 1.0), ihi * 1.0))
+        # centre row: plain two-multiply recurrence along the row; column factors
         val = norm[k] * ex[t]
         r = ex[t + 1]
         qk = q[k]
         sv = ex[t + 2]
         sr = ex[t + 3]
-        vk = v[k]
-        wk = w[k]
-        Sk = S[k]
-        for j in range(nb):
-            vk[j] = val
-            wk[j] = val
-            Sk[j] = sv
+        siv = 1.0 / sv
+        sir = 1.0 / sr
+        for j in range(nb):  # independent multiply chains (latency-bound, run in parallel)
+            v[j] = val
+            w[j] = val
+            S[j] = sv
+            Si[j] = siv
             val *= r
             r *= qk
             sv *= sr
-        Sik = Si[k]
+            siv *= sir
+        row = mbuf[ic * nx + jlo: ic * nx + jlo + nb]
         for j in range(nb):
-            Sik[j] = 1.0 / Sk[j]
-    rowb = mbuf
-    acc = 0.0
-    # rows ic, ic+1, ..., uihi (down), then ic-1, ..., uilo (up); each row's model is complete
-    # after its pass over the components, so it is reduced at once (row buffer stays in L1)
-    for i in range(ic, uihi + 1):
-        rlo = nx
-        rhi = -1
-        for k in range(ncomp):
-            if i > box[4 * k + 1] or box[4 * k] > box[4 * k + 1]:
-                continue
-            jlo = box[4 * k + 2]
-            nb = box[4 * k + 3] - jlo + 1
-            rlo = min(rlo, jlo)
-            rhi = max(rhi, jlo + nb - 1)
-            row = rowb[jlo: jlo + nb]
-            vk = v[k]
-            if i == ic:
-                for j in range(nb):
-                    row[j] += vk[j]
-            else:
-                t = NEX_COL * k
-                T = ex[t + 4]
-                Sk = S[k]
-                for j in range(nb):
-                    x = vk[j] * (Sk[j] * T)
-                    vk[j] = x
-                    row[j] += x
-                ex[t + 4] = T * ex[t + 5]
-        acc += _reduce_row(rowb, data, wts, off + i * nx, rlo, rhi)
-    for i in range(ic - 1, uilo - 1, -1):
-        rlo = nx
-        rhi = -1
-        for k in range(ncomp):
-            if i < box[4 * k] or box[4 * k] > box[4 * k + 1]:
-                continue
-            jlo = box[4 * k + 2]
-            nb = box[4 * k + 3] - jlo + 1
-            rlo = min(rlo, jlo)
-            rhi = max(rhi, jlo + nb - 1)
-            row = rowb[jlo: jlo + nb]
-            wk = w[k]
-            t = NEX_COL * k
-            U = ex[t + 6]
-            Sik = Si[k]
+            row[j] += v[j]
+        T = ex[t + 4]
+        qc = ex[t + 5]
+        # two rows per sweep over the columns (fewer loads/stores of v and S per pixel)
+        i = ic + 1
+        while i + 1 <= ihi:
+            T2 = T * qc
+            row = mbuf[i * nx + jlo: i * nx + jlo + nb]
+            row2 = mbuf[(i + 1) * nx + jlo: (i + 1) * nx + jlo + nb]
             for j in range(nb):
-                x = wk[j] * (Sik[j] * U)
-                wk[j] = x
+                sj = S[j]
+                x = v[j] * (sj * T)
+                y = x * (sj * T2)
+                v[j] = y
                 row[j] += x
-            ex[t + 6] = U * ex[t + 5]
-        acc += _reduce_row(rowb, data, wts, off + i * nx, rlo, rhi)
-    return acc
-
-
-@njit(**_JIT)
-def _reduce_row(rowb, data, wts, base, rlo, rhi):
-    """sum_j w m (m - 2 d) over rowb[rlo..rhi] (the model of one stamp row), zeroing rowb."""
-    if rhi < rlo:
-        return 0.0
-    n = rhi - rlo + 1
-    mrow = rowb[rlo: rlo + n]
-    drow = data[base + rlo: base + rlo + n]
-    wrow = wts[base + rlo: base + rlo + n]
+                row2[j] += y
+            T = T2 * qc
+            i += 2
+        if i <= ihi:
+            row = mbuf[i * nx + jlo: i * nx + jlo + nb]
+            for j in range(nb):
+                x = v[j] * (S[j] * T)
+                v[j] = x
+                row[j] += x
+        U = ex[t + 6]
+        i = ic - 1
+        while i - 1 >= ilo:
+            U2 = U * qc
+            row = mbuf[i * nx + jlo: i * nx + jlo + nb]
+            row2 = mbuf[(i - 1) * nx + jlo: (i - 1) * nx + jlo + nb]
+            for j in range(nb):
+                sj = Si[j]
+                x = w[j] * (sj * U)
+                y = x * (sj * U2)
+                w[j] = y
+                row[j] += x
+                row2[j] += y
+            U = U2 * qc
+            i -= 2
+        if i >= ilo:
+            row = mbuf[i * nx + jlo: i * nx + jlo + nb]
+            for j in range(nb):
+                x = w[j] * (Si[j] * U)
+                w[j] = x
+                row[j] += x
     acc = 0.0
-    for j in range(n):
-        m = mrow[j]
-        acc += wrow[j] * m * (m - 2.0 * drow[j])
-        mrow[j] = 0.0
+    n = ujhi - ujlo + 1
+    for i in range(uilo, uihi + 1):
+        b = i * nx + ujlo
+        mrow = mbuf[b: b + n]
+        drow = data[off + b: off + b + n]
+        wrow = wts[off + b: off + b + n]
+        for j in range(n):
+            m = mrow[j]
+            acc += wrow[j] * m * (m - 2.0 * drow[j])
+            mrow[j] = 0.0
     return acc
 
 
 @njit(**_JIT)
 def _render_stamp(c1, c2, out, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q,
-                  jlo, jhi, ex, bits):
+                  jlo, jhi, ex, bits, cut):
     """out[off + i*nx + j] += model (out must be zeroed by the caller)."""
-    _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits)
+    _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits, cut)
     for i in range(ny):
         row = out[off + i * nx: off + (i + 1) * nx]
         for k in range(ncomp):
@@ -432,7 +454,25 @@ def _workspace(geoms, ncomp):
 
 
 @njit(**_JIT)
-def logpost_batch(pars, data, wts, geoms, pk, fk, prior, out):
+def _cuts(tol, sum_w_absd, sum_w, ncomp, norm, cut):
+    """Per-component chi^2 cuts such that truncating the stamp's model changes its
+    log-likelihood by at most ``tol`` (proof in the module docstring, "Truncation"):
+    tau = min(tol / (2 K (sum w|d| + M sum w)), sqrt(tol / sum w) / K), M = sum_k norm_k,
+    K = ncomp; component k is kept where norm_k exp(-chi^2/2) >= tau, i.e.
+    chi^2 < 2 ln(norm_k / tau), capped at CHI2_CUT (the exact-model level); <= 0: dropped."""
+    M = 0.0
+    for k in range(ncomp):
+        M += norm[k]
+    tau = min(tol / (2.0 * ncomp * (sum_w_absd + M * sum_w)), math.sqrt(tol / sum_w) / ncomp)
+    for k in range(ncomp):
+        if norm[k] > tau:
+            cut[k] = min(CHI2_CUT, 2.0 * math.log(norm[k] / tau))
+        else:
+            cut[k] = 0.0
+
+
+@njit(**_JIT)
+def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
     """out[w] = log prior + log likelihood (up to a constant) for each row of ``pars`` (nw, 6).
 
     prior = (sigma_c, T_max, F_max): c1, c2 ~ Normal(0, sigma_c); (e1, e2) uniform in the open
@@ -450,14 +490,19 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, out):
     q = np.empty(ncomp)
     buf, jlo, jhi, ex, bits = _workspace(geoms, ncomp)
     maxnx = buf.size
-    mbuf = np.zeros(maxnx)
-    cv = np.empty((ncomp, maxnx))
-    cw = np.empty((ncomp, maxnx))
-    cS = np.empty((ncomp, maxnx))
-    cSi = np.empty((ncomp, maxnx))
+    maxpix = 1
+    for s in range(nst):
+        maxpix = max(maxpix, int(geoms[s, 0]) * int(geoms[s, 1]))
+    mbuf = np.zeros(maxpix)
+    cv = np.empty(maxnx)
+    cw = np.empty(maxnx)
+    cS = np.empty(maxnx)
+    cSi = np.empty(maxnx)
     cex = np.empty(NEX_COL * ncomp)
     cbits = np.empty(NEX_COL * ncomp, np.int64)
     box = np.empty(4 * ncomp, np.int64)
+    cut = np.full(ncomp, CHI2_CUT)
+    tol_s = tol / nst
     isc2 = 1.0 / (prior[0] * prior[0])
     tmax = prior[1]
     fmax = prior[2]
@@ -485,12 +530,15 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, out):
             if not _setup(e1, e2, T, F, geoms[s, 6], h, pk, fk, A, B, C, Syy, norm, q):
                 ok = False
                 break
+            if tol_s > 0.0:
+                _cuts(tol_s, geoms[s, 8], geoms[s, 9], ncomp, norm, cut)
             cr = _stamp_cols(c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,
-                             ncomp, A, B, C, Syy, norm, q, mbuf, cv, cw, cS, cSi, cex, cbits, box)
+                             ncomp, A, B, C, Syy, norm, q, mbuf, cv, cw, cS, cSi, cex, cbits, box,
+                             cut)
             if cr != cr:  # column kernel not applicable (very elongated / narrow component)
                 cr = _stamp_cross(
                     c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,
-                    ncomp, A, B, C, Syy, norm, q, buf, jlo, jhi, ex, bits,
+                    ncomp, A, B, C, Syy, norm, q, buf, jlo, jhi, ex, bits, cut,
                 )
             chi2 += geoms[s, 7] + cr
         out[iw] = lp - 0.5 * chi2 if ok else -np.inf
@@ -508,6 +556,7 @@ def render_flat(par, geoms, pk, fk, out):
     norm = np.empty(ncomp)
     q = np.empty(ncomp)
     buf, jlo, jhi, ex, bits = _workspace(geoms, ncomp)
+    cut = np.full(ncomp, CHI2_CUT)
     out[:] = 0.0
     for s in range(geoms.shape[0]):
         h = geoms[s, 5]
@@ -515,7 +564,7 @@ def render_flat(par, geoms, pk, fk, out):
             return False
         _render_stamp(
             par[0], par[1], out, int(geoms[s, 2]), int(geoms[s, 0]), int(geoms[s, 1]),
-            geoms[s, 3], geoms[s, 4], h, ncomp, A, B, C, Syy, norm, q, jlo, jhi, ex, bits,
+            geoms[s, 3], geoms[s, 4], h, ncomp, A, B, C, Syy, norm, q, jlo, jhi, ex, bits, cut,
         )
     return True
 
@@ -532,7 +581,8 @@ def residuals_flat(par, data, sqrtw, geoms, pk, fk, model, out):
 
 
 @njit(**_JIT)
-def stretch_run(p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prior, chain, nacc):
+def stretch_run(p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prior, tol, chain,
+                nacc):
     """Affine-invariant ensemble sampling with the stretch move of Goodman & Weare (2010,
     CAMCoS 5, 65), parallel red-blue version (their section 5; the move emcee uses by default),
     written from the paper, entirely in numba (no Python per step).
@@ -548,7 +598,7 @@ def stretch_run(p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prio
     half = nw // 2
     x = p0.copy()
     lp = np.empty(nw)
-    logpost_batch(x, data, wts, geoms, pk, fk, prior, lp)
+    logpost_batch(x, data, wts, geoms, pk, fk, prior, tol, lp)
     prop = np.empty((half, nd))
     lpp = np.empty(half)
     zs = np.empty(half)
@@ -565,7 +615,7 @@ def stretch_run(p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prio
                 zs[m] = z
                 for d in range(nd):
                     prop[m, d] = x[j, d] + z * (x[k, d] - x[j, d])
-            logpost_batch(prop, data, wts, geoms, pk, fk, prior, lpp)
+            logpost_batch(prop, data, wts, geoms, pk, fk, prior, tol, lpp)
             for m in range(half):
                 k = first + m
                 dl = (nd - 1.0) * math.log(zs[m]) + lpp[m] - lp[k]

@@ -44,6 +44,7 @@ class StampSet:
             self.geoms[s] = (
                 ny, nx, offs[s], pixel_coords(nx, h)[0], pixel_coords(ny, h)[0], h,
                 psf_variance(ps, h, pixel_response), float(np.sum(w * d * d)),
+                float(np.sum(w * np.abs(d))), float(np.sum(w)),
             )
         self.sqrtw = np.sqrt(self.wts)
         self.pixel_scales = [float(h) for h in pixel_scales]
@@ -57,12 +58,34 @@ class StampSet:
     def npix(self) -> int:
         return int(self.offsets[-1])
 
-    def log_posterior(self, pars) -> np.ndarray:
-        """(nw,) log-posterior (up to a constant) of a (nw, 6) batch of parameter vectors."""
+    def log_posterior(self, pars, tol: float = 0.0) -> np.ndarray:
+        """(nw,) log-posterior (up to a constant) of a (nw, 6) batch of parameter vectors.
+
+        tol = 0: the exact model (each component to 1e-16 of its peak). tol > 0: components
+        truncated where below a noise-scaled level, such that the log-likelihood (summed over
+        the stamps) differs from the tol = 0 one by at most tol (``kernels`` docstring)."""
         pars = np.ascontiguousarray(np.atleast_2d(pars), dtype=np.float64)
         out = np.empty(pars.shape[0])
-        logpost_batch(pars, self.data, self.wts, self.geoms, self.pk, self.fk, self.prior, out)
+        logpost_batch(pars, self.data, self.wts, self.geoms, self.pk, self.fk, self.prior,
+                      float(tol), out)
         return out
+
+    def log_prob_fn(self, tol: float = 0.0):
+        """The thin vectorised log-probability handed to emcee: f(x (nw, 6)) -> (nw,), equal to
+        ``log_posterior(x, tol)`` with the attribute look-ups and checks hoisted out (emcee
+        passes fresh C-contiguous float64 arrays)."""
+        data, wts, geoms, pk, fk, prior = self.data, self.wts, self.geoms, self.pk, self.fk, self.prior
+        tol = float(tol)
+        empty = np.empty
+        asc = np.ascontiguousarray
+
+        def log_prob(x):
+            x = asc(x, dtype=np.float64)
+            out = empty(x.shape[0])
+            logpost_batch(x, data, wts, geoms, pk, fk, prior, tol, out)
+            return out
+
+        return log_prob
 
     def log_prior(self, pars) -> np.ndarray:
         pars = np.atleast_2d(np.asarray(pars, dtype=np.float64))
