@@ -268,21 +268,22 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
     SIMD-friendly column recurrences; returns NaN (and touches nothing) where not applicable.
 
     Component k is evaluated over the bounding box (clipped to the stamp) of its ellipse
-    chi^2 < CHI2_CUT, i.e. |dx| <= sqrt(CHI2_CUT Sxx), |dy| <= sqrt(CHI2_CUT Syy): a superset
-    of the row kernel's pixels, so the dropped model is again < exp(-CHI2_CUT/2) of each
-    component's peak (the extra box pixels are simply evaluated). From row i to row i+1 the
-    exponent changes by -B h dx_j - C h (dy_i + h/2): the value of column j is multiplied by
-    S_j T_i with S_j = exp(-B h dx_j) (fixed per column) and T_i (T_{i+1} = T_i exp(-C h^2)),
-    so a whole box row is v[:] *= S[:] * T_i; mbuf_row[:] += v[:] (independent across j:
-    vectorised by LLVM). The recurrence starts on the box row nearest the centre (values from
-    the row recurrence along it) and runs down, then up (factors 1/S_j, 1/T_{i-1}).
+    chi^2 < cut[k] (CHI2_CUT in exact mode; see "Truncation"), i.e. |dx| <= sqrt(cut Sxx),
+    |dy| <= sqrt(cut Syy): a superset of the row kernel's pixels, so every dropped value is
+    again < norm_k exp(-cut[k]/2) (the extra box pixels are simply evaluated). From row i to
+    row i+1 the exponent changes by -B h dx_j - C h (dy_i + h/2): the value of column j is
+    multiplied by S_j T_i with S_j = exp(-B h dx_j) (fixed per column) and T_i
+    (T_{i+1} = T_i exp(-C h^2)), so a whole box row is v[:] *= S[:] * T_i; mbuf_row[:] += v[:]
+    (independent across j: vectorised by LLVM; two rows per sweep). The recurrence starts on
+    the box row nearest the centre (values from the row recurrence along it; the same row for
+    all components) and runs down, then up (factors 1/S_j, 1/T_{i-1}).
 
-    Range safety: in the box chi^2 <= 2 CHI2_CUT / (1 - |rho|) (box corners), rho the
-    component's correlation coefficient, so with |rho| <= RHO_MAX every box value is
+    Range safety (cut[k] <= CHI2_CUT): in the box chi^2 <= 2 cut / (1 - |rho|) (corners), rho
+    the component's correlation coefficient, so with |rho| <= RHO_MAX every box value is
     >= exp(-CHI2_CUT / (1 - RHO_MAX)) ~ 1e-214 of the peak (no underflow to 0 or denormals);
     the per-row/per-column factors are bounded by exp(sqrt(NARROW_MAX CHI2_CUT / (1 - rho^2)))
-    < 1e33 (no overflow). Rounding: <= ~2 multiplies per row step (<= ny steps): relative error
-    ~ 4 ny eps of the value (tested against the exact model)."""
+    < 1e51 (no overflow). Rounding: <= ~2 multiplies per row step (<= ny steps): relative error
+    ~ 4 ny eps of the value (tested against the exact model and the row kernel)."""
     h2 = h * h
     uilo = ny
     uihi = -1
