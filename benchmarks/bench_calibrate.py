@@ -10,9 +10,7 @@ memory (tracemalloc: numpy allocations of the call; ru_maxrss: the process high-
 from __future__ import annotations
 
 import argparse
-import platform
 import resource
-import subprocess
 import tempfile
 import time
 import tracemalloc
@@ -21,22 +19,12 @@ from pathlib import Path
 
 import numpy as np
 import xarray as xr
+from machine import cpu_model  # benchmarks/machine.py
 
 from shapecube import calibrate
 from shapecube.testing import synthetic_cube
 
 NEEDED = ["mag", "size", "g_true", "e_true", "e", "e_err", "fit_flags"]
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def measure(fn, repeat=2):

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import subprocess
 import time
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
@@ -18,6 +16,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import numpy as np
+from machine import cpu_model  # benchmarks/machine.py
 
 from shapecube.fit import (
     MCMC_LOGL_TOL,
@@ -32,17 +31,6 @@ from shapecube.gmix import model_image
 from shapecube.survey import EUCLID, LSST
 
 SURVEYS = {"lsst": LSST, "euclid": EUCLID}
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def make_galaxy(truth, rng, snr=20.0):
