@@ -16,7 +16,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import numpy as np
-from machine import cpu_model  # benchmarks/machine.py
+from machine import cpu_model, timeit  # benchmarks/machine.py
 
 from shapecube.fit import (
     MCMC_LOGL_TOL,
@@ -41,17 +41,6 @@ def make_galaxy(truth, rng, snr=20.0):
         ims[name] = m + rng.normal(0, sig, m.shape)
         wts[name] = np.full(m.shape, sig**-2)
     return ims, wts
-
-
-def timeit(fn, n, repeat=5):
-    """Best-of-``repeat`` CPU time (process_time: the machine is shared) per call."""
-    best = np.inf
-    for _ in range(repeat):
-        t0 = time.process_time()
-        for _ in range(n):
-            fn()
-        best = min(best, (time.process_time() - t0) / n)
-    return best
 
 
 def emcee_overhead(cfg):

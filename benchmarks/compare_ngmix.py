@@ -61,6 +61,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+from machine import timeit  # noqa: E402  (benchmarks/machine.py)
 
 from shapecube.fit import FitConfig, fit_one, lm_fit, log_posterior, make_stampset, start_point  # noqa: E402
 from shapecube.gmix import F_MAX, T_MAX, mixture_T_over_rhalf2, model_image  # noqa: E402
@@ -429,16 +430,6 @@ def mcmc_z(per_gal, q):
 
 
 # --- (d) timing -----------------------------------------------------------------------------------
-def timeit(fn, n, repeat=3):
-    best = np.inf
-    for _ in range(repeat):
-        t0 = time.process_time()
-        for _ in range(n):
-            fn()
-        best = min(best, (time.process_time() - t0) / n)
-    return best
-
-
 def time_loglike(ngmix, g, cfg):
     prior = ngmix_prior(ngmix)
     rng = np.random.default_rng(5)

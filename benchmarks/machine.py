@@ -2,6 +2,7 @@
 
 import platform
 import subprocess
+import time
 
 
 def cpu_model() -> str:
@@ -14,3 +15,14 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
+
+
+def timeit(fn, n, repeat=5):
+    """Best-of-``repeat`` CPU time (process_time: the machine may be shared) per call of fn."""
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.process_time()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.process_time() - t0) / n)
+    return best

@@ -145,6 +145,11 @@ def brute_force_logpost(pars, stamps, sigma_c):
     return np.array(out)
 
 
+def stampset_of(stamps):
+    """A StampSet of ``random_stamps``' (data, weight, psf, pixel) tuples."""
+    return StampSet(*(list(col) for col in zip(*stamps)))
+
+
 def random_stamps(rng, surveys, truth):
     stamps = []
     for s in surveys:
@@ -163,8 +168,7 @@ def test_batched_logpost_equals_brute_force(surveys):
     rng = np.random.default_rng(3)
     truth = np.array([0.03, -0.02, 0.2, 0.1, 0.25, 3.0])
     stamps = random_stamps(rng, surveys, truth)
-    ss = StampSet([s[0] for s in stamps], [s[1] for s in stamps], [s[2] for s in stamps],
-                  [s[3] for s in stamps])
+    ss = stampset_of(stamps)
     nw = 50
     pars = truth + rng.normal(0, 1, (nw, 6)) * np.array([0.1, 0.1, 0.2, 0.2, 0.1, 0.5])
     pars[0, 4] = 0.0  # T = 0 (point source) is inside the prior
@@ -230,8 +234,7 @@ def test_truncated_loglike_within_bound(surveys, tol):
     rng = np.random.default_rng(11)
     truth = np.array([0.03, -0.02, 0.2, 0.1, 0.25, 3.0])
     stamps = random_stamps(rng, surveys, truth)
-    ss = StampSet([s[0] for s in stamps], [s[1] for s in stamps], [s[2] for s in stamps],
-                  [s[3] for s in stamps])
+    ss = stampset_of(stamps)
     nw = 400
     pars = np.column_stack([
         rng.normal(0, 0.3, nw), rng.normal(0, 0.3, nw), rng.uniform(-0.7, 0.7, nw),
