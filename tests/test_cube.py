@@ -184,9 +184,10 @@ def test_corrupted_chunk_detected_and_repaired(tmp_path, reference_store):
     victim = path / "image_lsst" / "c" / "2" / "0" / "0"
     assert victim.exists()
     victim.unlink()
-    assert verify_store(path) == [8]
+    damage = verify_store(path)
+    assert [(d.variable, d.start, d.stop, d.problem) for d in damage] == [("image_lsst", 8, 12, "chunk missing")]
     r = _cli("status", str(path), "--verify")
-    assert r.returncode == 4 and "corrupted" in r.stdout
+    assert r.returncode == 4 and "image_lsst: galaxies 8-11: chunk missing" in r.stdout
     r = _cli(*RUN_ARGS, "--scheduler", "synchronous", "--store", str(path), "--verify")
     assert r.returncode == 0, r.stderr
     assert verify_store(path) == []
@@ -210,7 +211,7 @@ def test_shipped_chunk_does_not_grow_with_the_run():
     number of galaxies (memory and traffic stay flat at survey scale)."""
     import cloudpickle
 
-    from shapecube.cube import _prepared_chunk
+    from shapecube.execute import prepared_chunk as _prepared_chunk
 
     sizes = []
     for n in (1024, 65536):

@@ -60,6 +60,7 @@ import numpy as np
 import xarray as xr
 from numba import njit, prange
 
+from .completeness import PARTIAL_ATTR, finished_only
 from .errors import ConfigError, CubeError
 
 __all__ = [
@@ -401,6 +402,7 @@ def calibrate(
     methods=None,
     edges=None,
     residuals: str = "observed",
+    partial: bool = False,
 ) -> xr.Dataset:
     """Shear calibration of a cube: m, c and the robust error delta_e per cell and method.
 
@@ -411,6 +413,8 @@ def calibrate(
     ``e_err``) or ``"robust"`` (Delta_e = ``delta_e``, see :func:`with_delta_e`).
     edges: optional ``(mag_edges, size_edges)`` (mag, arcsec) replacing the grid's edges.
     residuals: ``"observed"`` (default: delta_e = std(eta)) or ``"calibrated"`` (std(eta)/|1+m|).
+    partial: a cube from an unfinished store (pending galaxies) is refused unless True; then the
+    finished galaxies only are used and ``attrs["partial"]`` says so.
 
     Returns a Dataset over (mag_bin, size_bin, method) with m, m_err, c, c_err, mc_cov,
     delta_e, delta_e_direct, n_galaxies, n_excluded, n_shear_bins_used; numeric bin midpoints
@@ -422,6 +426,7 @@ def calibrate(
         raise ConfigError(f"weights must be 'fitter' or 'robust', not {weights!r}")
     err_name = "e_err" if weights == "fitter" else "delta_e"
     _require(ds, ["e", err_name, "mag", "size", "g_true", "e_true"])
+    ds = finished_only(ds, partial, "calibrate()")
     if methods is None:
         methods = [str(v) for v in ds["method"].values]
     methods = list(methods)
@@ -489,6 +494,7 @@ def calibrate(
             "n_galaxies_total": int(mag.size),
             "n_galaxies_outside_grid": int(mag.size - n_inside),
             "shapecube_version": __version__,
+            **({PARTIAL_ATTR: ds.attrs[PARTIAL_ATTR]} if PARTIAL_ATTR in ds.attrs else {}),
         },
     )
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -36,6 +35,16 @@ def _nonneg_int(text: str) -> int:
     return value
 
 
+def _scheduler(text: str) -> str:
+    from shapecube.errors import ConfigError
+    from shapecube.execute import validate_scheduler
+
+    try:
+        return validate_scheduler(text)
+    except ConfigError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="shapecube",
@@ -60,18 +69,22 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--sampler", choices=["emcee", "stretch"], default="emcee",
                      help="MCMC sampler: emcee's EnsembleSampler (the paper's; default) or shapecube's numba "
                      "implementation of the same stretch move (faster; statistically equivalent, not bit-equal)")
-    run.add_argument("--scheduler", default="local",
+    run.add_argument("--scheduler", default="local", type=_scheduler,
                      help="'local' (a LocalCluster of one single-threaded worker process per core; default), "
                      "'threads', 'synchronous', or the address of a running dask scheduler (tcp://host:8786)")
     run.add_argument("--workers", type=_positive_int, help="worker processes of the local cluster (default: cores)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--verify", action="store_true",
-                     help="before resuming, re-read every finished chunk and recompute corrupted ones")
+                     help="before resuming, rebuild unreadable variable metadata from the run's definition, check "
+                     "every variable of every finished chunk (checksums, presence, finite values) and recompute "
+                     "exactly the damaged chunks")
 
     status = sub.add_parser("status", help="progress of a store: chunks done, rate, time left",
                             description="Chunks done / total, galaxies per hour so far and the estimated time left.")
     status.add_argument("path", type=Path)
-    status.add_argument("--verify", action="store_true", help="re-read every finished chunk and report corrupted ones")
+    status.add_argument("--verify", action="store_true",
+                        help="check every variable of every finished chunk (checksum, presence, finite values where "
+                        "the fit is good) and list each damaged chunk by variable and galaxy range (exit 4)")
 
     report = sub.add_parser("report", help="the paper's figures and the headline table from a store",
                             description="Write fig1..fig6 (PNG) and report.md (summary table) for a finished store.")
@@ -83,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--gelman-rubin", nargs=2, type=_positive_int, metavar=("GALAXIES", "REPEATS"),
                         help="also refit the first GALAXIES galaxies REPEATS times from different walker starts "
                         "(the run's chain settings) and report Gelman-Rubin R (paper: 1024 x 32)")
+    report.add_argument("--partial", action="store_true",
+                        help="report on the finished galaxies of an unfinished store (refused otherwise); the report "
+                        "says so in its first line and its table")
     return ap
 
 
@@ -97,67 +113,64 @@ def _run_config(args) -> dict:
     }
 
 
-def _client(scheduler: str, workers: int | None):
-    """A distributed Client for 'local' or an address; the string itself for 'threads' and
-    'synchronous' (handled by ``to_store``)."""
-    if scheduler in ("threads", "synchronous"):
-        return scheduler
-    from distributed import Client, LocalCluster
-
-    if scheduler == "local":
-        n = workers or os.cpu_count() or 1
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                               env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"})
-        return Client(cluster)
-    return Client(scheduler)
-
-
 def cmd_run(args) -> int:
     import shapecube as sc
-    from shapecube.cube import check_store, store_status, to_store
+    from shapecube.cube import _image_pixels, check_store, open_cube, to_store
+    from shapecube.execute import SCHEDULERS, connect
+    from shapecube.simulate import CLIENT_BYTES_PER_GALAXY, check_memory
+    from shapecube.store import check_unlocked, estimate_store_bytes, store_status
+    from shapecube.summary import quick_summary
 
     cfg = _run_config(args)
-    cube = sc.simulate(n_galaxies=cfg["galaxies"], seed=args.seed, chunk=min(cfg["chunk"], cfg["galaxies"]))
+    n = cfg["galaxies"]
+    check_memory(n)  # before anything is allocated
+    cube = sc.simulate(n_galaxies=n, seed=args.seed, chunk=min(cfg["chunk"], n))
     cube = cube.shapecube.fit(config=sc.FitConfig(nwalkers=cfg["walkers"], nburn=cfg["burn"], nsteps=cfg["steps"],
                                                   thin=min(10, cfg["steps"]), sampler=args.sampler))
-    print(f"shapecube run: {cfg['galaxies']} galaxies in chunks of {cfg['chunk']}, "
-          f"{cfg['walkers']} walkers x ({cfg['burn']} + {cfg['steps']}) steps, seed {args.seed} -> {args.store}")
+    disk = estimate_store_bytes(_image_pixels(cube), n)
+    print(f"shapecube run: {n:,} galaxies in chunks of {cfg['chunk']}, "
+          f"{cfg['walkers']} walkers x ({cfg['burn']} + {cfg['steps']}) steps, seed {args.seed} -> {args.store}\n"
+          f"estimate: at most {disk / n / 1024:.0f} KiB per galaxy on disk ({disk / 2**30:,.2f} GiB in all, about half "
+          f"of it after compression), {CLIENT_BYTES_PER_GALAXY * n / 2**20:,.0f} MiB of memory here", flush=True)
     state = check_store(cube, args.store)  # refuse before starting any worker
+    check_unlocked(args.store)
     if state == "resume":
         st = store_status(args.store)
         print(f"resuming: {st['chunks_done']}/{st['chunks_total']} chunks already done")
-    client = _client(args.scheduler, args.workers)
+    scheduler = args.scheduler
+    client = None
+    if scheduler not in SCHEDULERS:
+        client = scheduler = connect(scheduler)  # reachable before any work
     t0 = time.time()
     try:
-        to_store(cube, args.store, scheduler=client, progress=not args.no_progress, verify=args.verify)
+        to_store(cube, args.store, scheduler=scheduler, progress=not args.no_progress, verify=args.verify,
+                 workers=args.workers)
     finally:
-        if not isinstance(client, str):
-            cluster = getattr(client, "cluster", None)
+        if client is not None:
             client.close()
-            if cluster is not None and args.scheduler == "local":
-                cluster.close()
     st = store_status(args.store)
     print(f"done: {st['chunks_done']}/{st['chunks_total']} chunks, {st['galaxies_done']} galaxies, "
           f"{time.time() - t0:.1f} s this session")
-    from shapecube.cube import open_cube
-    from shapecube.summary import quick_summary
-
     print(quick_summary(open_cube(args.store)))
     return 0
 
 
 def cmd_status(args) -> int:
-    from shapecube.cube import store_status, verify_store
+    from shapecube.store import damaged_chunks, store_status, verify_store
 
     st = store_status(args.path)
     if args.verify:
-        bad = verify_store(args.path)
-        if bad:
-            print(f"{args.path}: {len(bad)} finished chunk(s) are corrupted or incomplete, starting at galaxies "
-                  f"{', '.join(map(str, bad[:20]))}{' ...' if len(bad) > 20 else ''}; "
-                  "`shapecube run --verify` with the same arguments recomputes them")
+        damage = verify_store(args.path)
+        if damage:
+            ranges = damaged_chunks(damage)
+            print(f"{args.path}: {len(ranges)} finished chunk(s) are damaged ({len(damage)} variable chunk(s)):")
+            for d in damage[:50]:
+                print(f"  {d}")
+            if len(damage) > 50:
+                print(f"  ... and {len(damage) - 50} more")
+            print("`shapecube run --verify` with the run's arguments recomputes exactly these chunks")
             return 4
-        print(f"{args.path}: every finished chunk verified")
+        print(f"{args.path}: every variable of every finished chunk verified (checksums, presence, finite values)")
     print(f"{st['path']}: {st['chunks_done']}/{st['chunks_total']} chunks done "
           f"({st['galaxies_done']}/{st['galaxies_total']} galaxies, chunk {st['chunk']})")
     rate = st.get("galaxies_per_hour")
@@ -170,11 +183,23 @@ def cmd_status(args) -> int:
 
 
 def cmd_report(args) -> int:
+    from shapecube.completeness import PARTIAL_ATTR, finished_only
     from shapecube.cube import open_cube, store_status
+    from shapecube.errors import StoreError
     from shapecube.report import write_report
+    from shapecube.store import verify_store
 
     out = args.out or args.path.with_name(args.path.stem + "_report")
     cube = open_cube(args.path)
+    cube = finished_only(cube, args.partial, "shapecube report")
+    used = ["mag", "size", "e_true", "g_true", "e", "e_err", "s2n", "fit_flags", "T", "F", "status"]
+    damage = verify_store(args.path, variables=used)
+    if damage:
+        raise StoreError(f"{args.path}: {len(damage)} chunk(s) of the variables the report reads are damaged "
+                         f"(first: {damage[0]}); `shapecube status --verify` lists them and `shapecube run --verify` "
+                         "recomputes them")
+    if PARTIAL_ATTR in cube.attrs:
+        print(cube.attrs[PARTIAL_ATTR])
     gr = None
     if args.gelman_rubin:
         from shapecube.fit import FitConfig
@@ -189,7 +214,7 @@ def cmd_report(args) -> int:
         print(note)
     path = write_report(cube, out, cal=cal, cal_acc=cal_acc, gr=gr)
     st = store_status(args.path)
-    secs = _compute_seconds(args.path)
+    secs = st["compute_seconds"]
     with open(path, "a") as fh:
         fh.write("\n## Cost\n\n")
         fh.write(f"{st['galaxies_done']:,} of {st['galaxies_total']:,} galaxies done; compute {secs / 3600:.2f} "
@@ -204,19 +229,6 @@ def cmd_report(args) -> int:
 
 #: galaxies per cell below which the report coarsens the grids (20 shear bins x ~10 galaxies)
 MIN_PER_CELL = 200
-
-
-def _compute_seconds(path) -> float:
-    """Worker seconds spent on the store's finished chunks (each chunk counted once)."""
-    import numpy as np
-    import zarr
-
-    group = zarr.open_group(str(path), mode="r")
-    status = np.asarray(group["status"][:]).astype(bool)
-    chunk = int(group.attrs["chunk"])
-    secs = np.asarray(group["compute_seconds"][:])
-    firsts = [s for s in range(0, status.size, chunk) if status[s]]
-    return float(np.nansum(secs[firsts]))
 
 
 def _grids_for(cube, precision_grid=None):
@@ -257,6 +269,9 @@ def main(argv=None) -> int:
     try:
         return {"run": cmd_run, "status": cmd_status, "report": cmd_report}[args.command](args)
     except ShapecubeError as err:
+        print(f"shapecube {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # the environment (permissions, disk full...), not a bug: one line
         print(f"shapecube {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

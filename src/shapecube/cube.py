@@ -20,11 +20,11 @@ from .errors import ConfigError, CubeError, StoreError
 __all__ = ["METHODS", "FIT_VARIABLES", "fit_cube", "fit_block", "to_store", "open_cube", "store_status",
            "verify_store", "check_store"]
 
+from .store import STORE_FORMAT, STORE_MARKER, store_status, verify_store  # noqa: E402  (public here too)
+
 METHODS = ("lsst", "euclid", "catcomb", "jointpix")
 #: object dtype: Zarr v3 stores it as variable-length UTF-8 (fixed-width strings have no v3 spec)
 _METHOD_COORD = np.array(METHODS, dtype=object)
-STORE_MARKER = "shapecube_store"
-STORE_FORMAT = 1
 
 #: name -> (dims after galaxy, dtype, units, long_name)
 FIT_VARIABLES = {
@@ -123,171 +123,17 @@ def _run_identity(attrs: dict) -> dict:
     return {k: attrs.get(k) for k in _RUN_KEYS}
 
 
-def _open_group(path: Path):
-    import zarr
-
-    try:
-        return zarr.open_group(str(path), mode="r")
-    except Exception as err:  # zarr raises several types for "not a group"
-        raise StoreError(f"{path} exists but is not a Zarr store ({type(err).__name__}: {err})") from err
-
-
-def _check_shapecube_store(path: Path):
-    if path.is_file():
-        raise StoreError(f"{path} is a file, not a shapecube Zarr store")
-    group = _open_group(path)
-    attrs = dict(group.attrs)
-    if attrs.get(STORE_MARKER) != STORE_FORMAT:
-        raise StoreError(f"{path} is a Zarr store, but not one written by shapecube (no '{STORE_MARKER}' attribute)")
-    if "status" not in group:
-        raise StoreError(f"{path}: the shapecube store lacks its 'status' array (corrupted or partial creation)")
-    return group, attrs
-
-
-def store_status(path) -> dict:
-    """Progress of a store: chunks done/total, galaxies done/total, timing so far."""
-    path = Path(path)
-    if not path.exists():
-        raise StoreError(f"{path} does not exist")
-    group, attrs = _check_shapecube_store(path)
-    status = np.asarray(group["status"][:])
-    chunk = int(attrs["chunk"])
-    n = status.size
-    starts = np.arange(0, n, chunk)
-    done_chunks = int(sum(bool(status[s]) and status[s : s + chunk].all() for s in starts))
-    done = status.astype(bool)
-    out = {"path": str(path), "chunks_done": done_chunks, "chunks_total": len(starts), "galaxies_done": int(done.sum()),
-           "galaxies_total": int(n), "chunk": chunk, "attrs": attrs, "galaxies_per_hour": None,
-           "galaxies_per_core_hour": None}
-    if done.any() and "done_at" in group:
-        # one entry per done chunk (every galaxy of a chunk carries the chunk's numbers)
-        firsts = np.array([s for s in starts if done[s]])
-        done_at = np.asarray(group["done_at"][:])[firsts]
-        secs = np.asarray(group["compute_seconds"][:])[firsts]
-        span = done_at.max() - (done_at - secs).min()
-        if span > 0:
-            out["galaxies_per_hour"] = 3600.0 * done.sum() / span
-        if secs.sum() > 0:
-            out["galaxies_per_core_hour"] = 3600.0 * done.sum() / secs.sum()
-    return out
-
-
-def _chunk_slices(n: int, chunk: int):
-    return [slice(s, min(s + chunk, n)) for s in range(0, n, chunk)]
-
-
-class _LazyChunk:
-    """Hides a lazy chunk from dask's argument traversal, so the task itself computes it
-    (synchronously, one chunk in memory per task) and can time it."""
-
-    def __init__(self, ds: xr.Dataset):
-        self.ds = ds
-
-
-def _write_chunk(lazy: _LazyChunk, path: str, start: int, stop: int) -> int:
-    """Compute one chunk, write its variables into its region, then mark its galaxies done."""
-    import time
-
-    t0 = time.time()
-    block = lazy.ds.compute(scheduler="synchronous")
-    region = {"galaxy": slice(start, stop)}
-    data = block.drop_vars([v for v in block.coords if v != "galaxy"] + ["status", "done_at", "compute_seconds"],
-                           errors="ignore")
-    data = data.drop_vars("galaxy")
-    for v in data.variables.values():
-        v.encoding = {}
-    data.to_zarr(path, region=region, mode="r+", zarr_format=3, consolidated=False)
-    n = stop - start
-    now = time.time()
-    status = xr.Dataset({
-        "compute_seconds": ("galaxy", np.full(n, now - t0, dtype=np.float64)),
-        "done_at": ("galaxy", np.full(n, now, dtype=np.float64)),
-    })
-    status.to_zarr(path, region=region, mode="r+", zarr_format=3, consolidated=False)
-    # the status flag goes last: a chunk killed part-way stays pending and is recomputed
-    xr.Dataset({"status": ("galaxy", np.ones(n, dtype=np.uint8))}).to_zarr(
-        path, region=region, mode="r+", zarr_format=3, consolidated=False)
-    return n
-
-
 def _encoding(ds: xr.Dataset, chunk: int) -> dict:
+    """Every variable (coordinates included) compressed and checksummed; per-galaxy variables
+    chunked along galaxy only."""
+    from .store import compressors
+
     enc = {}
-    for name, var in ds.data_vars.items():
-        if "galaxy" in var.dims:
-            chunks = tuple(chunk if d == "galaxy" else var.sizes[d] for d in var.dims)
-            enc[name] = {"chunks": chunks}
+    for name, var in ds.variables.items():
+        enc[name] = {"compressors": compressors()}
+        if "galaxy" in var.dims and name != "galaxy":
+            enc[name]["chunks"] = tuple(chunk if d == "galaxy" else var.sizes[d] for d in var.dims)
     return enc
-
-
-def _check_writable(directory: Path, what: str):
-    """Refuse early, with a clear message, where a write would fail part-way."""
-    probe = directory / f".shapecube-write-probe-{os.getpid()}"
-    try:
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as err:
-        raise StoreError(f"{what}: {directory} is not writable ({err.strerror or err})") from err
-
-
-def verify_store(path) -> list[int]:
-    """Check every chunk marked done: each variable's chunk exists and decodes, and the
-    stamps and truth are finite. Returns the start indices of the bad chunks (empty: healthy)."""
-    import zarr
-
-    path = Path(path)
-    group, attrs = _check_shapecube_store(path)
-    chunk = int(attrs["chunk"])
-    status = np.asarray(group["status"][:])
-    n = status.size
-    bad = []
-    names = [k for k, a in group.arrays() if k not in ("status",) and a.ndim >= 1 and a.shape[0] == n
-             and k not in ("galaxy",)]
-    must_be_finite = set(STAMP_VARIABLES) | {"mag", "size", "e_true", "g_true", "e_lensed"}
-    for start in range(0, n, chunk):
-        if not status[start]:
-            continue
-        k = start // chunk
-        for name in names:
-            arr = group[name]
-            key = "/".join(["c", str(k)] + ["0"] * (arr.ndim - 1))
-            # zarr skips chunks equal to the fill value (all-zero flags...): only the stamps
-            # and the truth are sure to have a chunk file
-            if name in must_be_finite and not (path / name / key).exists():
-                bad.append(start)
-                break
-            try:
-                block = np.asarray(arr[start : start + chunk])
-            except Exception:  # undecodable chunk
-                bad.append(start)
-                break
-            if name in must_be_finite and not np.isfinite(block).all():
-                bad.append(start)
-                break
-    del zarr
-    return bad
-
-
-def check_store(ds: xr.Dataset, path) -> str:
-    """Pre-flight of ``to_store`` without side effects: "new" (would be created), "resume" (a
-    store of this same run) or a StoreError saying why the path cannot take this cube."""
-    path = Path(path)
-    attrs = _store_attrs(ds)
-    if not path.exists():
-        if not path.parent.exists():
-            raise StoreError(f"cannot create {path}: folder {path.parent} does not exist")
-        _check_writable(path.parent, f"cannot create {path}")
-        return "new"
-    group, stored = _check_shapecube_store(path)
-    mine, theirs = _run_identity(attrs), _run_identity(stored)
-    diff = [k for k in _RUN_KEYS if mine[k] != theirs[k]] + (["chunk"] if stored.get("chunk") != attrs["chunk"] else [])
-    if diff:
-        raise StoreError(f"{path} holds a different run (differs in: {', '.join(diff)}); refusing to "
-                         "overwrite it. Use the same arguments to resume, or another --store path.")
-    missing = [v for v in ds.data_vars if v not in group]
-    if missing:
-        raise StoreError(f"{path} lacks variable(s) {', '.join(missing)} of this cube (written by another step?)")
-    _check_writable(path, f"cannot resume {path}")
-    return "resume"
 
 
 def _store_attrs(ds: xr.Dataset) -> dict:
@@ -302,140 +148,127 @@ def _store_attrs(ds: xr.Dataset) -> dict:
     return attrs
 
 
-def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True, verify: bool = False) -> Path:
+def _template(ds: xr.Dataset) -> xr.Dataset:
+    """The cube plus its bookkeeping variables, with the store's attributes: what creates it."""
+    n = ds.sizes["galaxy"]
+    template = ds.copy()
+    template["status"] = xr.DataArray(
+        np.zeros(n, dtype=np.uint8), dims="galaxy",
+        attrs={"long_name": "chunk write status", "units": "1", "flag_values": [0, 1], "flag_meanings": "pending done"})
+    template["compute_seconds"] = xr.DataArray(np.full(n, np.nan), dims="galaxy", attrs={
+        "long_name": "wall time to compute and write this galaxy's chunk", "units": "s"})
+    template["done_at"] = xr.DataArray(np.full(n, np.nan), dims="galaxy", attrs={
+        "long_name": "time this galaxy's chunk was written (Unix epoch)", "units": "s"})
+    attrs = _store_attrs(ds)
+    attrs["shapecube_variables"] = sorted(template.variables)
+    template.attrs = attrs
+    return template
+
+
+def _image_pixels(ds: xr.Dataset) -> int:
+    return sum(int(np.prod(ds[v].shape[1:])) for v in ("image_lsst", "image_euclid") if v in ds)
+
+
+def _free_bytes(directory: Path) -> int:
+    st = os.statvfs(directory)
+    return st.f_bavail * st.f_frsize
+
+
+def check_store(ds: xr.Dataset, path) -> str:
+    """Pre-flight of ``to_store`` without side effects: "new" (would be created), "resume" (a
+    store of this same run) or a StoreError saying why the path cannot take this cube (foreign,
+    damaged metadata, another run, not writable, not enough disk)."""
+    from .store import check_shapecube_store, check_store_writable, check_writable, estimate_store_bytes
+
+    path = Path(path)
+    attrs = _store_attrs(ds)
+    if not path.exists():
+        if path.is_symlink():
+            raise StoreError(f"cannot create {path}: it is a broken symbolic link")
+        if not path.parent.exists():
+            raise StoreError(f"cannot create {path}: folder {path.parent} does not exist")
+        check_writable(path.parent, f"cannot create {path}")
+        need = estimate_store_bytes(_image_pixels(ds), ds.sizes["galaxy"])
+        free = _free_bytes(path.parent)
+        if need > free:
+            raise StoreError(f"cannot create {path}: {ds.sizes['galaxy']:,} galaxies need up to {need / 2**30:,.1f} GiB "
+                             f"(about {need / ds.sizes['galaxy'] / 1024:.0f} KiB per galaxy before compression), "
+                             f"but only {free / 2**30:,.1f} GiB are free there")
+        return "new"
+    group, stored, arrays = check_shapecube_store(path, arrays=False)
+    mine, theirs = _run_identity(attrs), _run_identity(stored)
+    diff = [k for k in _RUN_KEYS if mine[k] != theirs[k]] + (["chunk"] if stored.get("chunk") != attrs["chunk"] else [])
+    if diff:
+        raise StoreError(f"{path} holds a different run (differs in: {', '.join(diff)}); refusing to "
+                         "overwrite it. Use the same arguments to resume, or another --store path.")
+    if stored.get(STORE_MARKER) != STORE_FORMAT:
+        raise StoreError(f"{path} was written by an older shapecube (store format {stored.get(STORE_MARKER)}, without "
+                         f"checksums); it can be read, but a run resumes only stores of format {STORE_FORMAT}: "
+                         "use another --store path")
+    names = stored.get("shapecube_variables") or []
+    missing = [v for v in list(ds.variables) + ["status"] if v not in names]
+    if missing:
+        raise StoreError(f"{path} lacks variable(s) {', '.join(missing)} of this cube (written by another step?)")
+    check_store_writable(path, names)
+    return "resume"
+
+
+def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True, verify: bool = False,
+             workers: int | None = None) -> Path:
     """Write the lazy cube to a Zarr v3 store chunk by chunk; resume an interrupted run.
 
-    A new store is created from the lazy cube (metadata only); an existing store must be a
-    shapecube store of the same run (same seed, galaxy count, simulation and fit configuration),
-    else StoreError and nothing is touched. Only chunks not marked done are computed.
+    A new store is created atomically from the lazy cube (metadata only); an existing store must
+    be a shapecube store of the same run (same seed, galaxy count, simulation and fit
+    configuration), else StoreError and nothing is touched. Only chunks not marked done are
+    computed. The run holds the store's writer lock throughout (a second writer is refused).
+    verify: first rebuild unreadable variable metadata from the run's definition, check every
+    finished chunk (``verify_store``) and recompute exactly the damaged ones.
     scheduler: "threads", "synchronous", "local" (a temporary process LocalCluster), a
     ``distributed.Client`` or its address; None follows dask's configured scheduler.
     """
+    from .execute import run_chunks, validate_scheduler
+    from .store import WriterLock, check_shapecube_store, create_store, damaged_chunks, mark_pending, repair_metadata
+
     path = Path(path)
+    validate_scheduler(scheduler)
     attrs = _store_attrs(ds)
     chunk = attrs["chunk"]
-    if check_store(ds, path) == "resume":
-        status = np.asarray(_open_group(path)["status"][:])
-        if verify:
-            for start in verify_store(path):
-                stop = min(start + chunk, status.size)
-                status[start:stop] = 0  # marked pending in the store first, then recomputed below
-                xr.Dataset({"status": ("galaxy", np.zeros(stop - start, dtype=np.uint8))}).to_zarr(
-                    path, region={"galaxy": slice(start, stop)}, mode="r+", zarr_format=3, consolidated=False)
-    else:
-        template = ds.copy()
-        template["status"] = xr.DataArray(
-            np.zeros(ds.sizes["galaxy"], dtype=np.uint8), dims="galaxy",
-            attrs={"long_name": "chunk write status", "units": "1", "flag_values": [0, 1], "flag_meanings": "pending done"})
-        template["compute_seconds"] = xr.DataArray(np.full(ds.sizes["galaxy"], np.nan), dims="galaxy", attrs={
-            "long_name": "wall time to compute and write this galaxy's chunk", "units": "s"})
-        template["done_at"] = xr.DataArray(np.full(ds.sizes["galaxy"], np.nan), dims="galaxy", attrs={
-            "long_name": "time this galaxy's chunk was written (Unix epoch)", "units": "s"})
-        template.attrs = attrs
-        try:
-            template.to_zarr(path, mode="w-", compute=False, zarr_format=3, consolidated=False,
-                             encoding=_encoding(template, chunk))
-        except OSError as err:
-            raise StoreError(f"cannot create {path}: {err}") from err
-        status = np.zeros(ds.sizes["galaxy"], dtype=np.uint8)
-    pending = [s for s in _chunk_slices(ds.sizes["galaxy"], chunk) if not status[s].all()]
-    if pending:
-        _run_chunks(ds, path, pending, scheduler, progress)
+    check_store(ds, path)  # refuse foreign or other runs' stores before touching anything beside them
+    with WriterLock(path) as lock:
+        if check_store(ds, path) == "resume":
+            if verify:
+                template = _template(ds)
+                repaired = repair_metadata(path, template, _encoding(template, chunk))
+                if repaired and progress:
+                    print(f"rebuilt the metadata of {', '.join(repaired)} from the run's definition")
+            _, _, arrays = check_shapecube_store(path)
+            status = np.asarray(arrays["status"][:])
+            if verify:
+                for start, stop in damaged_chunks(verify_store(path)):
+                    mark_pending(path, start, stop)  # pending in the store first, then recomputed below
+                    status[start:stop] = 0
+        else:
+            template = _template(ds)
+            create_store(template, path, _encoding(template, chunk))
+            status = np.zeros(ds.sizes["galaxy"], dtype=np.uint8)
+        pending = [s for s in _chunk_slices(ds.sizes["galaxy"], chunk) if not status[s].all()]
+        if pending:
+            run_chunks(ds, path, pending, scheduler, progress, workers=workers, token=lock.token)
     return path
 
 
-def _prepared_chunk(ds: xr.Dataset, sl: slice) -> _LazyChunk:
-    """One chunk's lazy cube with its graph culled to that chunk (a few tens of kB to ship to a
-    worker, instead of the whole run's graph and truth arrays)."""
-    import dask
-
-    (chunk,) = dask.optimize(ds.isel(galaxy=sl))
-    return _LazyChunk(chunk)
-
-
-def _run_chunks(ds: xr.Dataset, path: Path, pending: list, scheduler, progress: bool):
-    """Compute and write the pending chunks, keeping a bounded number in flight.
-
-    Chunks are prepared just in time and submitted as earlier ones finish, so the client's
-    memory and the scheduler's task count stay flat whatever the number of galaxies.
-    scheduler: "threads" (this process), "synchronous", "local" (a temporary LocalCluster of
-    one single-threaded worker process per core: the fastest here, since emcee's Python loop
-    holds the GIL; see benchmarks/RESULTS.md), a ``distributed.Client`` or a scheduler address;
-    None follows dask's configured scheduler ("processes" -> "local"), else "threads".
-    """
-    import concurrent.futures as cf
-
-    import dask
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=sum(s.stop - s.start for s in pending), unit="gal", desc="shapecube", disable=not progress,
-               smoothing=0.05)
-    todo = iter(pending)
-
-    def submit(pool, sl):
-        return pool.submit(_write_chunk, _prepared_chunk(ds, sl), str(path), sl.start, sl.stop)
-
-    if scheduler is None:
-        scheduler = {"processes": "local", "synchronous": "synchronous", "sync": "synchronous",
-                     "single-threaded": "synchronous"}.get(dask.config.get("scheduler", None), "threads")
-    if scheduler == "local":
-        from distributed import Client, LocalCluster
-
-        with LocalCluster(n_workers=os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                          dashboard_address=None, env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}) as cluster, \
-                Client(cluster) as client:
-            bar.close()
-            return _run_chunks(ds, path, pending, client, progress)
-    client = None
-    if scheduler not in ("threads", "synchronous"):
-        from distributed import Client
-
-        client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
-    if scheduler == "synchronous":
-        for sl in todo:
-            bar.update(_write_chunk(_prepared_chunk(ds, sl), str(path), sl.start, sl.stop))
-        bar.close()
-        return
-    if client is not None:
-        from distributed import as_completed
-
-        slots = 2 * max(1, sum(client.nthreads().values()))
-        first = [client.submit(_write_chunk, _prepared_chunk(ds, sl), str(path), sl.start, sl.stop, pure=False)
-                 for sl in _take(todo, slots)]
-        done = as_completed(first)
-        for fut in done:
-            bar.update(fut.result())
-            for sl in _take(todo, 1):
-                done.add(client.submit(_write_chunk, _prepared_chunk(ds, sl), str(path), sl.start, sl.stop,
-                                       pure=False))
-        bar.close()
-        return
-    workers = os.cpu_count() or 1
-    with cf.ThreadPoolExecutor(workers) as pool:
-        running = {submit(pool, sl) for sl in _take(todo, 2 * workers)}
-        while running:
-            finished, running = cf.wait(running, return_when=cf.FIRST_COMPLETED)
-            for fut in finished:
-                bar.update(fut.result())
-                running |= {submit(pool, sl) for sl in _take(todo, 1)}
-    bar.close()
-
-
-def _take(it, n: int) -> list:
-    out = []
-    for _ in range(n):
-        try:
-            out.append(next(it))
-        except StopIteration:
-            break
-    return out
+def _chunk_slices(n: int, chunk: int):
+    return [slice(s, min(s + chunk, n)) for s in range(0, n, chunk)]
 
 
 def open_cube(path) -> xr.Dataset:
-    """Open a shapecube store lazily (dask-backed). Raises StoreError for foreign stores."""
+    """Open a shapecube store lazily (dask-backed). Raises StoreError for foreign or damaged
+    stores (naming the variable whose metadata is unreadable)."""
+    from .store import check_shapecube_store
+
     path = Path(path)
-    if not path.exists():
-        raise StoreError(f"{path} does not exist")
-    _check_shapecube_store(path)
-    ds = xr.open_zarr(path, consolidated=False, zarr_format=3)
-    return ds
+    check_shapecube_store(path)
+    try:
+        return xr.open_zarr(path, consolidated=False, zarr_format=3)
+    except Exception as err:
+        raise StoreError(f"cannot open {path} as a cube ({type(err).__name__}: {err})") from err

@@ -19,3 +19,7 @@ class CubeError(ShapecubeError, ValueError):
 
 class StoreError(ShapecubeError, OSError):
     """A Zarr store that is foreign, corrupted, read-only or holds a different run."""
+
+
+class ClusterError(ShapecubeError, RuntimeError):
+    """A dask scheduler that cannot be reached or used."""

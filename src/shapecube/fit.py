@@ -86,7 +86,7 @@ METHODS = ("lsst", "euclid", "catcomb", "jointpix")
 FIT_METHODS = {"lsst": ("lsst",), "euclid": ("euclid",), "jointpix": ("lsst", "euclid")}
 
 # --- fit flags (bits of the int32 fit_flags) ----------------------------------------------------
-FLAG_BAD_INPUT = 1 << 0  #: NaN/inf pixels or weights, negative or all-zero weights: not fitted
+FLAG_BAD_INPUT = 1 << 0  #: NaN/inf pixels or weights, negative or all-zero weights, no signal: not fitted
 FLAG_LM_FAILED = 1 << 1  #: LM did not converge / non-finite: MCMC started from the start point
 FLAG_LM_COV_BAD = 1 << 2  #: LM covariance not positive definite: walkers from a small ball
 FLAG_LM_AT_BOUND = 1 << 3  #: LM optimum outside the hard prior, projected onto its boundary
@@ -233,14 +233,19 @@ def _default_surveys(surveys):
 
 
 def stamp_ok(image, weight) -> bool:
-    """Whether one stamp can be fitted: finite pixels and weights, weights >= 0, not all 0."""
+    """Whether one stamp can be fitted: finite pixels and weights, weights >= 0, not all 0, and
+    an image with signal (its weighted pixels not all equal: an all-zero or constant image holds
+    no galaxy and no noise, and would "fit" to a zero flux)."""
     image = np.asarray(image)
     weight = np.asarray(weight)
     if image.ndim != 2 or weight.shape != image.shape:
         return False
     if not (np.all(np.isfinite(image)) and np.all(np.isfinite(weight))):
         return False
-    return bool(np.all(weight >= 0) and np.any(weight > 0))
+    if not (np.all(weight >= 0) and np.any(weight > 0)):
+        return False
+    seen = image[weight > 0]
+    return bool(seen.max() > seen.min())
 
 
 def make_stampset(images: dict, weights: dict, surveys: dict, config: FitConfig) -> StampSet:

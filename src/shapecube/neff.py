@@ -18,6 +18,7 @@ import numpy as np
 import xarray as xr
 from xarray.groupers import BinGrouper
 
+from .completeness import PARTIAL_ATTR, finished_only
 from .errors import ConfigError, CubeError
 
 __all__ = ["DEFAULT_MAG_EDGES", "catcomb_s2n", "neff", "neff_terms"]
@@ -54,6 +55,7 @@ def neff(
     mag_edges=None,
     error: str = "delta_e",
     methods=None,
+    partial: bool = False,
 ) -> xr.Dataset:
     """N_eff and N_tot per bin of true magnitude and method.
 
@@ -62,6 +64,7 @@ def neff(
     mag_edges: bin edges in mag (default :data:`DEFAULT_MAG_EDGES`; last bin closed).
     Returns a Dataset over (mag_bin, method): ``neff``, ``ntot``, ``n_selected`` (galaxies
     passing the cut) and ``neff_fraction`` = neff / ntot, with numeric bin midpoints and edges.
+    partial: a cube with pending galaxies is refused unless True (then: finished galaxies only).
     """
     if error not in ("delta_e", "e_err"):
         raise ConfigError(f"error must be 'delta_e' or 'e_err', not {error!r}")
@@ -71,6 +74,7 @@ def neff(
             f"the cube lacks the variable(s) {', '.join(repr(v) for v in missing)} needed for N_eff"
             + (" (add 'delta_e' with shapecube.calibrate.with_delta_e)" if "delta_e" in missing else "")
         )
+    ds = finished_only(ds, partial, "neff()")
     edges = np.asarray(DEFAULT_MAG_EDGES if mag_edges is None else mag_edges, dtype=float)
     if edges.ndim != 1 or edges.size < 2 or np.any(np.diff(edges) <= 0):
         raise ConfigError("mag_edges must be an increasing 1-D array of at least two edges")
@@ -116,4 +120,6 @@ def neff(
         out[k].attrs = {"units": u, "long_name": ln}
     out.attrs = {"snr_min": float(snr_min), "sigma_sn": float(sigma_sn), "error": error,
                  "catcomb_s2n_rule": "sqrt(s2n_lsst**2 + s2n_euclid**2) where catcomb s2n is missing"}
+    if PARTIAL_ATTR in ds.attrs:
+        out.attrs[PARTIAL_ATTR] = ds.attrs[PARTIAL_ATTR]
     return out

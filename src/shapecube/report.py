@@ -200,12 +200,13 @@ def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=Non
         "shrinkage delta_e^D / delta_e^jointpix", "fractional improvement of jointpix",
         "multiplicative bias m (accuracy grid)", "N_eff / N_tot and N_tot per magnitude bin",
     ]
+    partial = ds.attrs.get("partial")
     text = [
-        "# shapecube report",
+        "# shapecube report" + (f" — {partial}" if partial else ""),
         "",
         f"{ds.sizes.get('galaxy', 0)} galaxies; methods: {', '.join(map(str, ds['method'].values))}.",
         "",
-        "## Summary (ours vs Schuhmann, Heymans & Zuntz 2019)",
+        "## Summary (ours vs Schuhmann, Heymans & Zuntz 2019)" + (f" — {partial}" if partial else ""),
         "",
         table_markdown(table),
         "",

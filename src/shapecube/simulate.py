@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import asdict, dataclass, field
 
 import galsim
@@ -226,6 +227,37 @@ def _stamp_template(truth: xr.Dataset, config: SimConfig) -> xr.Dataset:
     return out
 
 
+#: memory the client holds per galaxy of a lazy cube (truth, graph, bookkeeping): 245 B measured
+#: for 2^21 galaxies with fits; rounded up
+CLIENT_BYTES_PER_GALAXY = 400
+
+
+def _available_memory() -> int | None:
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(n_galaxies: int):
+    """Refuse up front a cube whose truth and graph would not fit in this machine's memory."""
+    if not isinstance(n_galaxies, (int, np.integer)) or isinstance(n_galaxies, bool) or n_galaxies <= 0:
+        raise ConfigError(f"n_galaxies must be a positive integer, got {n_galaxies!r}")
+    need = int(n_galaxies) * CLIENT_BYTES_PER_GALAXY
+    have = _available_memory()
+    if have is not None and need > have:
+        raise ConfigError(f"{int(n_galaxies):,} galaxies need about {need / 2**30:,.1f} GiB of memory for the cube's "
+                          f"truth and task graph ({CLIENT_BYTES_PER_GALAXY} bytes per galaxy), but only "
+                          f"{have / 2**30:,.1f} GiB are available: split the run into several stores")
+
+
 def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: SimConfig | None = None) -> xr.Dataset:
     """The lazy, dask-backed cube of truth + stamps (CONTRACT), generated chunk by chunk.
 
@@ -241,6 +273,7 @@ def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: Si
         raise ConfigError(f"chunk must be a positive integer, got {chunk!r}")
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    check_memory(n_galaxies)
     catalogue = load_galsim_catalogue(config.catalogue) if config.catalogue else load_default_catalogue()
     pop = draw_population(
         n_galaxies, seed, catalogue, random_rotation=config.random_rotation, shear_sigma=config.shear_sigma
