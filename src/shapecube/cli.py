@@ -130,8 +130,9 @@ def cmd_run(args) -> int:
     disk = estimate_store_bytes(_image_pixels(cube), n)
     print(f"shapecube run: {n:,} galaxies in chunks of {cfg['chunk']}, "
           f"{cfg['walkers']} walkers x ({cfg['burn']} + {cfg['steps']}) steps, seed {args.seed} -> {args.store}\n"
-          f"estimate: at most {disk / n / 1024:.0f} KiB per galaxy on disk ({disk / 2**30:,.2f} GiB in all, about half "
-          f"of it after compression), {CLIENT_BYTES_PER_GALAXY * n / 2**20:,.0f} MiB of memory here", flush=True)
+          f"estimate: at most {disk / n / 1024:.0f} KiB per galaxy on disk uncompressed ({disk / 2**30:,.2f} GiB in all; "
+          f"about a quarter of that after compression), {CLIENT_BYTES_PER_GALAXY * n / 2**20:,.1f} MiB of memory here",
+          flush=True)
     state = check_store(cube, args.store)  # refuse before starting any worker
     check_unlocked(args.store)
     if state == "resume":
