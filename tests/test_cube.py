@@ -121,7 +121,7 @@ def test_different_arguments_refused(tmp_path, reference_store):
     r = _cli(*[a if a != "7" else "8" for a in RUN_ARGS], "--store", str(reference_store))
     assert r.returncode == 2 and "different run" in r.stderr and "seed" in r.stderr
     r = _cli(*[a if a != "12" else "14" for a in RUN_ARGS], "--store", str(reference_store))
-    assert r.returncode == 2 and "fit_config" in r.stderr
+    assert r.returncode == 2 and "fit.nwalkers" in r.stderr  # the setting is named
     xr.testing.assert_identical(open_cube(reference_store).compute(), before)
 
 

@@ -57,9 +57,18 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--walkers", type=_positive_int, help="emcee walkers (paper: 50)")
     run.add_argument("--burn", type=_nonneg_int, help="burn-in steps (paper: 300)")
     run.add_argument("--steps", type=_positive_int, help="sampling steps (paper: 200)")
-    run.add_argument("--sampler", choices=["emcee", "stretch"], default="emcee",
+    run.add_argument("--sampler", choices=["emcee", "stretch"],
                      help="MCMC sampler: emcee's EnsembleSampler (the paper's; default) or shapecube's numba "
                      "implementation of the same stretch move (faster; statistically equivalent, not bit-equal)")
+    run.add_argument("--config", type=Path, metavar="FILE.toml",
+                     help="settings from a TOML file with tables [lsst] [euclid] [sim] [fit] (keys as for --set)")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
+                     help="one setting, repeatable: lsst.<field> / euclid.<field> (every Survey field, e.g. "
+                     "lsst.psf_width_is=sigma, euclid.depth_definition=s2n_w), sim.<SimConfig field>, "
+                     "fit.<FitConfig field>. Precedence: defaults < --preset < --config < flags such as "
+                     "--walkers < --set")
+    run.add_argument("--print-config", action="store_true",
+                     help="print the effective configuration as TOML (usable as --config) and exit")
     run.add_argument("--scheduler", default="local",
                      help="'local' (a LocalCluster of one single-threaded worker process per core; default), "
                      "'threads', 'synchronous', or the address of a running dask scheduler (tcp://host:8786)")
@@ -86,15 +95,22 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _run_config(args) -> dict:
+def _run_config(args):
+    """(galaxies, chunk, SimConfig, FitConfig) of ``shapecube run``: defaults < preset <
+    --config < explicit flags < --set (``shapecube.config``)."""
+    from shapecube import config
+
     preset = PRESETS[args.preset]
-    return {
-        "galaxies": args.galaxies or preset["galaxies"],
-        "chunk": args.chunk or preset["chunk"],
-        "walkers": args.walkers or preset["walkers"],
-        "burn": preset["burn"] if args.burn is None else args.burn,
-        "steps": args.steps or preset["steps"],
-    }
+    layers = [{"fit.nwalkers": preset["walkers"], "fit.nburn": preset["burn"], "fit.nsteps": preset["steps"]}]
+    if args.config is not None:
+        layers.append(config.load_toml(args.config))
+    flags = {"fit.nwalkers": args.walkers, "fit.nburn": args.burn, "fit.nsteps": args.steps,
+             "fit.sampler": args.sampler}
+    layers.append({k: v for k, v in flags.items() if v is not None})
+    layers.append(config.parse_set(args.settings))
+    sim, fit = config.resolve(*layers)
+    galaxies = args.galaxies or preset["galaxies"]
+    return galaxies, min(args.chunk or preset["chunk"], galaxies), sim, fit
 
 
 def _client(scheduler: str, workers: int | None):
@@ -116,12 +132,18 @@ def cmd_run(args) -> int:
     import shapecube as sc
     from shapecube.cube import check_store, store_status, to_store
 
-    cfg = _run_config(args)
-    cube = sc.simulate(n_galaxies=cfg["galaxies"], seed=args.seed, chunk=min(cfg["chunk"], cfg["galaxies"]))
-    cube = cube.shapecube.fit(config=sc.FitConfig(nwalkers=cfg["walkers"], nburn=cfg["burn"], nsteps=cfg["steps"],
-                                                  thin=min(10, cfg["steps"]), sampler=args.sampler))
-    print(f"shapecube run: {cfg['galaxies']} galaxies in chunks of {cfg['chunk']}, "
-          f"{cfg['walkers']} walkers x ({cfg['burn']} + {cfg['steps']}) steps, seed {args.seed} -> {args.store}")
+    galaxies, chunk, sim, fit = _run_config(args)
+    if args.print_config:
+        from shapecube.config import to_toml
+
+        print(to_toml(sim, fit, header=f"shapecube {sc.__version__}: effective configuration of `shapecube run`\n"
+                      f"(run-level, command line only: --galaxies {galaxies} --chunk {chunk} --seed {args.seed})"),
+              end="")
+        return 0
+    cube = sc.simulate(n_galaxies=galaxies, seed=args.seed, chunk=chunk, config=sim)
+    cube = cube.shapecube.fit(config=fit)
+    print(f"shapecube run: {galaxies} galaxies in chunks of {chunk}, "
+          f"{fit.nwalkers} walkers x ({fit.nburn} + {fit.nsteps}) steps, seed {args.seed} -> {args.store}")
     state = check_store(cube, args.store)  # refuse before starting any worker
     if state == "resume":
         st = store_status(args.store)

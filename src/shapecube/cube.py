@@ -277,9 +277,12 @@ def check_store(ds: xr.Dataset, path) -> str:
             raise StoreError(f"cannot create {path}: folder {path.parent} does not exist")
         _check_writable(path.parent, f"cannot create {path}")
         return "new"
+    from .config import attrs_diff
+
     group, stored = _check_shapecube_store(path)
     mine, theirs = _run_identity(attrs), _run_identity(stored)
-    diff = [k for k in _RUN_KEYS if mine[k] != theirs[k]] + (["chunk"] if stored.get("chunk") != attrs["chunk"] else [])
+    # configurations are compared setting by setting: the refusal names the dotted key
+    diff = attrs_diff(mine, theirs, _RUN_KEYS) + (["chunk"] if stored.get("chunk") != attrs["chunk"] else [])
     if diff:
         raise StoreError(f"{path} holds a different run (differs in: {', '.join(diff)}); refusing to "
                          "overwrite it. Use the same arguments to resume, or another --store path.")

@@ -20,10 +20,16 @@ from dataclasses import dataclass
 
 from .errors import ConfigError
 
-__all__ = ["Survey", "LSST", "EUCLID", "FWHM_TO_SIGMA", "sky_electrons_per_pixel"]
+__all__ = ["Survey", "LSST", "EUCLID", "DEPTH_DEFINITIONS", "FWHM_TO_SIGMA", "sky_electrons_per_pixel"]
 
 #: sigma = FWHM * FWHM_TO_SIGMA for a Gaussian.
 FWHM_TO_SIGMA = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+
+#: How a survey's zeta is obtained (``shapecube.depth``): given as a number, or derived so that
+#: the survey reaches S/N 10 at AB 24.5 in a 1.3" aperture ("aperture"), the median ideal s2n_w of
+#: the catalogue's galaxies at 24.5 is 10 ("s2n_w"), or the sky per pixel matches the sky
+#: brightness ("sky").
+DEPTH_DEFINITIONS = ("given", "aperture", "s2n_w", "sky")
 
 
 def sky_electrons_per_pixel(
@@ -47,7 +53,13 @@ class Survey:
     mirror_diameter (m); n_exposures; exposure_time (s per exposure);
     sky_per_exposure (e-/pixel per exposure); zeta (e-/(m^2 s) for an AB ``m0`` source);
     m0 (AB mag); psf_width_is ("fwhm" or "sigma": how ``psf_fwhm`` is read, SPEC section 3);
-    draw_method (GalSim drawing: "fft" or "phot", see ``simulate``).
+    draw_method (GalSim drawing: "fft" or "phot", see ``simulate``);
+    depth_definition: how ``zeta`` was obtained, one of :data:`DEPTH_DEFINITIONS`: "given"
+    (a number, e.g. LSST's Appendix A value) or a named depth definition ("aperture", "s2n_w",
+    "sky") from which ``shapecube.depth.with_depth`` derives zeta; the Survey records it and does
+    not re-derive zeta itself (``shapecube.config`` does when the definition is set);
+    sky_brightness: sky surface brightness (AB mag / arcsec^2) behind ``sky_per_exposure``, used
+    by the "sky" definition (None: not known).
     """
 
     name: str
@@ -62,6 +74,8 @@ class Survey:
     m0: float = 24.0
     psf_width_is: str = "fwhm"
     draw_method: str = "fft"
+    depth_definition: str = "given"
+    sky_brightness: float | None = None
 
     def __post_init__(self):
         for field in ("pixel_scale", "psf_fwhm", "mirror_diameter", "exposure_time", "zeta"):
@@ -78,6 +92,13 @@ class Survey:
             raise ConfigError(f"Survey {self.name!r}: psf_width_is must be 'fwhm' or 'sigma', got {self.psf_width_is!r}")
         if self.draw_method not in ("fft", "phot"):
             raise ConfigError(f"Survey {self.name!r}: draw_method must be 'fft' or 'phot', got {self.draw_method!r}")
+        if self.depth_definition not in DEPTH_DEFINITIONS:
+            raise ConfigError(f"Survey {self.name!r}: depth_definition must be one of {DEPTH_DEFINITIONS}, "
+                              f"got {self.depth_definition!r}")
+        if self.sky_brightness is not None and not (
+                isinstance(self.sky_brightness, numbers.Real) and math.isfinite(self.sky_brightness)):
+            raise ConfigError(f"Survey {self.name!r}: sky_brightness must be a finite number (AB mag/arcsec^2) "
+                              f"or None, got {self.sky_brightness!r}")
 
     # --- geometry -----------------------------------------------------------------------
     @property
@@ -145,6 +166,12 @@ class Survey:
 
     @classmethod
     def from_dict(cls, d: dict) -> Survey:
+        """The inverse of ``to_dict``. Fields missing from ``d`` (records written before the field
+        existed) take the value of the built-in survey of the same name, which is what such a
+        run used, else the field's default."""
+        base = SURVEYS.get(d.get("name"))
+        if base is not None:
+            d = {**base.to_dict(), **d}
         return cls(**d)
 
 
@@ -161,6 +188,8 @@ LSST = Survey(
     zeta=0.999,
     m0=24.0,
     draw_method="fft",
+    depth_definition="given",
+    sky_brightness=20.5,  # i band, Appendix A (with zeta = 0.999 it gives the 975.7 e-/pixel)
 )
 
 #: Euclid VIS zero point. The paper gives none (SPEC section 3). We choose zeta such that a
@@ -172,6 +201,13 @@ LSST = Survey(
 #: corresponds to an AB zero point of 25.00 for 1 e-/s (``Survey.zero_point_ab``). The galaxy
 #: profile for 'FWHM 0.3"' is our choice: an exponential disk of that FWHM.
 EUCLID_ZETA = 2.5107  # e-/(m^2 s) at AB 24 (AB zero point 25.00 for 1 e-/s); tests/test_survey.py
+
+#: VIS sky (zodiacal light) surface brightness for the "sky" depth definition, AB mag/arcsec^2:
+#: the level of the VIS background away from the ecliptic used in Euclid's survey planning,
+#: ~22.3-22.4 in the VIS band (Euclid Collaboration: Borlaff et al. 2022, A&A 657, A92, sect. 2,
+#: model the VIS background at L2; see docs/configuration.md for how the number was chosen and
+#: its uncertainty). Only ``depth_definition = "sky"`` uses it.
+EUCLID_SKY_BRIGHTNESS = 22.33
 
 EUCLID = Survey(
     name="euclid",
@@ -185,6 +221,8 @@ EUCLID = Survey(
     zeta=EUCLID_ZETA,
     m0=24.0,
     draw_method="phot",
+    depth_definition="aperture",
+    sky_brightness=EUCLID_SKY_BRIGHTNESS,
 )
 
 SURVEYS = {"lsst": LSST, "euclid": EUCLID}
