@@ -228,9 +228,10 @@ def test_report_command(tmp_path):
     cube = synthetic_cube(3000, seed=4, noise=0.1, chunk=500)
     cube.shapecube.to_store(store, progress=False)
     out = tmp_path / "rep"
-    r = _cli("report", str(store), "--out", str(out))
+    r = _cli("report", str(store), "--out", str(out), "--bootstrap", "5")
     assert r.returncode == 0, r.stderr
     assert "too few for the paper's 30 x 12" in r.stdout
     text = (out / "report.md").read_text()
     assert "mean shrinkage delta_e^lsst / delta_e^jointpix" in text and "core-hours" in text
+    assert "| quantity | ours | error | paper | note |" in text and "5 bootstrap resamplings" in text
     assert all((out / f"fig{n}.png").stat().st_size > 10_000 for n in range(1, 7))

@@ -220,13 +220,18 @@ def calibrate_arrays(
     n_shear_bins: int = 20,
     seed: int = 0,
     residuals: str = "observed",
+    counts=None,
 ):
     """The calibration kernel (pure numpy); see the module docstring for the method.
 
     cell: (n,) int, flat cell index of each galaxy (-1: outside the grid);
     g_true, e_true: (n, 2) applied shear and intrinsic ellipticity;
     e: (n, k, 2) estimates of k methods; err: (n, k) the error used in the weights;
-    good: (n, k) bool, galaxies usable for each method.
+    good: (n, k) bool, galaxies usable for each method;
+    counts: optional (n,) frequency weights, how many times each galaxy counts (a bootstrap
+    replicate: ``shapecube.headline``): a galaxy drawn c times enters with weight c w, so the
+    effective number per shear bin (sum w)^2 / sum w^2 stays right where a duplicated entry
+    would overstate it; c = 0 galaxies keep their place in the shear bins with zero weight.
     Returns a dict of (n_cells, k) arrays: m, m_err, c, c_err, mc_cov, delta_e, delta_e_direct,
     n_galaxies (good galaxies), n_excluded (in the cell but not usable) and
     n_shear_bins_used.
@@ -241,19 +246,25 @@ def calibrate_arrays(
     n, k = err.shape
     nsb = int(n_shear_bins)
     good = np.asarray(good, dtype=bool) & (cell >= 0)[:, None]
+    if counts is not None:
+        counts = np.asarray(counts, dtype=float)
+        good = good & (counts > 0)[:, None]
 
-    # counts per cell, before and after exclusions
+    # counts per cell, before and after exclusions (with frequency weights: galaxies drawn)
     inside = cell >= 0
     n_cell_all = np.bincount(cell[inside], minlength=n_cells)
     n_good = np.stack(
-        [np.bincount(cell[good[:, i]], minlength=n_cells) for i in range(k)], axis=1
-    )
+        [np.bincount(cell[good[:, i]], minlength=n_cells, weights=None if counts is None else counts[good[:, i]])
+         for i in range(k)], axis=1
+    ).astype(np.int64)
     usable_cell = n_cell_all >= nsb  # >= 2 entries per shear bin
 
     # entries: (galaxy, component) as row 2*j + alpha; per-entry columns built in natural
     # order and gathered once into (cell, g) order (one random gather instead of several)
     with np.errstate(invalid="ignore"):
         w_gal = np.where(good, 1.0 / (err**2 + sigma_sn**2), 0.0)  # (n, k)
+    if counts is not None:
+        w_gal = w_gal * counts[:, None]
     y_ent = np.where(np.repeat(good, 2, axis=0),
                      e.transpose(0, 2, 1).reshape(2 * n, k) - e_true.reshape(-1)[:, None], 0.0)
     keep = np.repeat(inside & usable_cell[np.where(inside, cell, 0)], 2)
@@ -401,6 +412,7 @@ def calibrate(
     methods=None,
     edges=None,
     residuals: str = "observed",
+    counts=None,
 ) -> xr.Dataset:
     """Shear calibration of a cube: m, c and the robust error delta_e per cell and method.
 
@@ -411,6 +423,7 @@ def calibrate(
     ``e_err``) or ``"robust"`` (Delta_e = ``delta_e``, see :func:`with_delta_e`).
     edges: optional ``(mag_edges, size_edges)`` (mag, arcsec) replacing the grid's edges.
     residuals: ``"observed"`` (default: delta_e = std(eta)) or ``"calibrated"`` (std(eta)/|1+m|).
+    counts: optional frequency weight per galaxy (see :func:`calibrate_arrays`).
 
     Returns a Dataset over (mag_bin, size_bin, method) with m, m_err, c, c_err, mc_cov,
     delta_e, delta_e_direct, n_galaxies, n_excluded, n_shear_bins_used; numeric bin midpoints
@@ -464,6 +477,7 @@ def calibrate(
         n_shear_bins=n_shear_bins,
         seed=seed,
         residuals=residuals,
+        counts=counts,
     )
     data_vars = {}
     for key, (units, long_name, anc) in _CAL_ATTRS.items():

@@ -1,4 +1,4 @@
-"""The ``shapecube`` command line: run, status, report."""
+"""The ``shapecube`` command line: run, status, report, compare."""
 
 from __future__ import annotations
 
@@ -92,7 +92,27 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--gelman-rubin", nargs=2, type=_positive_int, metavar=("GALAXIES", "REPEATS"),
                         help="also refit the first GALAXIES galaxies REPEATS times from different walker starts "
                         "(the run's chain settings) and report Gelman-Rubin R (paper: 1024 x 32)")
+    _bootstrap_args(report)
+
+    compare = sub.add_parser("compare", help="headline tables of several stores side by side, with errors",
+                             description="The headline numbers of several stores side by side (one column per "
+                             "store, labelled by the settings that differ), each with a bootstrap error over "
+                             "galaxies; Figure 6 of all stores overlaid and Figure 3 side by side (PNG). Writes "
+                             "compare.md, compare.csv, compare_fig6.png, compare_fig3.png into --out.")
+    compare.add_argument("stores", nargs="+", type=Path, metavar="STORE")
+    compare.add_argument("--out", type=Path, required=True, help="output folder")
+    compare.add_argument("--precision-grid", nargs=2, type=_positive_int, metavar=("NMAG", "NSIZE"),
+                         help="precision grid, the same for every store (default: as report chooses it for "
+                         "the smallest store)")
+    _bootstrap_args(compare)
     return ap
+
+
+def _bootstrap_args(parser):
+    parser.add_argument("--bootstrap", type=_positive_int, default=100, metavar="N",
+                        help="bootstrap resamplings of the galaxies for the errors of the headline numbers "
+                        "(default: %(default)s; each costs about one precision calibration)")
+    parser.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the bootstrap (default: %(default)s)")
 
 
 def _run_config(args):
@@ -209,7 +229,11 @@ def cmd_report(args) -> int:
     cal, cal_acc, note = _grids_for(cube, args.precision_grid)
     if note:
         print(note)
-    path = write_report(cube, out, cal=cal, cal_acc=cal_acc, gr=gr)
+    from shapecube.headline import bootstrap, edges_of
+
+    print(f"bootstrap: {args.bootstrap} resamplings of the galaxies for the errors ...", flush=True)
+    errors = bootstrap(cube, edges=None if cal is None else edges_of(cal), n_resamples=args.bootstrap, seed=args.seed)
+    path = write_report(cube, out, cal=cal, cal_acc=cal_acc, gr=gr, errors=errors)
     st = store_status(args.path)
     secs = _compute_seconds(args.path)
     with open(path, "a") as fh:
@@ -224,7 +248,8 @@ def cmd_report(args) -> int:
     return 0
 
 
-#: galaxies per cell below which the report coarsens the grids (20 shear bins x ~10 galaxies)
+#: galaxies per cell below which the report coarsens the grids (20 shear bins x ~10 galaxies);
+#: the value of shapecube.headline.MIN_PER_CELL, repeated so that --help imports nothing
 MIN_PER_CELL = 200
 
 
@@ -252,11 +277,9 @@ def _grids_for(cube, precision_grid=None):
     n = cube.sizes["galaxy"]
     if precision_grid is None and n >= 360 * MIN_PER_CELL:
         return None, None, ""
-    if precision_grid is not None:
-        n_mag, n_size = precision_grid
-    else:
-        n_mag = max(1, min(30, int(np.sqrt(n / MIN_PER_CELL * 30 / 12))))
-        n_size = max(1, min(12, int(n / MIN_PER_CELL / n_mag)))
+    from shapecube.headline import grid_shape
+
+    n_mag, n_size = grid_shape(n, precision_grid)
     truth = cube[["mag", "size"]].compute()
     cal = calibrate(cube, edges=grid_edges("precision", truth.mag.values, truth["size"].values, n_mag, n_size))
     cal_acc = None
@@ -272,12 +295,25 @@ def _grids_for(cube, precision_grid=None):
     return cal, cal_acc, note
 
 
+def cmd_compare(args) -> int:
+    from shapecube.cube import open_cube
+    from shapecube.headline import write_compare
+
+    cubes = [open_cube(p) for p in args.stores]
+    print(f"compare: {len(cubes)} stores, {args.bootstrap} bootstrap resamplings each ...", flush=True)
+    path = write_compare(cubes, [str(p) for p in args.stores], args.out, precision_grid=args.precision_grid,
+                         n_resamples=args.bootstrap, seed=args.seed)
+    print(f"wrote {path}")
+    return 0
+
+
 def main(argv=None) -> int:
     from shapecube.errors import ShapecubeError
 
     args = build_parser().parse_args(argv)
     try:
-        return {"run": cmd_run, "status": cmd_status, "report": cmd_report}[args.command](args)
+        return {"run": cmd_run, "status": cmd_status, "report": cmd_report,
+                "compare": cmd_compare}[args.command](args)
     except ShapecubeError as err:
         print(f"shapecube {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["FIGURES", "METHOD_LABELS", "figure"]
+__all__ = ["FIGURES", "METHOD_LABELS", "compare_fig3", "compare_fig6", "figure"]
 
 METHOD_LABELS = {"lsst": "LSST-like", "euclid": "Euclid-like", "catcomb": "CatComb", "jointpix": "JointPix"}
 _STYLE = {"lsst": ("C0", "o"), "euclid": ("C1", "s"), "catcomb": ("C2", "^"), "jointpix": ("C3", "D")}
@@ -178,3 +178,63 @@ def figure(ds, n: int, cal=None, cal_acc=None, ne=None, **kwargs):
         _, cal, cal_acc, ne = products(ds, cal, cal_acc, ne, need=need)
     arg = {1: ds, 2: cal, 3: cal, 4: cal, 5: cal_acc, 6: ne}[n]
     return FIGURES[n](arg, **kwargs)
+
+
+# --- several runs side by side (``shapecube compare``) -------------------------------------------
+_LINESTYLES = ("-", "--", ":", "-.")
+
+
+def compare_fig6(nes, labels, figsize=(7, 6.5)):
+    """Figure 6 of several runs overlaid: N_eff / N_tot per magnitude bin (top; colour = method,
+    line style = run) and N_tot per bin (bottom, one step line per run). ``nes``: N_eff results
+    (``shapecube.neff.neff``) in the order of ``labels``. Returns a matplotlib Figure."""
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+
+    fig = Figure(figsize=figsize, constrained_layout=True)
+    top, bottom = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    methods = []
+    for i, (ne, label) in enumerate(zip(nes, labels)):
+        ls = _LINESTYLES[i % len(_LINESTYLES)]
+        x = ne["mag_bin"].values
+        for j, d in enumerate(str(m) for m in ne.method.values):
+            color, marker = _STYLE.get(d, (f"C{j}", "o"))
+            top.plot(x, ne["neff_fraction"].sel({"method": d}).values, color=color, marker=marker, ms=3, ls=ls)
+            if d not in methods:
+                methods.append(d)
+        edges = np.append(ne["mag_bin_lo"].values, ne["mag_bin_hi"].values[-1])
+        ntot = ne["ntot"].isel(method=0).values
+        bottom.stairs(ntot, edges, color="0.3", ls=ls, label=label)
+    handles = [Line2D([], [], color=_STYLE.get(d, ("k", "o"))[0], marker=_STYLE.get(d, ("k", "o"))[1],
+                      label=METHOD_LABELS.get(d, d)) for d in methods]
+    handles += [Line2D([], [], color="k", ls=_LINESTYLES[i % len(_LINESTYLES)], label=lab)
+                for i, lab in enumerate(labels)]
+    top.legend(handles=handles, fontsize=7)
+    top.set_ylabel(r"$N_{\rm eff} / N_{\rm tot}$")
+    bottom.set_ylabel(r"$N_{\rm tot}$ per bin")
+    bottom.set_xlabel("true magnitude (AB mag)")
+    return fig
+
+
+def compare_fig3(cals, labels, bins=30, figsize=None):
+    """Figure 3 of several runs side by side: one row per run, histograms of
+    delta_e^D / delta_e^jointpix over the precision cells for D = lsst, euclid, catcomb (shared
+    x axis per column). Returns a matplotlib Figure."""
+    from matplotlib.figure import Figure
+
+    n = len(cals)
+    fig = Figure(figsize=figsize or (12, 2.8 * n), constrained_layout=True)
+    axes = fig.subplots(n, 3, sharex="col", squeeze=False)
+    for i, (cal, label) in enumerate(zip(cals, labels)):
+        for ax, d in zip(axes[i], ("lsst", "euclid", "catcomb")):
+            r = _ratio(cal, d).ravel()
+            r = r[np.isfinite(r)]
+            if r.size:
+                ax.hist(r, bins=bins, color="0.4")
+                ax.axvline(r.mean(), color="k", ls="--", label=f"mean {r.mean():.2f}")
+                ax.legend(fontsize=7)
+            ax.set_title(f"{METHOD_LABELS[d]} — {label}", fontsize=8)
+            ax.set_ylabel("cells")
+    for ax, d in zip(axes[-1], ("lsst", "euclid", "catcomb")):
+        ax.set_xlabel(rf"$\delta\epsilon^{{\rm {METHOD_LABELS[d]}}} / \delta\epsilon^{{\rm JointPix}}$")
+    return fig

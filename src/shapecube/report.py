@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-__all__ = ["PAPER", "products", "summary_table", "table_markdown", "write_report"]
+__all__ = ["PAPER", "headline_rows", "products", "summary_table", "table_markdown", "write_report"]
 
 #: The paper's numbers (SPEC section 8).
 PAPER = {
@@ -90,18 +90,19 @@ def _neff_window(ds, ne, lo, hi):
     return ne["neff"].where(inside, 0.0).sum("mag_bin")
 
 
-def summary_table(ds=None, cal=None, cal_acc=None, ne=None, gr=None) -> pd.DataFrame:
-    """Tidy table of the headline numbers: columns quantity, ours, paper, note.
+def headline_rows(ds=None, cal=None, ne=None) -> list[dict]:
+    """The headline numbers of the precision calibration and N_eff (the rows of
+    :func:`summary_table` that the bootstrap of ``shapecube.headline`` recomputes): a list of
+    dicts with key (into :data:`PAPER`), quantity (unique), ours, note.
 
-    ds: the cube (used for N_eff windows and to compute missing products); cal: precision
-    calibration; cal_acc: accuracy calibration; ne: N_eff; gr: a Gelman-Rubin result
-    (``shapecube.validate.gelman_rubin``). Rows whose inputs are missing are left out.
+    cal: precision calibration; ds: the cube with ``delta_e`` (for the N_eff windows, exact),
+    else ``ne`` (N_eff per bin; windows from the bins inside). Rows whose inputs are missing are
+    left out.
     """
-    ds, cal, cal_acc, ne = products(ds, cal, cal_acc, ne)
     rows = []
 
     def add(key, quantity, ours, note=""):
-        rows.append({"quantity": quantity, "ours": ours, "paper": PAPER.get(key, ""), "note": note})
+        rows.append({"key": key, "quantity": quantity, "ours": ours, "note": note})
 
     if cal is not None:
         n_cells = int(np.isfinite(cal.delta_e.sel({"method": "jointpix"})).sum())
@@ -126,6 +127,26 @@ def summary_table(ds=None, cal=None, cal_acc=None, ne=None, gr=None) -> pd.DataF
                 float(wfaint.sel({"method": comb}) / wfaint.sel({"method": "lsst"}) - 1), "")
         add("neff_gain_faint_jp_cc", "N_eff gain jointpix vs catcomb, 24.5-25.2",
             float(wfaint.sel({"method": "jointpix"}) / wfaint.sel({"method": "catcomb"}) - 1), "")
+    return rows
+
+
+def summary_table(ds=None, cal=None, cal_acc=None, ne=None, gr=None, errors=None) -> pd.DataFrame:
+    """Tidy table of the headline numbers: columns quantity, ours, paper, note (and ``error``
+    after ``ours`` when ``errors`` is given).
+
+    ds: the cube (used for N_eff windows and to compute missing products); cal: precision
+    calibration; cal_acc: accuracy calibration; ne: N_eff; gr: a Gelman-Rubin result
+    (``shapecube.validate.gelman_rubin``); errors: {quantity: statistical error}, e.g. from
+    ``shapecube.headline.bootstrap``. Rows whose inputs are missing are left out.
+    """
+    ds, cal, cal_acc, ne = products(ds, cal, cal_acc, ne)
+    rows = []
+
+    def add(key, quantity, ours, note=""):
+        rows.append({"quantity": quantity, "ours": ours, "paper": PAPER.get(key, ""), "note": note})
+
+    for row in headline_rows(ds, cal, ne):
+        add(row["key"], row["quantity"], row["ours"], row["note"])
     if cal_acc is not None:
         for d in [str(v) for v in cal_acc.method.values]:
             m = cal_acc["m"].sel({"method": d})
@@ -149,7 +170,10 @@ def summary_table(ds=None, cal=None, cal_acc=None, ne=None, gr=None) -> pd.DataF
             add("gelman_rubin", f"Gelman-Rubin R {d}: mean (median, p95 in note)",
                 float(one["R_mean"]),
                 f"median {float(one['R_median']):.4f}, p95 {float(one['R_p95']):.4f}")
-    return pd.DataFrame(rows, columns=["quantity", "ours", "paper", "note"])
+    df = pd.DataFrame(rows, columns=["quantity", "ours", "paper", "note"])
+    if errors is not None:
+        df.insert(2, "error", [errors.get(q, np.nan) for q in df["quantity"]])
+    return df
 
 
 def table_markdown(df: pd.DataFrame) -> str:
@@ -166,9 +190,10 @@ def table_markdown(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=None, dpi: int = 120):
+def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=None, dpi: int = 120, errors=None):
     """Write ``fig1.png`` .. ``fig6.png`` and ``report.md`` (summary table + run configuration)
-    into ``outdir`` (created); returns the path of ``report.md``."""
+    into ``outdir`` (created); returns the path of ``report.md``. errors: a
+    ``shapecube.headline.bootstrap`` result, giving the table an ``error`` column."""
     import matplotlib
 
     from . import plots
@@ -187,7 +212,8 @@ def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=Non
         fig.savefig(path, dpi=dpi, bbox_inches="tight")
         plt.close(fig)
         figures.append(path.name)
-    table = summary_table(ds2, cal=cal, cal_acc=cal_acc, ne=ne, gr=gr)
+    table = summary_table(ds2, cal=cal, cal_acc=cal_acc, ne=ne, gr=gr,
+                          errors=None if errors is None else errors["error"].to_dict())
     config = {k: (v if isinstance(v, (str, int, float, bool)) else str(v)) for k, v in ds.attrs.items()}
     for k, v in list(config.items()):
         if isinstance(v, str) and v.strip().startswith("{"):
@@ -209,6 +235,12 @@ def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=Non
         "",
         table_markdown(table),
         "",
+    ]
+    if errors is not None:
+        from .headline import error_note
+
+        text += [f"Statistical {error_note(errors)}.", ""]
+    text += [
         "## Figures",
         "",
     ]
