@@ -87,3 +87,15 @@ def test_compare_command(tmp_path):
     lsst = csv[csv.quantity == "mean shrinkage delta_e^lsst / delta_e^jointpix"].set_index("run").value
     assert lsst["fit.nsteps=100"] > lsst["fit.nsteps=200"]
 
+
+
+def test_compare_help_and_bad_input(tmp_path, capsys):
+    import pytest
+
+    from shapecube.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["compare", "--help"])
+    assert exit_.value.code == 0 and "--bootstrap" in capsys.readouterr().out
+    assert main(["compare", str(tmp_path / "missing.zarr"), "--out", str(tmp_path / "o")]) == 2
+    assert "does not exist" in capsys.readouterr().err

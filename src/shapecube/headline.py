@@ -23,7 +23,8 @@ Bootstrap over galaxies (decisions)
   ``cal_bootstrap`` = 10 resamplings: the weights are a little noisier, which can only widen the
   replicate spread slightly (m, c stay unbiased); delta_e itself is the scatter of the
   residuals and does not depend on them. One replicate costs about one calibration plus two
-  N_eff windows (~0.1 s for 10^4 galaxies, ~3 s for 2^20).
+  N_eff windows (measured ~0.3 s for a few thousand galaxies on a shared 2-core machine, mostly
+  xarray overhead; for 2^20 galaxies the calibration dominates).
 * Galaxies are resampled as independent units. Galaxies drawn from the same catalogue object
   share its truth but not their shear or noise; the errors are those of the simulation given
   the input catalogue (its own sample variance is not included).
