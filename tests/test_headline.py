@@ -99,3 +99,23 @@ def test_compare_help_and_bad_input(tmp_path, capsys):
     assert exit_.value.code == 0 and "--bootstrap" in capsys.readouterr().out
     assert main(["compare", str(tmp_path / "missing.zarr"), "--out", str(tmp_path / "o")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_residuals_reading_reaches_the_numbers():
+    """delta_e's unit (SPEC 6: std(eta), or the paper's literal calibrated residuals
+    std(eta)/|1+m_hat|) is an option of report and compare, applied to every number and grid.
+    With m = -0.3 injected the calibrated errors are larger (by 1/|1+m_hat|, noisy per cell: why
+    'observed' is the default), so the N_eff numbers move."""
+    from shapecube.cli import _grids_for
+
+    ds = _cube(5, n=3000, m=-0.3)
+    edges = headline.precision_edges(ds, (2, 2))
+    obs = headline.headline_values(ds, edges)
+    cal = headline.headline_values(ds, edges, residuals="calibrated")
+    q = "N_eff gain jointpix vs lsst, 24.5-25.2"
+    assert np.isfinite(cal[q][1]) and cal[q][1] != obs[q][1]
+    precision, accuracy, note = _grids_for(ds, (2, 2), residuals="calibrated")
+    assert precision.attrs["residuals"] == accuracy.attrs["residuals"] == "calibrated"
+    assert "residuals='calibrated'" in note
+    boot = headline.bootstrap(ds, edges=edges, n_resamples=2, residuals="calibrated")
+    assert boot.loc[q, "value"] == cal[q][1] and "'calibrated'" in headline.error_note(boot)

@@ -113,6 +113,9 @@ def _bootstrap_args(parser):
                         help="bootstrap resamplings of the galaxies for the errors of the headline numbers "
                         "(default: %(default)s; each costs about one precision calibration)")
     parser.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the bootstrap (default: %(default)s)")
+    parser.add_argument("--residuals", choices=["observed", "calibrated"], default="observed",
+                        help="unit of the robust delta_e: 'observed' = std(eta) of the bias model (default) or "
+                        "'calibrated' = the paper's literal true minus calibrated shear, std(eta)/|1+m|")
 
 
 def _run_config(args):
@@ -226,13 +229,14 @@ def cmd_report(args) -> int:
         galaxies, repeats = args.gelman_rubin
         print(f"Gelman-Rubin: {galaxies} galaxies x {repeats} repeats ...", flush=True)
         gr = gelman_rubin(cube, galaxies=galaxies, repeats=repeats, config=config)
-    cal, cal_acc, note = _grids_for(cube, args.precision_grid)
+    cal, cal_acc, note = _grids_for(cube, args.precision_grid, residuals=args.residuals)
     if note:
         print(note)
     from shapecube.headline import bootstrap, edges_of
 
     print(f"bootstrap: {args.bootstrap} resamplings of the galaxies for the errors ...", flush=True)
-    errors = bootstrap(cube, edges=None if cal is None else edges_of(cal), n_resamples=args.bootstrap, seed=args.seed)
+    errors = bootstrap(cube, edges=None if cal is None else edges_of(cal), n_resamples=args.bootstrap, seed=args.seed,
+                       residuals=args.residuals)
     path = write_report(cube, out, cal=cal, cal_acc=cal_acc, gr=gr, errors=errors)
     st = store_status(args.path)
     secs = _compute_seconds(args.path)
@@ -266,33 +270,39 @@ def _compute_seconds(path) -> float:
     return float(np.nansum(secs[firsts]))
 
 
-def _grids_for(cube, precision_grid=None):
+def _grids_for(cube, precision_grid=None, residuals="observed"):
     """The paper's grids when the cube is big enough; otherwise coarser grids (with a note) so
     that a quick run still gets a report: precision n_mag x n_size with >= MIN_PER_CELL
-    galaxies per cell, accuracy 2 x 2 (edges 20, 24, 25.2 and 0.05", 0.4", 3")."""
+    galaxies per cell, accuracy 2 x 2 (edges 20, 24, 25.2 and 0.05", 0.4", 3"). residuals: the
+    unit of delta_e (``shapecube.calibrate``), applied to both grids."""
     import numpy as np
 
     from shapecube.calibrate import calibrate, grid_edges, with_delta_e
 
     n = cube.sizes["galaxy"]
-    if precision_grid is None and n >= 360 * MIN_PER_CELL:
+    if precision_grid is None and n >= 360 * MIN_PER_CELL and residuals == "observed":
         return None, None, ""
     from shapecube.headline import grid_shape
 
     n_mag, n_size = grid_shape(n, precision_grid)
     truth = cube[["mag", "size"]].compute()
-    cal = calibrate(cube, edges=grid_edges("precision", truth.mag.values, truth["size"].values, n_mag, n_size))
+    cal = calibrate(cube, edges=grid_edges("precision", truth.mag.values, truth["size"].values, n_mag, n_size),
+                    residuals=residuals)
     cal_acc = None
-    if n < 24 * MIN_PER_CELL:
-        cal_acc = calibrate(with_delta_e(cube, cal), grid="accuracy", weights="robust",
-                            edges=(np.array([20.0, 24.0, 25.2]), np.array([0.05, 0.4, 3.0])))
+    small_acc = n < 24 * MIN_PER_CELL
+    if small_acc or residuals != "observed":
+        cal_acc = calibrate(with_delta_e(cube, cal), grid="accuracy", weights="robust", residuals=residuals,
+                            edges=(np.array([20.0, 24.0, 25.2]), np.array([0.05, 0.4, 3.0])) if small_acc else None)
+    notes = []
     if precision_grid is not None:
-        note = f"note: precision grid {n_mag} x {n_size} as asked ({n / (n_mag * n_size):.0f} galaxies per cell)"
-    else:
-        note = (f"note: {n} galaxies are too few for the paper's 30 x 12 precision grid; using {n_mag} x {n_size}")
-    if cal_acc is not None:
-        note += " and a 2 x 2 accuracy grid (too few galaxies for the paper's 4 x 6)"
-    return cal, cal_acc, note
+        notes.append(f"precision grid {n_mag} x {n_size} as asked ({n / (n_mag * n_size):.0f} galaxies per cell)")
+    elif n < 360 * MIN_PER_CELL:
+        notes.append(f"{n} galaxies are too few for the paper's 30 x 12 precision grid; using {n_mag} x {n_size}")
+    if small_acc:
+        notes.append("a 2 x 2 accuracy grid (too few galaxies for the paper's 4 x 6)")
+    if residuals != "observed":
+        notes.append(f"delta_e with residuals={residuals!r} (see shapecube.calibrate)")
+    return cal, cal_acc, ("note: " + " and ".join(notes)) if notes else ""
 
 
 def cmd_compare(args) -> int:
@@ -302,7 +312,7 @@ def cmd_compare(args) -> int:
     cubes = [open_cube(p) for p in args.stores]
     print(f"compare: {len(cubes)} stores, {args.bootstrap} bootstrap resamplings each ...", flush=True)
     path = write_compare(cubes, [str(p) for p in args.stores], args.out, precision_grid=args.precision_grid,
-                         n_resamples=args.bootstrap, seed=args.seed)
+                         n_resamples=args.bootstrap, seed=args.seed, residuals=args.residuals)
     print(f"wrote {path}")
     return 0
 

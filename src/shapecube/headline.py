@@ -79,18 +79,18 @@ def edges_of(cal: xr.Dataset):
     return _edges_of(cal, "mag_bin"), _edges_of(cal, "size_bin")
 
 
-def headline_values(ds: xr.Dataset, edges, n_bootstrap: int = 50, resample=None) -> dict:
+def headline_values(ds: xr.Dataset, edges, n_bootstrap: int = 50, resample=None, residuals: str = "observed") -> dict:
     """{quantity: (key, value)} of ``report.headline_rows`` on this cube: precision calibration
     on ``edges`` with ``n_bootstrap`` internal resamplings, delta_e, N_eff windows.
 
     resample: optional galaxy indices (with repeats) of a bootstrap replicate: the calibration
     counts each galaxy as often as it is drawn (frequency weights, ``calibrate(counts=...)``),
-    N_eff sums over the drawn galaxies."""
+    N_eff sums over the drawn galaxies. residuals: the unit of delta_e (``calibrate``)."""
     from .calibrate import calibrate, with_delta_e
     from .report import headline_rows
 
     counts = None if resample is None else np.bincount(resample, minlength=ds.sizes["galaxy"])
-    cal = calibrate(ds, edges=edges, n_bootstrap=n_bootstrap, counts=counts)
+    cal = calibrate(ds, edges=edges, n_bootstrap=n_bootstrap, counts=counts, residuals=residuals)
     if resample is not None:
         ds = ds.isel(galaxy=resample).assign_coords(galaxy=np.arange(len(resample)))
     return {r["quantity"]: (r["key"], r["ours"]) for r in headline_rows(with_delta_e(ds, cal), cal)}
@@ -106,12 +106,13 @@ def _in_memory(ds: xr.Dataset) -> xr.Dataset:
 
 
 def bootstrap(ds: xr.Dataset, edges=None, n_resamples: int = 100, seed: int = 0, cal_bootstrap: int = 10,
-              precision_grid=None) -> pd.DataFrame:
+              precision_grid=None, residuals: str = "observed") -> pd.DataFrame:
     """The headline numbers of ``ds`` with bootstrap errors over galaxies (module docstring).
 
     edges: the precision grid's (mag_edges, size_edges) (default: :func:`precision_edges` with
     ``precision_grid``); n_resamples: bootstrap replicates; seed: their seed; cal_bootstrap: the
-    calibration's internal resamplings inside a replicate (the nominal values use 50).
+    calibration's internal resamplings inside a replicate (the nominal values use 50);
+    residuals: the unit of delta_e (``calibrate``), for the nominal values and every replicate.
     Returns a DataFrame indexed by quantity with columns key (into ``report.PAPER``), value,
     error, n_finite (replicates with a finite value); ``attrs`` hold n_resamples, seed, cal_bootstrap.
     """
@@ -120,12 +121,13 @@ def bootstrap(ds: xr.Dataset, edges=None, n_resamples: int = 100, seed: int = 0,
     sub = _in_memory(ds)
     if edges is None:
         edges = precision_edges(sub, precision_grid)
-    nominal = headline_values(sub, edges)
+    nominal = headline_values(sub, edges, residuals=residuals)
     n = sub.sizes["galaxy"]
     rng = np.random.default_rng(int(seed))
     reps = {q: [] for q in nominal}
     for _ in range(int(n_resamples)):
-        values = headline_values(sub, edges, n_bootstrap=cal_bootstrap, resample=rng.integers(0, n, n))
+        values = headline_values(sub, edges, n_bootstrap=cal_bootstrap, resample=rng.integers(0, n, n),
+                                 residuals=residuals)
         for q in reps:
             reps[q].append(values.get(q, (None, np.nan))[1])
     arr = {q: np.asarray(v, dtype=float) for q, v in reps.items()}
@@ -137,7 +139,7 @@ def bootstrap(ds: xr.Dataset, edges=None, n_resamples: int = 100, seed: int = 0,
         "n_finite": [int(np.isfinite(a).sum()) for a in arr.values()],
     }, index=pd.Index(list(nominal), name="quantity"))
     out.attrs = {"n_resamples": int(n_resamples), "seed": int(seed), "cal_bootstrap": int(cal_bootstrap),
-                 "grid": f"{len(edges[0]) - 1} x {len(edges[1]) - 1}"}
+                 "grid": f"{len(edges[0]) - 1} x {len(edges[1]) - 1}", "residuals": residuals}
     return out
 
 
@@ -146,7 +148,7 @@ def error_note(boot: pd.DataFrame) -> str:
     a = boot.attrs
     return (f"errors: standard deviation over {a['n_resamples']} bootstrap resamplings of the galaxies "
             f"(seed {a['seed']}; precision grid {a['grid']} held fixed; {a['cal_bootstrap']} internal "
-            "calibration resamplings per replicate)")
+            f"calibration resamplings per replicate; delta_e residuals {a.get('residuals', 'observed')!r})")
 
 
 def store_labels(attrs_list, names) -> list[str]:
@@ -199,7 +201,7 @@ def compare_table(boots, labels) -> pd.DataFrame:
 
 
 def write_compare(cubes, names, outdir, precision_grid=None, n_resamples: int = 100, seed: int = 0,
-                  dpi: int = 120):
+                  dpi: int = 120, residuals: str = "observed"):
     """``shapecube compare``: the headline table of several cubes side by side with bootstrap
     errors (``compare.md``, ``compare.csv``), Figure 6 overlaid (``compare_fig6.png``) and
     Figure 3 side by side (``compare_fig3.png``) in ``outdir``; returns the path of compare.md.
@@ -207,6 +209,7 @@ def write_compare(cubes, names, outdir, precision_grid=None, n_resamples: int = 
     The precision grid has the same shape for every cube (``precision_grid``, else
     :func:`grid_shape` of the smallest cube), its edges from each cube's own truth as in
     ``shapecube report``; columns are labelled by the settings that differ (:func:`store_labels`).
+    residuals: the unit of delta_e (``calibrate``), the same for every cube.
     """
     from pathlib import Path
 
@@ -225,8 +228,8 @@ def write_compare(cubes, names, outdir, precision_grid=None, n_resamples: int = 
     for cube in cubes:
         sub = _in_memory(cube)
         edges = grid_edges("precision", sub["mag"].values, sub["size"].values, *shape)
-        boots.append(bootstrap(sub, edges=edges, n_resamples=n_resamples, seed=seed))
-        cal = calibrate(sub, edges=edges)
+        boots.append(bootstrap(sub, edges=edges, n_resamples=n_resamples, seed=seed, residuals=residuals))
+        cal = calibrate(sub, edges=edges, residuals=residuals)
         cals.append(cal)
         nes.append(neff(with_delta_e(sub, cal)).compute())
     table = compare_table(boots, labels)
@@ -244,7 +247,8 @@ def write_compare(cubes, names, outdir, precision_grid=None, n_resamples: int = 
         "",
         f"Precision grid {shape[0]} x {shape[1]} for every run (equal-percentile magnitude x equal-width "
         "log-size bins of each run's truth). Value ± error: the error is the standard deviation over "
-        f"{int(n_resamples)} bootstrap resamplings of the galaxies (seed {int(seed)}; see shapecube.headline).",
+        f"{int(n_resamples)} bootstrap resamplings of the galaxies (seed {int(seed)}; see shapecube.headline). "
+        f"delta_e residuals: {residuals!r}.",
         "",
         table_markdown(table),
         "",
