@@ -121,7 +121,7 @@ def test_different_arguments_refused(tmp_path, reference_store):
     r = _cli(*[a if a != "7" else "8" for a in RUN_ARGS], "--store", str(reference_store))
     assert r.returncode == 2 and "different run" in r.stderr and "seed" in r.stderr
     r = _cli(*[a if a != "12" else "14" for a in RUN_ARGS], "--store", str(reference_store))
-    assert r.returncode == 2 and "fit_config" in r.stderr
+    assert r.returncode == 2 and "fit.nwalkers" in r.stderr  # the setting is named
     xr.testing.assert_identical(open_cube(reference_store).compute(), before)
 
 
@@ -229,9 +229,10 @@ def test_report_command(tmp_path):
     cube = synthetic_cube(3000, seed=4, noise=0.1, chunk=500)
     cube.shapecube.to_store(store, progress=False)
     out = tmp_path / "rep"
-    r = _cli("report", str(store), "--out", str(out))
+    r = _cli("report", str(store), "--out", str(out), "--bootstrap", "5")
     assert r.returncode == 0, r.stderr
     assert "too few for the paper's 30 x 12" in r.stdout
     text = (out / "report.md").read_text()
     assert "mean shrinkage delta_e^lsst / delta_e^jointpix" in text and "core-hours" in text
+    assert "| quantity | ours | error | paper | note |" in text and "5 bootstrap resamplings" in text
     assert all((out / f"fig{n}.png").stat().st_size > 10_000 for n in range(1, 7))

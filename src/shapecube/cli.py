@@ -1,4 +1,4 @@
-"""The ``shapecube`` command line: run, status, report."""
+"""The ``shapecube`` command line: run, status, report, compare."""
 
 from __future__ import annotations
 
@@ -66,9 +66,18 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--walkers", type=_positive_int, help="emcee walkers (paper: 50)")
     run.add_argument("--burn", type=_nonneg_int, help="burn-in steps (paper: 300)")
     run.add_argument("--steps", type=_positive_int, help="sampling steps (paper: 200)")
-    run.add_argument("--sampler", choices=["emcee", "stretch"], default="emcee",
+    run.add_argument("--sampler", choices=["emcee", "stretch"],
                      help="MCMC sampler: emcee's EnsembleSampler (the paper's; default) or shapecube's numba "
                      "implementation of the same stretch move (faster; statistically equivalent, not bit-equal)")
+    run.add_argument("--config", type=Path, metavar="FILE.toml",
+                     help="settings from a TOML file with tables [lsst] [euclid] [sim] [fit] (keys as for --set)")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
+                     help="one setting, repeatable: lsst.<field> / euclid.<field> (every Survey field, e.g. "
+                     "lsst.psf_width_is=sigma, euclid.depth_definition=s2n_w), sim.<SimConfig field>, "
+                     "fit.<FitConfig field>. Precedence: defaults < --preset < --config < flags such as "
+                     "--walkers < --set")
+    run.add_argument("--print-config", action="store_true",
+                     help="print the effective configuration as TOML (usable as --config) and exit")
     run.add_argument("--scheduler", default="local", type=_scheduler,
                      help="'local' (a LocalCluster of one single-threaded worker process per core; default), "
                      "'threads', 'synchronous', or the address of a running dask scheduler (tcp://host:8786)")
@@ -99,18 +108,48 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--partial", action="store_true",
                         help="report on the finished galaxies of an unfinished store (refused otherwise); the report "
                         "says so in its first line and its table")
+    _bootstrap_args(report)
+
+    compare = sub.add_parser("compare", help="headline tables of several stores side by side, with errors",
+                             description="The headline numbers of several stores side by side (one column per "
+                             "store, labelled by the settings that differ), each with a bootstrap error over "
+                             "galaxies; Figure 6 of all stores overlaid and Figure 3 side by side (PNG). Writes "
+                             "compare.md, compare.csv, compare_fig6.png, compare_fig3.png into --out.")
+    compare.add_argument("stores", nargs="+", type=Path, metavar="STORE")
+    compare.add_argument("--out", type=Path, required=True, help="output folder")
+    compare.add_argument("--precision-grid", nargs=2, type=_positive_int, metavar=("NMAG", "NSIZE"),
+                         help="precision grid, the same for every store (default: as report chooses it for "
+                         "the smallest store)")
+    _bootstrap_args(compare)
     return ap
 
 
-def _run_config(args) -> dict:
+def _bootstrap_args(parser):
+    parser.add_argument("--bootstrap", type=_positive_int, default=100, metavar="N",
+                        help="bootstrap resamplings of the galaxies for the errors of the headline numbers "
+                        "(default: %(default)s; each costs about one precision calibration)")
+    parser.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the bootstrap (default: %(default)s)")
+    parser.add_argument("--residuals", choices=["observed", "calibrated"], default="observed",
+                        help="unit of the robust delta_e: 'observed' = std(eta) of the bias model (default) or "
+                        "'calibrated' = the paper's literal true minus calibrated shear, std(eta)/|1+m|")
+
+
+def _run_config(args):
+    """(galaxies, chunk, SimConfig, FitConfig) of ``shapecube run``: defaults < preset <
+    --config < explicit flags < --set (``shapecube.config``)."""
+    from shapecube import config
+
     preset = PRESETS[args.preset]
-    return {
-        "galaxies": args.galaxies or preset["galaxies"],
-        "chunk": args.chunk or preset["chunk"],
-        "walkers": args.walkers or preset["walkers"],
-        "burn": preset["burn"] if args.burn is None else args.burn,
-        "steps": args.steps or preset["steps"],
-    }
+    layers = [{"fit.nwalkers": preset["walkers"], "fit.nburn": preset["burn"], "fit.nsteps": preset["steps"]}]
+    if args.config is not None:
+        layers.append(config.load_toml(args.config))
+    flags = {"fit.nwalkers": args.walkers, "fit.nburn": args.burn, "fit.nsteps": args.steps,
+             "fit.sampler": args.sampler}
+    layers.append({k: v for k, v in flags.items() if v is not None})
+    layers.append(config.parse_set(args.settings))
+    sim, fit = config.resolve(*layers)
+    galaxies = args.galaxies or preset["galaxies"]
+    return galaxies, min(args.chunk or preset["chunk"], galaxies), sim, fit
 
 
 def cmd_run(args) -> int:
@@ -121,18 +160,23 @@ def cmd_run(args) -> int:
     from shapecube.store import check_unlocked, estimate_store_bytes, store_status
     from shapecube.summary import quick_summary
 
-    cfg = _run_config(args)
-    n = cfg["galaxies"]
-    check_memory(n)  # before anything is allocated
-    cube = sc.simulate(n_galaxies=n, seed=args.seed, chunk=min(cfg["chunk"], n))
-    cube = cube.shapecube.fit(config=sc.FitConfig(nwalkers=cfg["walkers"], nburn=cfg["burn"], nsteps=cfg["steps"],
-                                                  thin=min(10, cfg["steps"]), sampler=args.sampler))
-    disk = estimate_store_bytes(_image_pixels(cube), n)
-    print(f"shapecube run: {n:,} galaxies in chunks of {cfg['chunk']}, "
-          f"{cfg['walkers']} walkers x ({cfg['burn']} + {cfg['steps']}) steps, seed {args.seed} -> {args.store}\n"
-          f"estimate: at most {disk / n / 1024:.0f} KiB per galaxy on disk uncompressed ({disk / 2**30:,.2f} GiB in all; "
-          f"about a quarter of that after compression), {CLIENT_BYTES_PER_GALAXY * n / 2**20:,.1f} MiB of memory here",
-          flush=True)
+    galaxies, chunk, sim, fit = _run_config(args)
+    if args.print_config:
+        from shapecube.config import to_toml
+
+        print(to_toml(sim, fit, header=f"shapecube {sc.__version__}: effective configuration of `shapecube run`\n"
+                      f"(run-level, command line only: --galaxies {galaxies} --chunk {chunk} --seed {args.seed})"),
+              end="")
+        return 0
+    check_memory(galaxies)  # before anything is allocated
+    cube = sc.simulate(n_galaxies=galaxies, seed=args.seed, chunk=chunk, config=sim)
+    cube = cube.shapecube.fit(config=fit)
+    disk = estimate_store_bytes(_image_pixels(cube), galaxies)
+    print(f"shapecube run: {galaxies:,} galaxies in chunks of {chunk}, "
+          f"{fit.nwalkers} walkers x ({fit.nburn} + {fit.nsteps}) steps, seed {args.seed} -> {args.store}\n"
+          f"estimate: at most {disk / galaxies / 1024:.0f} KiB per galaxy on disk uncompressed "
+          f"({disk / 2**30:,.2f} GiB in all; about a quarter of that after compression), "
+          f"{CLIENT_BYTES_PER_GALAXY * galaxies / 2**20:,.1f} MiB of memory here", flush=True)
     state = check_store(cube, args.store)  # refuse before starting any worker
     check_unlocked(args.store)
     if state == "resume":
@@ -210,10 +254,15 @@ def cmd_report(args) -> int:
         galaxies, repeats = args.gelman_rubin
         print(f"Gelman-Rubin: {galaxies} galaxies x {repeats} repeats ...", flush=True)
         gr = gelman_rubin(cube, galaxies=galaxies, repeats=repeats, config=config)
-    cal, cal_acc, note = _grids_for(cube, args.precision_grid)
+    cal, cal_acc, note = _grids_for(cube, args.precision_grid, residuals=args.residuals)
     if note:
         print(note)
-    path = write_report(cube, out, cal=cal, cal_acc=cal_acc, gr=gr)
+    from shapecube.headline import bootstrap, edges_of
+
+    print(f"bootstrap: {args.bootstrap} resamplings of the galaxies for the errors ...", flush=True)
+    errors = bootstrap(cube, edges=None if cal is None else edges_of(cal), n_resamples=args.bootstrap, seed=args.seed,
+                       residuals=args.residuals)
+    path = write_report(cube, out, cal=cal, cal_acc=cal_acc, gr=gr, errors=errors)
     st = store_status(args.path)
     secs = st["compute_seconds"]
     with open(path, "a") as fh:
@@ -228,39 +277,56 @@ def cmd_report(args) -> int:
     return 0
 
 
-#: galaxies per cell below which the report coarsens the grids (20 shear bins x ~10 galaxies)
+#: galaxies per cell below which the report coarsens the grids (20 shear bins x ~10 galaxies);
+#: the value of shapecube.headline.MIN_PER_CELL, repeated so that --help imports nothing
 MIN_PER_CELL = 200
 
 
-def _grids_for(cube, precision_grid=None):
+def _grids_for(cube, precision_grid=None, residuals="observed"):
     """The paper's grids when the cube is big enough; otherwise coarser grids (with a note) so
     that a quick run still gets a report: precision n_mag x n_size with >= MIN_PER_CELL
-    galaxies per cell, accuracy 2 x 2 (edges 20, 24, 25.2 and 0.05", 0.4", 3")."""
+    galaxies per cell, accuracy 2 x 2 (edges 20, 24, 25.2 and 0.05", 0.4", 3"). residuals: the
+    unit of delta_e (``shapecube.calibrate``), applied to both grids."""
     import numpy as np
 
     from shapecube.calibrate import calibrate, grid_edges, with_delta_e
 
     n = cube.sizes["galaxy"]
-    if precision_grid is None and n >= 360 * MIN_PER_CELL:
+    if precision_grid is None and n >= 360 * MIN_PER_CELL and residuals == "observed":
         return None, None, ""
-    if precision_grid is not None:
-        n_mag, n_size = precision_grid
-    else:
-        n_mag = max(1, min(30, int(np.sqrt(n / MIN_PER_CELL * 30 / 12))))
-        n_size = max(1, min(12, int(n / MIN_PER_CELL / n_mag)))
+    from shapecube.headline import grid_shape
+
+    n_mag, n_size = grid_shape(n, precision_grid)
     truth = cube[["mag", "size"]].compute()
-    cal = calibrate(cube, edges=grid_edges("precision", truth.mag.values, truth["size"].values, n_mag, n_size))
+    cal = calibrate(cube, edges=grid_edges("precision", truth.mag.values, truth["size"].values, n_mag, n_size),
+                    residuals=residuals)
     cal_acc = None
-    if n < 24 * MIN_PER_CELL:
-        cal_acc = calibrate(with_delta_e(cube, cal), grid="accuracy", weights="robust",
-                            edges=(np.array([20.0, 24.0, 25.2]), np.array([0.05, 0.4, 3.0])))
+    small_acc = n < 24 * MIN_PER_CELL
+    if small_acc or residuals != "observed":
+        cal_acc = calibrate(with_delta_e(cube, cal), grid="accuracy", weights="robust", residuals=residuals,
+                            edges=(np.array([20.0, 24.0, 25.2]), np.array([0.05, 0.4, 3.0])) if small_acc else None)
+    notes = []
     if precision_grid is not None:
-        note = f"note: precision grid {n_mag} x {n_size} as asked ({n / (n_mag * n_size):.0f} galaxies per cell)"
-    else:
-        note = (f"note: {n} galaxies are too few for the paper's 30 x 12 precision grid; using {n_mag} x {n_size}")
-    if cal_acc is not None:
-        note += " and a 2 x 2 accuracy grid (too few galaxies for the paper's 4 x 6)"
-    return cal, cal_acc, note
+        notes.append(f"precision grid {n_mag} x {n_size} as asked ({n / (n_mag * n_size):.0f} galaxies per cell)")
+    elif n < 360 * MIN_PER_CELL:
+        notes.append(f"{n} galaxies are too few for the paper's 30 x 12 precision grid; using {n_mag} x {n_size}")
+    if small_acc:
+        notes.append("a 2 x 2 accuracy grid (too few galaxies for the paper's 4 x 6)")
+    if residuals != "observed":
+        notes.append(f"delta_e with residuals={residuals!r} (see shapecube.calibrate)")
+    return cal, cal_acc, ("note: " + " and ".join(notes)) if notes else ""
+
+
+def cmd_compare(args) -> int:
+    from shapecube.cube import open_cube
+    from shapecube.headline import write_compare
+
+    cubes = [open_cube(p) for p in args.stores]
+    print(f"compare: {len(cubes)} stores, {args.bootstrap} bootstrap resamplings each ...", flush=True)
+    path = write_compare(cubes, [str(p) for p in args.stores], args.out, precision_grid=args.precision_grid,
+                         n_resamples=args.bootstrap, seed=args.seed, residuals=args.residuals)
+    print(f"wrote {path}")
+    return 0
 
 
 def main(argv=None) -> int:
@@ -268,7 +334,8 @@ def main(argv=None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
-        return {"run": cmd_run, "status": cmd_status, "report": cmd_report}[args.command](args)
+        return {"run": cmd_run, "status": cmd_status, "report": cmd_report,
+                "compare": cmd_compare}[args.command](args)
     except ShapecubeError as err:
         print(f"shapecube {args.command}: error: {err}", file=sys.stderr)
         return 2
