@@ -236,3 +236,29 @@ def test_report_command(tmp_path):
     assert "mean shrinkage delta_e^lsst / delta_e^jointpix" in text and "core-hours" in text
     assert "| quantity | ours | error | paper | note |" in text and "5 bootstrap resamplings" in text
     assert all((out / f"fig{n}.png").stat().st_size > 10_000 for n in range(1, 7))
+
+
+def test_local_scheduler_from_a_script_without_main_guard(tmp_path):
+    """`to_store(scheduler="local")` in a plain script (no `if __name__ == "__main__":`): the
+    spawned workers must not run the script again."""
+    script = tmp_path / "noguard.py"
+    store = tmp_path / "x.zarr"
+    script.write_text(
+        "import shapecube as sc\n"
+        "cube = sc.simulate(8, seed=1, chunk=4).shapecube.fit(config=sc.FitConfig(nwalkers=12, nburn=2, nsteps=2,"
+        " thin=1))\n"
+        f"cube.shapecube.to_store({str(store)!r}, scheduler='local', workers=2, progress=False)\n"
+        "print('ran', flush=True)\n")
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.count("ran") == 1 and "Traceback" not in r.stderr
+    assert store_status(store)["chunks_done"] == 2
+
+
+def test_method_helper():
+    cube = sc.simulate(4, seed=1, chunk=4).shapecube.fit(config=FAST)
+    one = cube.shapecube.method("jointpix")
+    assert "method" not in one.dims and str(one.method.values) == "jointpix"
+    xr.testing.assert_identical(one.e, cube.sel({"method": "jointpix"}).e)
+    with pytest.raises(sc.CubeError, match="lsst, euclid, catcomb, jointpix"):
+        cube.shapecube.method("LSST")

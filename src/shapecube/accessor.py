@@ -40,6 +40,17 @@ class ShapecubeAccessor:
 
         return cube.to_store(self._ds, path, **kwargs)
 
+    def method(self, name: str) -> xr.Dataset:
+        """The cube for one method: ``ds.sel({"method": name})``. (``ds.sel(method=name)`` does not
+        do this: ``method`` is ``.sel``'s own interpolation keyword, and that call selects
+        nothing, silently.)"""
+        from .errors import CubeError
+
+        methods = [str(m) for m in self._ds["method"].values] if "method" in self._ds.coords else []
+        if name not in methods:
+            raise CubeError(f"method {name!r} is not in this cube; its methods are: {', '.join(methods) or 'none'}")
+        return self._ds.sel({"method": name})
+
     # --- calibration and effective number -----------------------------------------------
     def calibrate(self, grid: str = "precision", weights: str = "fitter", **kwargs) -> xr.Dataset:
         """Shear calibration over (mag_bin, size_bin, method): m, c, delta_e (``shapecube.calibrate``)."""

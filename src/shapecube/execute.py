@@ -13,6 +13,7 @@ import concurrent.futures as cf
 import contextlib
 import os
 import re
+import sys
 import time
 from pathlib import Path
 
@@ -61,6 +62,27 @@ class _Synchronous(cf.Executor):
 
 
 @contextlib.contextmanager
+def _workers_do_not_rerun_the_script():
+    """Worker processes are started with multiprocessing's "spawn", which re-imports the
+    caller's ``__main__`` module: a script calling ``to_store(scheduler="local")`` without an
+    ``if __name__ == "__main__":`` guard would then run again in every worker. The workers need
+    nothing from ``__main__`` (their tasks are shapecube's functions), so while the cluster
+    lives the main module is presented as an interactive session's, which spawn does not
+    re-import."""
+    main = sys.modules.get("__main__")
+    if main is None or not getattr(main, "__file__", None):
+        yield
+        return
+    saved = {k: main.__dict__[k] for k in ("__file__", "__spec__") if k in main.__dict__}
+    main.__dict__.pop("__file__", None)
+    main.__spec__ = None
+    try:
+        yield
+    finally:
+        main.__dict__.update(saved)
+
+
+@contextlib.contextmanager
 def executor(scheduler, workers: int | None = None):
     """(executor, slots): a concurrent.futures executor for ``scheduler`` and how many tasks to
     keep in flight (two per worker thread)."""
@@ -79,8 +101,9 @@ def executor(scheduler, workers: int | None = None):
     elif scheduler == "local":
         from distributed import Client, LocalCluster
 
-        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                          env=WORKER_ENV) as cluster, Client(cluster) as client:
+        with _workers_do_not_rerun_the_script(), \
+                LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                             env=WORKER_ENV) as cluster, Client(cluster) as client:
             yield client.get_executor(pure=False), 2 * n
     else:
         from distributed import Client
