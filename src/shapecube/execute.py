@@ -162,6 +162,7 @@ def run_chunks(ds, path: Path, pending: list, scheduler=None, progress: bool = T
     bar = tqdm(total=sum(s.stop - s.start for s in pending), unit="gal", desc="shapecube", disable=not progress,
                smoothing=0.05)
     todo = iter(pending)
+    path = Path(path).absolute()  # workers may run elsewhere (another cwd, another node)
     try:
         with executor(scheduler, workers) as (pool, slots):
             def submit(sl):
