@@ -17,10 +17,12 @@ LSST_PSF_FWHM = 0.7  # arcsec (Table 1)
 EUCLID_DEPTH = 24.5  # i-band 10 sigma extended-source depth (Cropper et al. 2016)
 
 
-def _plt():
-    import matplotlib.pyplot as plt
+def _figure(**kwargs):
+    """A Figure of its own (matplotlib's object API): never registered with pyplot's global figure
+    manager, never touching the session's backend; Jupyter displays it, ``savefig`` writes it."""
+    from matplotlib.figure import Figure
 
-    return plt
+    return Figure(**kwargs)
 
 
 def _edges(cal, name):
@@ -30,11 +32,11 @@ def _edges(cal, name):
 def _fig1(ds, figsize=(6, 4.5), bins=(40, 40), **_):
     from matplotlib.colors import LogNorm
 
-    plt = _plt()
     mag = np.asarray(ds["mag"].values, float)
     size = np.asarray(ds["size"].values, float)
     ok = np.isfinite(mag) & np.isfinite(size) & (size > 0)
-    fig, ax = plt.subplots(figsize=figsize)
+    fig = _figure(figsize=figsize)
+    ax = fig.subplots()
     xb = np.linspace(mag[ok].min(), mag[ok].max(), bins[0] + 1)
     yb = np.geomspace(size[ok].min(), size[ok].max(), bins[1] + 1)
     _, _, _, im = ax.hist2d(mag[ok], size[ok], bins=(xb, yb), cmap="viridis", norm=LogNorm(), cmin=1)
@@ -49,10 +51,9 @@ def _fig1(ds, figsize=(6, 4.5), bins=(40, 40), **_):
 
 
 def _maps(cal, values, titles, label, cmap, norm, figsize):
-    plt = _plt()
     me, se = _edges(cal, "mag_bin"), _edges(cal, "size_bin")
-    fig, axes = plt.subplots(1, len(values), figsize=figsize, sharex=True, sharey=True,
-                             constrained_layout=True, squeeze=False)
+    fig = _figure(figsize=figsize, constrained_layout=True)
+    axes = fig.subplots(1, len(values), sharex=True, sharey=True, squeeze=False)
     axes = axes[0]
     for ax, v, t in zip(axes, values, titles):
         im = ax.pcolormesh(me, se, np.asarray(v).T, cmap=cmap, norm=norm, shading="flat")
@@ -82,8 +83,8 @@ def _ratio(cal, d):
 
 
 def _fig3(cal, figsize=(13, 3.8), bins=30, **_):
-    plt = _plt()
-    fig, axes = plt.subplots(1, 3, figsize=figsize, constrained_layout=True)
+    fig = _figure(figsize=figsize, constrained_layout=True)
+    axes = fig.subplots(1, 3)
     for ax, d in zip(axes, ("lsst", "euclid", "catcomb")):
         r = _ratio(cal, d).ravel()
         r = r[np.isfinite(r)]
@@ -110,10 +111,11 @@ def _fig4(cal, figsize=(13, 4), **_):
 
 
 def _fig5(cal_acc, figsize=None, **_):
-    plt = _plt()
+    from matplotlib.ticker import NullFormatter
+
     n_mag = cal_acc.sizes["mag_bin"]
-    fig, axes = plt.subplots(1, n_mag, figsize=figsize or (3.6 * n_mag, 3.6), sharey=True,
-                             constrained_layout=True, squeeze=False)
+    fig = _figure(figsize=figsize or (3.6 * n_mag, 3.6), constrained_layout=True)
+    axes = fig.subplots(1, n_mag, sharey=True, squeeze=False)
     axes = axes[0]
     methods = [str(m) for m in cal_acc.method.values]
     x = cal_acc["size_bin"].values
@@ -126,6 +128,11 @@ def _fig5(cal_acc, figsize=None, **_):
                         color=color, marker=marker, ms=4, lw=1, capsize=2, label=METHOD_LABELS.get(d, d))
         ax.axhline(0.0, color="k", lw=0.7)
         ax.set_xscale("log")
+        # ticks at the bin midpoints only: log axes' automatic minor labels collide when the
+        # grid has few size bins
+        ax.set_xticks(x)
+        ax.set_xticklabels([f"{v:.2g}" for v in x], rotation=45 if len(x) > 3 else 0)
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_title(f"{float(sub.mag_bin_lo):.1f} < m < {float(sub.mag_bin_hi):.1f}")
         ax.set_xlabel("true size, bin midpoint (arcsec)")
         ax.set_ylabel("multiplicative bias m")
@@ -134,9 +141,8 @@ def _fig5(cal_acc, figsize=None, **_):
 
 
 def _fig6(ne, figsize=(6, 6), **_):
-    plt = _plt()
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=figsize, sharex=True, constrained_layout=True,
-                                      gridspec_kw={"height_ratios": [2, 1]})
+    fig = _figure(figsize=figsize, constrained_layout=True)
+    top, bottom = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [2, 1]})
     x = ne["mag_bin"].values
     methods = [str(m) for m in ne.method.values]
     for j, d in enumerate(methods):

@@ -194,13 +194,7 @@ def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=Non
     """Write ``fig1.png`` .. ``fig6.png`` and ``report.md`` (summary table + run configuration)
     into ``outdir`` (created); returns the path of ``report.md``. errors: a
     ``shapecube.headline.bootstrap`` result, giving the table an ``error`` column."""
-    import matplotlib
-
     from . import plots
-
-    if matplotlib.get_backend().lower() not in ("agg", "pdf", "svg", "cairo"):
-        matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
 
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
@@ -209,8 +203,7 @@ def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=Non
     for n in range(1, 7):
         fig = plots.figure(ds2, n, cal=cal, cal_acc=cal_acc, ne=ne)
         path = outdir / f"fig{n}.png"
-        fig.savefig(path, dpi=dpi, bbox_inches="tight")
-        plt.close(fig)
+        fig.savefig(path, dpi=dpi, bbox_inches="tight")  # a pyplot-free Figure: the session's backend stays
         figures.append(path.name)
     table = summary_table(ds2, cal=cal, cal_acc=cal_acc, ne=ne, gr=gr,
                           errors=None if errors is None else errors["error"].to_dict())
