@@ -466,7 +466,9 @@ def calibrate(
     if n_inside < minimum:
         raise CubeError(
             f"too few galaxies for the {grid} grid: {n_inside} inside it, need at least "
-            f"{minimum} ({n_cells} cells x {n_shear_bins} shear bins)"
+            f"{minimum} ({n_cells} cells x {n_shear_bins} shear bins); pass a coarser grid with "
+            f"edges=shapecube.calibrate.grid_edges({grid!r}, mag, size, n_mag, n_size) (`shapecube report` "
+            "picks one with >= 200 galaxies per cell), or simulate more galaxies"
         )
     good = _good_mask(sub, err_name)
     out = calibrate_arrays(
