@@ -9,16 +9,14 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 
-from shapecube.cube import open_cube
 from shapecube.store import store_status, verify_store
+from shapecube.testing import assert_stores_equal
 
 ARGS = ["run", "--galaxies", "48", "--chunk", "8", "--walkers", "12", "--burn", "50", "--steps", "50",
         "--seed", "11", "--no-progress"]
 ENV = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
-TIMING = ["compute_seconds", "done_at"]
 
 
 def _free_port():
@@ -75,12 +73,6 @@ def reference(tmp_path_factory):
     return path
 
 
-def _assert_same(a, b):
-    da, db = open_cube(a).drop_vars(TIMING).compute(), open_cube(b).drop_vars(TIMING).compute()
-    for v in da.variables:
-        np.testing.assert_array_equal(da[v].values, db[v].values, err_msg=v)
-
-
 def _wait_chunks(path, n, proc, timeout=240):
     deadline = time.time() + timeout
     while time.time() < deadline:
@@ -110,7 +102,7 @@ def test_worker_killed_mid_chunk(tmp_path, scheduler, reference):
         workers.close()
     assert store_status(path)["chunks_done"] == 6
     assert verify_store(path) == []
-    _assert_same(path, reference)
+    assert_stores_equal(path, reference)
 
 
 def test_client_killed_then_rerun_resumes(tmp_path, scheduler, reference):
@@ -130,4 +122,4 @@ def test_client_killed_then_rerun_resumes(tmp_path, scheduler, reference):
     finally:
         workers.close()
     assert verify_store(path) == []
-    _assert_same(path, reference)
+    assert_stores_equal(path, reference)

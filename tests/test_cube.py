@@ -15,9 +15,9 @@ import xarray as xr
 import shapecube as sc
 from shapecube.cube import FIT_VARIABLES, open_cube, store_status, verify_store
 from shapecube.fit import fit_galaxies
+from shapecube.testing import assert_stores_equal
 
 FAST = sc.FitConfig(nwalkers=12, nburn=10, nsteps=10)  # what RUN_ARGS ask the CLI for
-TIMING = ["compute_seconds", "done_at"]
 
 
 class CountingScheduler:
@@ -65,13 +65,6 @@ RUN_ARGS = ["run", "--galaxies", "24", "--chunk", "4", "--walkers", "12", "--bur
             "--seed", "7", "--no-progress"]
 
 
-def _assert_same_store(a, b):
-    da, db = open_cube(a).drop_vars(TIMING).compute(), open_cube(b).drop_vars(TIMING).compute()
-    assert set(da.variables) == set(db.variables)
-    for v in da.variables:
-        np.testing.assert_array_equal(da[v].values, db[v].values, err_msg=v)
-
-
 @pytest.fixture(scope="module")
 def reference_store(tmp_path_factory):
     path = tmp_path_factory.mktemp("ref") / "ref.zarr"
@@ -106,14 +99,14 @@ def test_kill_and_resume(tmp_path, reference_store):
     after = open_cube(path).compute()
     # finished chunks were not recomputed: their write times are unchanged
     np.testing.assert_array_equal(after.done_at.values[finished], before.done_at.values[finished])
-    _assert_same_store(path, reference_store)
+    assert_stores_equal(path, reference_store)
 
 
 def test_local_cluster_matches_local_scheduler(tmp_path, reference_store):
     path = tmp_path / "dist.zarr"
     r = _cli(*RUN_ARGS, "--scheduler", "local", "--workers", "2", "--store", str(path))
     assert r.returncode == 0, r.stderr
-    _assert_same_store(path, reference_store)
+    assert_stores_equal(path, reference_store)
 
 
 def test_different_arguments_refused(tmp_path, reference_store):
@@ -191,7 +184,7 @@ def test_corrupted_chunk_detected_and_repaired(tmp_path, reference_store):
     r = _cli(*RUN_ARGS, "--scheduler", "synchronous", "--store", str(path), "--verify")
     assert r.returncode == 0, r.stderr
     assert verify_store(path) == []
-    _assert_same_store(path, reference_store)
+    assert_stores_equal(path, reference_store)
 
 
 def test_cli_help_and_status(reference_store):

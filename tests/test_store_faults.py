@@ -17,7 +17,7 @@ import xarray as xr
 import shapecube as sc
 from shapecube.cube import open_cube, to_store
 from shapecube.store import WriterLock, damaged_chunks, lock_holder, lock_path, mark_pending, store_status, verify_store
-from shapecube.testing import synthetic_cube
+from shapecube.testing import assert_stores_equal, synthetic_cube
 
 FAST = sc.FitConfig(nwalkers=12, nburn=10, nsteps=10)
 N, CHUNK, SEED = 16, 4, 7
@@ -39,13 +39,6 @@ def _no_traceback(r):
 def _values(path):
     ds = open_cube(path).drop_vars(TIMING).compute()
     return {v: ds[v].values for v in ds.variables}
-
-
-def _assert_same(a, b):
-    va, vb = _values(a), _values(b)
-    assert set(va) == set(vb)
-    for v in va:
-        np.testing.assert_array_equal(va[v], vb[v], err_msg=v)
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +68,7 @@ def _chunk_file(path, name, k):
 def _repair_and_compare(path, reference):
     to_store(_cube(), path, scheduler="synchronous", progress=False, verify=True)
     assert verify_store(path) == []
-    _assert_same(path, reference)
+    assert_stores_equal(path, reference)
 
 
 # --- integrity --------------------------------------------------------------------------------
@@ -114,7 +107,7 @@ def test_deleted_chunk_detected_and_repaired(copy, reference, name):
     if name == "status":  # a lost status flag makes the chunk pending: recomputed by a plain resume
         assert store_status(copy)["chunks_done"] == 3
         to_store(_cube(), copy, scheduler="synchronous", progress=False)
-        _assert_same(copy, reference)
+        assert_stores_equal(copy, reference)
         return
     damage = verify_store(copy)
     assert [(d.variable, d.start, d.stop, d.problem) for d in damage] == [(name, 8, 12, "chunk missing")]
@@ -199,7 +192,7 @@ def test_killed_creation_leaves_nothing_or_a_resumable_store(tmp_path, reference
     # the same command then creates it; the dead run's leftovers are cleaned
     to_store(_cube(), path, scheduler="synchronous", progress=False)
     assert not list(tmp_path.glob(".run.zarr.creating-*"))
-    _assert_same(path, reference)
+    assert_stores_equal(path, reference)
 
 
 def test_sigkill_at_any_moment_of_a_run(tmp_path, reference):
@@ -219,7 +212,7 @@ def test_sigkill_at_any_moment_of_a_run(tmp_path, reference):
             assert 0 <= st["chunks_done"] <= st["chunks_total"] == N // CHUNK
     r = _cli(*args)
     assert r.returncode == 0, r.stderr
-    _assert_same(path, reference)
+    assert_stores_equal(path, reference)
 
 
 # --- one writer at a time ---------------------------------------------------------------------
@@ -250,7 +243,7 @@ def test_second_writer_refused_and_stale_lock_taken_over(tmp_path, reference):
         holder.wait()
     assert lock_holder(path)["pid"] == holder.pid  # a stale lock file of a dead process...
     to_store(_cube(), path, scheduler="synchronous", progress=False)  # ...is taken over
-    _assert_same(path, reference)
+    assert_stores_equal(path, reference)
     assert not lock_path(path).exists()  # released at the end
 
 

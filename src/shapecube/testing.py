@@ -12,7 +12,7 @@ import contextlib
 import numpy as np
 import xarray as xr
 
-__all__ = ["METHODS", "poison_stamps", "raise_if_dask_computes", "synthetic_cube"]
+__all__ = ["METHODS", "assert_stores_equal", "poison_stamps", "raise_if_dask_computes", "synthetic_cube"]
 
 METHODS = ("lsst", "euclid", "catcomb", "jointpix")
 
@@ -160,3 +160,14 @@ def raise_if_dask_computes(max_computes: int = 0):
 
     with dask.config.set(scheduler=scheduler):
         yield
+
+
+def assert_stores_equal(a, b, ignore=("compute_seconds", "done_at")):
+    """Assert two stores hold the same variables with identical values (the timing
+    bookkeeping ignored): what a resumed, repaired or distributed run must end as."""
+    from .cube import open_cube
+
+    da, db = open_cube(a).drop_vars(list(ignore)).compute(), open_cube(b).drop_vars(list(ignore)).compute()
+    assert set(da.variables) == set(db.variables), set(da.variables) ^ set(db.variables)
+    for v in da.variables:
+        np.testing.assert_array_equal(da[v].values, db[v].values, err_msg=v)
