@@ -69,7 +69,7 @@ from shapecube.survey import EUCLID, LSST  # noqa: E402
 
 SURVEYS = {"lsst": LSST, "euclid": EUCLID}
 FITS = {"lsst": ("lsst",), "euclid": ("euclid",), "jointpix": ("lsst", "euclid")}
-SIGMA_C = 0.5 * LSST.stamp_side  # 3.2": the centre prior (SPEC 4), same for both stamps
+SIGMA_C = 0.5 * LSST.stamp_side  # 3.2": the centre prior (docs/decisions.md#priors), same for both stamps
 NGMIX_COMMIT_TESTED = "9f0237fa673dc1c5861a344af2912df22be62ddf"
 
 

@@ -102,7 +102,7 @@ def test_compare_help_and_bad_input(tmp_path, capsys):
 
 
 def test_residuals_reading_reaches_the_numbers():
-    """delta_e's unit (SPEC 6: std(eta), or the paper's literal calibrated residuals
+    """delta_e's unit (docs/decisions.md#robust-error: std(eta), or the paper's literal calibrated residuals
     std(eta)/|1+m_hat|) is an option of report and compare, applied to every number and grid.
     With m = -0.3 injected the calibrated errors are larger (by 1/|1+m_hat|, noisy per cell: why
     'observed' is the default), so the N_eff numbers move."""

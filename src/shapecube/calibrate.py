@@ -1,4 +1,4 @@
-"""Shear calibration and robust ellipticity errors (paper 2.3, SPEC section 6).
+"""Shear calibration and robust ellipticity errors (paper 2.3; docs/decisions.md#calibration).
 
 Model, per method D and component i:  e_i^D = (1 + m^D) e_i^lensed-part + c^D + eta_i^D,
 with eta of variance (delta_e^D)^2.
@@ -41,7 +41,7 @@ How the calibration is computed (decisions, all visible in the result's ``attrs`
   parameters). Cross-check, ``delta_e_direct``: the per-entry calibrated residuals
   d = (e^D - e^true - c)/(1+m) - g, delta_e_direct^2 = sum(w^2 d^2) / sum(w^2) over the cell
   (w^2-weighted, because that is the average of delta_e_j^2 the shear-bin estimator measures).
-  Units, decision: by default (``residuals="observed"``) both are std(eta) of SPEC's model
+  Units, decision: by default (``residuals="observed"``) both are std(eta) of the model above
   (the residuals are multiplied back by |1+m|), because in calibrated units (the paper's
   literal "difference between the true and calibrated shear", ``residuals="calibrated"``,
   = std(eta)/|1+m_hat|) the noise of m_hat enters delta_e: with the paper's numbers (~2900
@@ -559,7 +559,7 @@ def with_delta_e(ds: xr.Dataset, cal: xr.Dataset) -> xr.Dataset:
 
 
 def summary_table(ds=None, cal=None, cal_acc=None, ne=None, gr=None):
-    """The headline numbers beside the paper's (SPEC 8); see :func:`shapecube.report.summary_table`."""
+    """The headline numbers beside the paper's (docs/decisions.md#headline-numbers); see :func:`shapecube.report.summary_table`."""
     from .report import summary_table as _summary
 
     return _summary(ds, cal=cal, cal_acc=cal_acc, ne=ne, gr=gr)

@@ -1,6 +1,6 @@
 """The cube: the Dataset schema, the fit driver (``xr.map_blocks``) and the Zarr store.
 
-One Dataset holds every galaxy's truth, stamps and the four methods' estimates (CONTRACT.md).
+One Dataset holds every galaxy's truth, stamps and the four methods' estimates (docs/cube.md).
 The store is created once from the lazy cube (metadata only) and filled chunk by chunk with
 region writes; a per-galaxy ``status`` is written after each chunk's data, so an interrupted
 run resumes from the chunks marked done and never recomputes or loses them.

@@ -1,7 +1,7 @@
 """Named depth definitions: the zeta (e-/(m^2 s) at AB ``m0``) that makes a survey reach a stated
 depth, each derivation reproducible from the survey description alone.
 
-The paper gives no Euclid VIS zero point (SPEC 3); it says the Euclid-like image reaches
+The paper gives no Euclid VIS zero point (docs/decisions.md#surveys); it says the Euclid-like image reaches
 "S/N = 10 at 24.5" (the VIS 10-sigma extended-source depth) and states a sky of 114 e-/pixel per
 exposure. Those two statements can be read several ways, and each reading is one definition:
 
@@ -12,7 +12,7 @@ exposure. Those two statements can be read several ways, and each reading is one
     ``shapecube.simulate.euclid_depth_zeta`` solves it.
 ``"s2n_w"``
     The median ideal weighted S/N of the catalogue's galaxies at AB 24.5 is 10: s2n_w =
-    sum(d m w) / sqrt(sum(m^2 w)) (the fitter's S/N, SPEC 4) evaluated on the noiseless image
+    sum(d m w) / sqrt(sum(m^2 w)) (the fitter's S/N, docs/decisions.md#fit-outputs) evaluated on the noiseless image
     (d = m), i.e. sqrt(sum(m^2 w)) with w = 1/sky (the default weights). The sample is the
     ``n_galaxies`` objects of the embedded COSMOS catalogue closest to 24.5 in magnitude (256:
     all within 0.005 mag of it), each drawn with its own size, Sersic index, axis ratio and

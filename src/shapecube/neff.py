@@ -1,4 +1,4 @@
-"""Effective number of galaxies (paper 2.4 and 3, SPEC section 7; Chang et al. 2013).
+"""Effective number of galaxies (paper 2.4 and 3, docs/decisions.md#effective-number; Chang et al. 2013).
 
 N_eff = sum_j sigma_SN^2 / (delta_e_j^2 + sigma_SN^2) over the galaxies of a bin of true
 magnitude with S/N > ``snr_min`` (and a usable fit: ``fit_flags == 0``, finite error);

@@ -1,4 +1,4 @@
-"""The paper's six figures (SPEC section 9) as matplotlib Figures.
+"""The paper's six figures (docs/decisions.md#figures) as matplotlib Figures.
 
 ``figure(ds, n)`` computes what it needs (calibrations, N_eff) through
 ``shapecube.report.products`` unless the caller passes them. Colour maps are viridis / cividis

@@ -174,7 +174,7 @@ def draw_population(
     Objects are reused as in the paper (2^20 galaxies from 58,074 objects): the source ids are
     consecutive random permutations of the catalogue, so every object is used floor or ceil of
     n/len times. Each galaxy gets a fresh shear g1, g2 ~ N(0, shear_sigma). Orientation is the
-    catalogue's unless ``random_rotation`` (SPEC 2 decision).
+    catalogue's unless ``random_rotation`` (docs/decisions.md#population).
 
     Returns a dict of numpy arrays: source_id, mag, size (arcsec), sersic_n (GalSim-clipped),
     e_true, g_true, e_lensed (n, 2), flux (F0 = flux of an AB 24 source).

@@ -1,4 +1,4 @@
-"""The headline numbers beside the paper's (SPEC 8), and the report: figures + Markdown.
+"""The headline numbers beside the paper's (docs/decisions.md#headline-numbers), and the report: figures + Markdown.
 
 :func:`products` runs the analysis chain once (precision calibration -> delta_e per galaxy ->
 accuracy calibration with robust weights -> N_eff), reusing whatever the caller already has.
@@ -17,7 +17,7 @@ import xarray as xr
 
 __all__ = ["PAPER", "headline_rows", "products", "summary_table", "table_markdown", "write_report"]
 
-#: The paper's numbers (SPEC section 8).
+#: The paper's numbers (docs/decisions.md#headline-numbers).
 PAPER = {
     "shrinkage_lsst": "2.32",
     "shrinkage_euclid": "1.55",

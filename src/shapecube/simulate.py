@@ -1,4 +1,4 @@
-"""GalSim stamps of every galaxy in both surveys (paper 2.1, SPEC section 3).
+"""GalSim stamps of every galaxy in both surveys (paper 2.1; docs/decisions.md#stamps).
 
 Each galaxy is a GalSim Sersic profile with the catalogue's index and half-light radius, given
 the lensed ellipticity, convolved with the survey's circular Gaussian PSF and drawn with the
@@ -41,8 +41,8 @@ class SimConfig:
     """Simulation settings.
 
     surveys: the two survey descriptions; random_rotation: rotate each galaxy randomly instead of
-    the catalogue's orientation (SPEC 2); weight_includes_source: add the source's Poisson
-    variance (from the noiseless image) to the weights (default: sky only, SPEC 3);
+    the catalogue's orientation (docs/decisions.md#population); weight_includes_source: add the source's Poisson
+    variance (from the noiseless image) to the weights (default: sky only, docs/decisions.md#stamps);
     shear_sigma: per-component rms of the applied shear; catalogue: path of a user's GalSim
     COSMOS catalogue, or None for the embedded sample.
     """
@@ -259,7 +259,7 @@ def check_memory(n_galaxies: int):
 
 
 def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: SimConfig | None = None) -> xr.Dataset:
-    """The lazy, dask-backed cube of truth + stamps (CONTRACT), generated chunk by chunk.
+    """The lazy, dask-backed cube of truth + stamps (docs/cube.md), generated chunk by chunk.
 
     n_galaxies: number of galaxies; seed: master seed; chunk: galaxies per dask chunk;
     config: SimConfig (default: Table 1 surveys, the embedded COSMOS sample).

@@ -52,7 +52,7 @@ class Survey:
     psf_fwhm (arcsec, the circular Gaussian PSF's "width", see ``psf_width_is``);
     mirror_diameter (m); n_exposures; exposure_time (s per exposure);
     sky_per_exposure (e-/pixel per exposure); zeta (e-/(m^2 s) for an AB ``m0`` source);
-    m0 (AB mag); psf_width_is ("fwhm" or "sigma": how ``psf_fwhm`` is read, SPEC section 3);
+    m0 (AB mag); psf_width_is ("fwhm" or "sigma": how ``psf_fwhm`` is read, docs/decisions.md#surveys);
     draw_method (GalSim drawing: "fft" or "phot", see ``simulate``);
     depth_definition: how ``zeta`` was obtained, one of :data:`DEPTH_DEFINITIONS`: "given"
     (a number, e.g. LSST's Appendix A value) or a named depth definition ("aperture", "s2n_w",
@@ -192,7 +192,7 @@ LSST = Survey(
     sky_brightness=20.5,  # i band, Appendix A (with zeta = 0.999 it gives the 975.7 e-/pixel)
 )
 
-#: Euclid VIS zero point. The paper gives none (SPEC section 3). We choose zeta such that a
+#: Euclid VIS zero point. The paper gives none (docs/decisions.md#surveys). We choose zeta such that a
 #: galaxy of FWHM 0.3" (convolved with the 0.06" PSF) at AB 24.5 reaches S/N = 10 in a 1.3"
 #: diameter aperture in the 3 x 565 s co-add with the paper's sky of 114 e-/pixel/exposure:
 #: the definition of the VIS 10-sigma extended-source depth in Cropper et al. (2016, SPIE 9904,

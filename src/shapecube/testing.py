@@ -43,7 +43,7 @@ def synthetic_cube(
     flag_fraction: float = 0.0,
     stamps: bool = False,
 ) -> xr.Dataset:
-    """A cube following CONTRACT's schema (no fit chains), with known biases.
+    """A cube following the schema of docs/cube.md (no fit chains), with known biases.
 
     Truth: mag uniform in ``mag_range`` (AB mag); log10(size/arcsec) ~ N(log_size_mean,
     log_size_sigma) clipped to [0.03", 5"]; sersic_n uniform 0.5..4; e_true with per-component

@@ -1,4 +1,4 @@
-"""Convergence checks of the MCMC fits (paper 2.2, SPEC section 4): Gelman-Rubin R.
+"""Convergence checks of the MCMC fits (paper 2.2; docs/decisions.md#convergence): Gelman-Rubin R.
 
 :func:`gelman_rubin_statistic` is pure numpy. :func:`gelman_rubin` is the driver: it fits the
 first galaxies of a simulated cube ``repeats`` times from different walker starts
@@ -62,7 +62,7 @@ def gelman_rubin(
     methods=("lsst", "euclid", "jointpix"),
     master_seed=None,
 ) -> xr.Dataset:
-    """Gelman-Rubin R per galaxy and method from ``repeats`` independent fits (SPEC 4).
+    """Gelman-Rubin R per galaxy and method from ``repeats`` independent fits (docs/decisions.md#convergence).
 
     cube: a simulated cube with ``image_lsst``, ``weight_lsst``, ``image_euclid``,
     ``weight_euclid`` and ``e_lensed``; its first ``galaxies`` galaxies are fitted ``repeats``
