@@ -1,4 +1,4 @@
-"""Headline numbers with bootstrap errors, and `shapecube compare` (shapecube.headline)."""
+"""Headline numbers with bootstrap errors, and `shapecube compare` (shapecube.analysis, shapecube.report)."""
 
 import json
 
@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 
 import shapecube as sc
-from shapecube import headline
+from shapecube import analysis, report
 from shapecube.calibrate import calibrate
 from shapecube.testing import synthetic_cube
 
@@ -20,7 +20,7 @@ def _cube(seed, n=3000, **kw):
 def test_counts_are_frequency_weights():
     """Unit counts change nothing; a count of 2 is the galaxy's weight doubled."""
     ds = _cube(1, n=2000)
-    edges = headline.precision_edges(ds, (2, 2))
+    edges = analysis.precision_edges(ds, (2, 2))
     a = calibrate(ds, edges=edges)
     b = calibrate(ds, edges=edges, counts=np.ones(ds.sizes["galaxy"]))
     np.testing.assert_array_equal(a.delta_e.values, b.delta_e.values)
@@ -38,10 +38,10 @@ def test_bootstrap_errors_match_independent_cubes():
     number over independent cubes (same truth distributions and noise, other seeds): the
     root-mean-square ratio over the numbers within 20%, each number within 50% (the scatter of
     32 cubes and 2 x 16 replicates is itself uncertain by ~15%)."""
-    edges = headline.precision_edges(_cube(1000), (2, 2))
-    indep = pd.DataFrame([{q: v for q, (_, v) in headline.headline_values(_cube(100 + i), edges).items()}
+    edges = analysis.precision_edges(_cube(1000), (2, 2))
+    indep = pd.DataFrame([{q: v for q, (_, v) in analysis.headline_values(_cube(100 + i), edges).items()}
                           for i in range(32)]).std(ddof=1)
-    boots = [headline.bootstrap(_cube(200 + j), edges=edges, n_resamples=16, seed=j) for j in range(2)]
+    boots = [analysis.bootstrap(_cube(200 + j), edges=edges, n_resamples=16, seed=j) for j in range(2)]
     assert boots[0].attrs["n_resamples"] == 16
     berr = np.sqrt(sum(b["error"] ** 2 for b in boots) / len(boots))
     ratio = (berr / indep).dropna()
@@ -55,9 +55,9 @@ def test_store_labels():
     a = {"simulation_config": json.dumps(sc.SimConfig().to_dict()), "fit_config": json.dumps(sc.FitConfig().to_dict()),
          "seed": 1}
     b = dict(a, fit_config=json.dumps(sc.FitConfig(nsteps=100).to_dict()))
-    assert headline.store_labels([a, b], ["x.zarr", "y.zarr"]) == ["fit.nsteps=200", "fit.nsteps=100"]
-    assert headline.store_labels([a, a], ["x.zarr", "y.zarr"]) == ["x.zarr", "y.zarr"]
-    assert headline.store_labels([{}, {}], ["x", "y"]) == ["x", "y"]
+    assert report.store_labels([a, b], ["x.zarr", "y.zarr"]) == ["fit.nsteps=200", "fit.nsteps=100"]
+    assert report.store_labels([a, a], ["x.zarr", "y.zarr"]) == ["x.zarr", "y.zarr"]
+    assert report.store_labels([{}, {}], ["x", "y"]) == ["x", "y"]
 
 
 def test_compare_command(tmp_path):
@@ -109,13 +109,13 @@ def test_residuals_reading_reaches_the_numbers():
     from shapecube.cli import _grids_for
 
     ds = _cube(5, n=3000, m=-0.3)
-    edges = headline.precision_edges(ds, (2, 2))
-    obs = headline.headline_values(ds, edges)
-    cal = headline.headline_values(ds, edges, residuals="calibrated")
+    edges = analysis.precision_edges(ds, (2, 2))
+    obs = analysis.headline_values(ds, edges)
+    cal = analysis.headline_values(ds, edges, residuals="calibrated")
     q = "N_eff gain jointpix vs lsst, 24.5-25.2"
     assert np.isfinite(cal[q][1]) and cal[q][1] != obs[q][1]
     precision, accuracy, note = _grids_for(ds, (2, 2), residuals="calibrated")
     assert precision.attrs["residuals"] == accuracy.attrs["residuals"] == "calibrated"
     assert "residuals='calibrated'" in note
-    boot = headline.bootstrap(ds, edges=edges, n_resamples=2, residuals="calibrated")
-    assert boot.loc[q, "value"] == cal[q][1] and "'calibrated'" in headline.error_note(boot)
+    boot = analysis.bootstrap(ds, edges=edges, n_resamples=2, residuals="calibrated")
+    assert boot.loc[q, "value"] == cal[q][1] and "'calibrated'" in report.error_note(boot)

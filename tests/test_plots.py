@@ -7,7 +7,7 @@ import matplotlib.pyplot as plt
 import pytest
 
 import shapecube  # noqa: F401
-from shapecube import plots, report
+from shapecube import analysis, plots, report
 from shapecube.errors import ConfigError
 from shapecube.testing import synthetic_cube
 
@@ -17,7 +17,7 @@ NOISE = {"lsst": 0.3, "euclid": 0.2, "catcomb": 0.15, "jointpix": 0.12}
 @pytest.fixture(scope="module")
 def prods():
     ds = synthetic_cube(16_000, seed=2, noise=NOISE, chunk=4000)
-    return report.products(ds)
+    return analysis.products(ds)
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 6])

@@ -7,7 +7,7 @@ matplotlib.use("Agg")
 import numpy as np
 import pytest
 
-from shapecube import calibrate, report
+from shapecube import analysis, report
 from shapecube.testing import synthetic_cube
 
 NOISE = {"lsst": 0.35, "euclid": 0.25, "catcomb": 0.15, "jointpix": 0.12}
@@ -15,8 +15,8 @@ NOISE = {"lsst": 0.35, "euclid": 0.25, "catcomb": 0.15, "jointpix": 0.12}
 
 def test_summary_table_rows():
     ds = synthetic_cube(16_000, seed=4, noise=NOISE)
-    ds2, cal, acc, ne = report.products(ds)
-    df = calibrate.summary_table(ds2, cal=cal, cal_acc=acc, ne=ne)
+    ds2, cal, acc, ne = analysis.products(ds)
+    df = report.summary_table(ds2, cal=cal, cal_acc=acc, ne=ne)
     assert list(df.columns) == ["quantity", "ours", "paper", "note"]
     q = dict(zip(df.quantity, df.ours))
     # shrinkage with constant noise per method is the noise ratio (delta_e estimates it)

@@ -5,15 +5,9 @@ four ways (LSST alone, Euclid alone, catalogue combination, joint-pixel), calibr
 and precision, and report effective galaxy numbers.
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("shapecube")
-except PackageNotFoundError:  # running from a source tree
-    __version__ = "0+unknown"
-
 from . import accessor as _accessor  # noqa: F401  (registers ds.shapecube)
 from . import validate  # noqa: E402  (sc.validate.gelman_rubin)
+from ._version import __version__
 from .cube import METHODS, open_cube
 from .errors import CatalogueError, ConfigError, CubeError, ShapecubeError, StoreError
 from .fit import FitConfig

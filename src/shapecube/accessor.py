@@ -15,11 +15,16 @@ class _PlotNamespace:
     def __init__(self, ds: xr.Dataset):
         self._ds = ds
 
-    def figure(self, n: int, **kwargs):
-        """The paper's figure ``n`` (1..6) as a matplotlib Figure (see ``shapecube.plots``)."""
+    def figure(self, n: int, cal=None, cal_acc=None, ne=None, **kwargs):
+        """The paper's figure ``n`` (1..6) as a matplotlib Figure (``shapecube.plots``); the
+        calibrations and N_eff it needs are computed (``shapecube.analysis.products``) unless given."""
         from . import plots
+        from .analysis import products
 
-        return plots.figure(self._ds, n, **kwargs)
+        need = {1: (), 2: ("cal",), 3: ("cal",), 4: ("cal",), 5: ("cal_acc",), 6: ("ne",)}.get(n, ())
+        if ("cal" in need and cal is None) or ("cal_acc" in need and cal_acc is None) or ("ne" in need and ne is None):
+            _, cal, cal_acc, ne = products(self._ds, cal, cal_acc, ne, need=need)
+        return plots.figure(self._ds, n, cal=cal, cal_acc=cal_acc, ne=ne, **kwargs)
 
 
 @xr.register_dataset_accessor("shapecube")

@@ -73,7 +73,6 @@ __all__ = [
     "calibrate_arrays",
     "cell_index",
     "grid_edges",
-    "summary_table",
     "with_delta_e",
     "wls_line",
 ]
@@ -230,7 +229,7 @@ def calibrate_arrays(
     e: (n, k, 2) estimates of k methods; err: (n, k) the error used in the weights;
     good: (n, k) bool, galaxies usable for each method;
     counts: optional (n,) frequency weights, how many times each galaxy counts (a bootstrap
-    replicate: ``shapecube.headline``): a galaxy drawn c times enters with weight c w, so the
+    replicate: ``shapecube.analysis.bootstrap``): a galaxy drawn c times enters with weight c w, so the
     effective number per shear bin (sum w)^2 / sum w^2 stays right where a duplicated entry
     would overstate it; c = 0 galaxies keep their place in the shear bins with zero weight.
     Returns a dict of (n_cells, k) arrays: m, m_err, c, c_err, mc_cov, delta_e, delta_e_direct,
@@ -493,7 +492,7 @@ def calibrate(
             attrs["ancillary_variables"] = anc
         data_vars[key] = (("mag_bin", "size_bin", "method"),
                           out[key].reshape(n_mag, n_size, len(methods)), attrs)
-    from . import __version__
+    from ._version import __version__
 
     return xr.Dataset(
         data_vars,
@@ -558,10 +557,3 @@ def with_delta_e(ds: xr.Dataset, cal: xr.Dataset) -> xr.Dataset:
         "grid": cal.attrs.get("grid", ""),
     }
     return ds.assign(delta_e=delta_e.transpose("galaxy", "method"))
-
-
-def summary_table(ds=None, cal=None, cal_acc=None, ne=None, gr=None):
-    """The headline numbers beside the paper's (docs/decisions.md#headline-numbers); see :func:`shapecube.report.summary_table`."""
-    from .report import summary_table as _summary
-
-    return _summary(ds, cal=cal, cal_acc=cal_acc, ne=ne, gr=gr)

@@ -257,7 +257,7 @@ def cmd_report(args) -> int:
     cal, cal_acc, note = _grids_for(cube, args.precision_grid, residuals=args.residuals)
     if note:
         print(note)
-    from shapecube.headline import bootstrap, edges_of
+    from shapecube.analysis import bootstrap, edges_of
 
     print(f"bootstrap: {args.bootstrap} resamplings of the galaxies for the errors ...", flush=True)
     errors = bootstrap(cube, edges=None if cal is None else edges_of(cal), n_resamples=args.bootstrap, seed=args.seed,
@@ -278,7 +278,7 @@ def cmd_report(args) -> int:
 
 
 #: galaxies per cell below which the report coarsens the grids (20 shear bins x ~10 galaxies);
-#: the value of shapecube.headline.MIN_PER_CELL, repeated so that --help imports nothing
+#: the value of shapecube.analysis.MIN_PER_CELL, repeated so that --help imports nothing
 MIN_PER_CELL = 200
 
 
@@ -294,7 +294,7 @@ def _grids_for(cube, precision_grid=None, residuals="observed"):
     n = cube.sizes["galaxy"]
     if precision_grid is None and n >= 360 * MIN_PER_CELL and residuals == "observed":
         return None, None, ""
-    from shapecube.headline import grid_shape
+    from shapecube.analysis import grid_shape
 
     n_mag, n_size = grid_shape(n, precision_grid)
     truth = cube[["mag", "size"]].compute()
@@ -319,7 +319,7 @@ def _grids_for(cube, precision_grid=None, residuals="observed"):
 
 def cmd_compare(args) -> int:
     from shapecube.cube import open_cube
-    from shapecube.headline import write_compare
+    from shapecube.report import write_compare
 
     cubes = [open_cube(p) for p in args.stores]
     print(f"compare: {len(cubes)} stores, {args.bootstrap} bootstrap resamplings each ...", flush=True)

@@ -1,7 +1,7 @@
 """The paper's six figures (docs/decisions.md#figures) as matplotlib Figures.
 
-``figure(ds, n)`` computes what it needs (calibrations, N_eff) through
-``shapecube.report.products`` unless the caller passes them. Colour maps are viridis / cividis
+Functions that take the analysis products (``cal``, ``cal_acc``, ``ne``: see
+``shapecube.analysis``) and return ``matplotlib.figure.Figure`` objects; they compute nothing. Colour maps are viridis / cividis
 (perceptually uniform, readable in grey print); sizes are on log axes as in the paper.
 """
 
@@ -161,29 +161,28 @@ def _fig6(ne, figsize=(6, 6), **_):
 
 
 FIGURES = {1: _fig1, 2: _fig2, 3: _fig3, 4: _fig4, 5: _fig5, 6: _fig6}
-_NEEDS = {1: (), 2: ("cal",), 3: ("cal",), 4: ("cal",), 5: ("cal_acc",), 6: ("ne",)}
 
 
 def figure(ds, n: int, cal=None, cal_acc=None, ne=None, **kwargs):
-    """The paper's figure ``n`` (1..6) as a matplotlib Figure.
+    """The paper's figure ``n`` (1..6) as a matplotlib Figure, drawn from what it is given (it
+    computes nothing: ``shapecube.analysis.products`` or ``ds.shapecube.plot.figure(n)`` do).
 
-    1: size-magnitude histogram (lines at 0.7" and m = 24.5); 2: delta_e maps, four methods;
-    3: histograms of delta_e^D / delta_e^jointpix; 4: fractional improvement maps;
-    5: m +/- 1 sigma vs size-bin midpoint per magnitude bin (accuracy grid); 6: N_eff / N_tot
-    and N_tot per magnitude bin. ``cal`` (precision), ``cal_acc`` (accuracy, robust weights)
-    and ``ne`` are computed from ``ds`` when not given; ``kwargs`` go to the figure function
-    (``figsize``, ``bins``).
+    1: size-magnitude histogram of ``ds`` (lines at 0.7" and m = 24.5); 2: delta_e maps, four
+    methods (``cal``); 3: histograms of delta_e^D / delta_e^jointpix (``cal``); 4: fractional
+    improvement maps (``cal``); 5: m +/- 1 sigma vs size-bin midpoint per magnitude bin
+    (``cal_acc``, the accuracy grid); 6: N_eff / N_tot and N_tot per magnitude bin (``ne``).
+    ``kwargs`` go to the figure function (``figsize``, ``bins``).
     """
     from .errors import ConfigError
-    from .report import products
 
     if n not in FIGURES:
         raise ConfigError(f"figure number must be 1..6, not {n!r}")
-    need = _NEEDS[n]
-    if ("cal" in need and cal is None) or ("cal_acc" in need and cal_acc is None) or ("ne" in need and ne is None):
-        _, cal, cal_acc, ne = products(ds, cal, cal_acc, ne, need=need)
-    arg = {1: ds, 2: cal, 3: cal, 4: cal, 5: cal_acc, 6: ne}[n]
-    return FIGURES[n](arg, **kwargs)
+    given = {"ds": ds, "cal": cal, "cal_acc": cal_acc, "ne": ne}
+    name = {1: "ds", 2: "cal", 3: "cal", 4: "cal", 5: "cal_acc", 6: "ne"}[n]
+    if given[name] is None:
+        raise ConfigError(f"figure {n} is drawn from {name}=...: compute it with shapecube.analysis.products(ds) "
+                          f"(or let ds.shapecube.plot.figure({n}) do it)")
+    return FIGURES[n](given[name], **kwargs)
 
 
 # --- several runs side by side (``shapecube compare``) -------------------------------------------

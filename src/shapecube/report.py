@@ -1,9 +1,6 @@
-"""The headline numbers beside the paper's (docs/decisions.md#headline-numbers), and the report: figures + Markdown.
-
-:func:`products` runs the analysis chain once (precision calibration -> delta_e per galaxy ->
-accuracy calibration with robust weights -> N_eff), reusing whatever the caller already has.
-:func:`summary_table` turns the products into a tidy table (quantity, ours, paper, note);
-:func:`write_report` writes ``fig1.png`` .. ``fig6.png`` and ``report.md``.
+"""The report: the headline table beside the paper's (docs/decisions.md#headline-numbers), the
+figures and Markdown of one run (:func:`write_report`), and several runs side by side
+(:func:`write_compare`). Computes through ``shapecube.analysis``; draws through ``shapecube.plots``.
 """
 
 from __future__ import annotations
@@ -15,119 +12,14 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-__all__ = ["PAPER", "headline_rows", "products", "summary_table", "table_markdown", "write_report"]
+from . import config, plots
+from .analysis import PAPER, _in_memory, bootstrap, grid_shape, headline_rows, products
+from .calibrate import calibrate, grid_edges, with_delta_e
+from .errors import ConfigError
+from .neff import neff
 
-#: The paper's numbers (docs/decisions.md#headline-numbers).
-PAPER = {
-    "shrinkage_lsst": "2.32",
-    "shrinkage_euclid": "1.55",
-    "shrinkage_catcomb": "1.14",
-    "neff_gain_245": "~45-50%",
-    "neff_gain_faint_lsst": "~45-55%",
-    "neff_gain_faint_jp_cc": "~5%",
-    "jp_over_cc_faint_mid": "~20%",
-    "jp_over_cc_bright_small": "~20%",
-    "max_abs_m_euclid": "1.4 +/- 0.4 (m = -1.4, lowest surface brightness)",
-    "frac_c_small": "most |c| < 5e-3",
-    "gelman_rubin": "within 1% of 1",
-}
-
-
-def products(ds=None, cal=None, cal_acc=None, ne=None, need=("cal", "cal_acc", "ne"), **cal_kwargs):
-    """The analysis products ``(ds_with_delta_e, cal, cal_acc, ne)``, computing missing ones.
-
-    cal: precision calibration (fitter weights); cal_acc: accuracy calibration with robust
-    weights (delta_e of ``cal``); ne: N_eff with delta_e and the default magnitude bins.
-    Only the products named in ``need`` (and what they depend on) are computed.
-    """
-    from . import calibrate as _cal
-    from . import neff as _neff
-
-    need = set(need)
-    if ds is not None:
-        if cal is None and ("cal" in need or "delta_e" not in ds):
-            cal = _cal.calibrate(ds, grid="precision", weights="fitter", **cal_kwargs)
-        if "delta_e" not in ds:
-            ds = _cal.with_delta_e(ds, cal)
-        if cal_acc is None and "cal_acc" in need:
-            cal_acc = _cal.calibrate(ds, grid="accuracy", weights="robust", **cal_kwargs)
-        if ne is None and "ne" in need:
-            ne = _neff.neff(ds).compute()
-    return ds, cal, cal_acc, ne
-
-
-def _ratio_mean(cal, num, den="jointpix"):
-    r = (cal["delta_e"].sel({"method": num}) / cal["delta_e"].sel({"method": den})).values
-    r = r[np.isfinite(r)]
-    return float(r.mean()) if r.size else np.nan
-
-
-def _region_gain(cal, mag_lo, mag_hi, size_lo, size_hi, num="catcomb", den="jointpix"):
-    """Mean fractional improvement (delta_e^num - delta_e^den)/delta_e^den over the cells whose
-    midpoints lie in the region."""
-    sel = cal.where(
-        (cal.mag_bin > mag_lo) & (cal.mag_bin < mag_hi)
-        & (cal.size_bin >= size_lo) & (cal.size_bin <= size_hi), drop=True)
-    if sel.sizes.get("mag_bin", 0) == 0 or sel.sizes.get("size_bin", 0) == 0:
-        return np.nan
-    f = ((sel.delta_e.sel({"method": num}) - sel.delta_e.sel({"method": den})) / sel.delta_e.sel({"method": den})).values
-    f = f[np.isfinite(f)]
-    return float(f.mean()) if f.size else np.nan
-
-
-def _neff_window(ds, ne, lo, hi):
-    """N_eff per method summed over true magnitudes in [lo, hi]: computed exactly from the cube
-    if there is one with delta_e, else from the bins of ``ne`` whose midpoints lie inside."""
-    from . import neff as _neff
-
-    if ds is not None and "delta_e" in ds and "s2n" in ds:
-        return _neff.neff(ds, mag_edges=[lo, hi])["neff"].isel(mag_bin=0).compute()
-    if ne is None:
-        return None
-    inside = (ne.mag_bin >= lo) & (ne.mag_bin <= hi)
-    if not bool(inside.any()):
-        return None
-    return ne["neff"].where(inside, 0.0).sum("mag_bin")
-
-
-def headline_rows(ds=None, cal=None, ne=None) -> list[dict]:
-    """The headline numbers of the precision calibration and N_eff (the rows of
-    :func:`summary_table` that the bootstrap of ``shapecube.headline`` recomputes): a list of
-    dicts with key (into :data:`PAPER`), quantity (unique), ours, note.
-
-    cal: precision calibration; ds: the cube with ``delta_e`` (for the N_eff windows, exact),
-    else ``ne`` (N_eff per bin; windows from the bins inside). Rows whose inputs are missing are
-    left out.
-    """
-    rows = []
-
-    def add(key, quantity, ours, note=""):
-        rows.append({"key": key, "quantity": quantity, "ours": ours, "note": note})
-
-    if cal is not None:
-        n_cells = int(np.isfinite(cal.delta_e.sel({"method": "jointpix"})).sum())
-        for d in ("lsst", "euclid", "catcomb"):
-            add(f"shrinkage_{d}", f"mean shrinkage delta_e^{d} / delta_e^jointpix",
-                _ratio_mean(cal, d), f"mean over {n_cells} {cal.attrs.get('grid', '')} cells")
-        add("jp_over_cc_faint_mid", "jointpix gain over catcomb, m > 24, 0.2\"-0.7\"",
-            _region_gain(cal, 24.0, np.inf, 0.2, 0.7),
-            "mean (delta_e^cc - delta_e^jp)/delta_e^jp over cells (bin midpoints)")
-        add("jp_over_cc_bright_small", "jointpix gain over catcomb, m < 21, 0.1\"-0.5\"",
-            _region_gain(cal, -np.inf, 21.0, 0.1, 0.5), "as above")
-    w245 = _neff_window(ds, ne, 24.25, 24.75)
-    wfaint = _neff_window(ds, ne, 24.5, 25.2)
-    if w245 is not None:
-        for comb in ("catcomb", "jointpix"):
-            for single in ("lsst", "euclid"):
-                add("neff_gain_245", f"N_eff gain {comb} vs {single} at m ~ 24.5",
-                    float(w245.sel({"method": comb}) / w245.sel({"method": single}) - 1), "24.25 <= m <= 24.75")
-    if wfaint is not None:
-        for comb in ("catcomb", "jointpix"):
-            add("neff_gain_faint_lsst", f"N_eff gain {comb} vs lsst, 24.5-25.2",
-                float(wfaint.sel({"method": comb}) / wfaint.sel({"method": "lsst"}) - 1), "")
-        add("neff_gain_faint_jp_cc", "N_eff gain jointpix vs catcomb, 24.5-25.2",
-            float(wfaint.sel({"method": "jointpix"}) / wfaint.sel({"method": "catcomb"}) - 1), "")
-    return rows
+__all__ = ["compare_table", "error_note", "store_labels", "summary_table", "table_markdown", "write_compare",
+           "write_report"]
 
 
 def summary_table(ds=None, cal=None, cal_acc=None, ne=None, gr=None, errors=None) -> pd.DataFrame:
@@ -137,7 +29,7 @@ def summary_table(ds=None, cal=None, cal_acc=None, ne=None, gr=None, errors=None
     ds: the cube (used for N_eff windows and to compute missing products); cal: precision
     calibration; cal_acc: accuracy calibration; ne: N_eff; gr: a Gelman-Rubin result
     (``shapecube.validate.gelman_rubin``); errors: {quantity: statistical error}, e.g. from
-    ``shapecube.headline.bootstrap``. Rows whose inputs are missing are left out.
+    ``shapecube.analysis.bootstrap``. Rows whose inputs are missing are left out.
     """
     ds, cal, cal_acc, ne = products(ds, cal, cal_acc, ne)
     rows = []
@@ -193,9 +85,7 @@ def table_markdown(df: pd.DataFrame) -> str:
 def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=None, dpi: int = 120, errors=None):
     """Write ``fig1.png`` .. ``fig6.png`` and ``report.md`` (summary table + run configuration)
     into ``outdir`` (created); returns the path of ``report.md``. errors: a
-    ``shapecube.headline.bootstrap`` result, giving the table an ``error`` column."""
-    from . import plots
-
+    ``shapecube.analysis.bootstrap`` result, giving the table an ``error`` column."""
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     ds2, cal, cal_acc, ne = products(ds, cal, cal_acc, ne)
@@ -231,8 +121,6 @@ def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=Non
         "",
     ]
     if errors is not None:
-        from .headline import error_note
-
         text += [f"Statistical {error_note(errors)}.", ""]
     text += [
         "## Figures",
@@ -255,5 +143,112 @@ def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=Non
         "",
     ]
     path = outdir / "report.md"
+    path.write_text("\n".join(text))
+    return path
+
+
+def error_note(boot: pd.DataFrame) -> str:
+    """One sentence saying what the errors are (for tables)."""
+    a = boot.attrs
+    return (f"errors: standard deviation over {a['n_resamples']} bootstrap resamplings of the galaxies "
+            f"(seed {a['seed']}; precision grid {a['grid']} held fixed; {a['cal_bootstrap']} internal "
+            f"calibration resamplings per replicate; delta_e residuals {a.get('residuals', 'observed')!r})")
+
+
+def store_labels(attrs_list, names) -> list[str]:
+    """A label per run: the settings that differ between the runs (dotted keys, plus seed and
+    n_galaxies), e.g. ``euclid.depth_definition=sky, euclid.zeta=4.3213``; a run's name where
+    nothing recorded differs."""
+    flats = []
+    for attrs in attrs_list:
+        sim, fit = config.from_attrs(attrs)
+        flat = config.flatten(sim, fit) if (sim or fit) else {}
+        for k in ("seed", "n_galaxies"):
+            if k in attrs:
+                flat[f"run.{k}"] = attrs[k]
+        flats.append(flat)
+    differing = []
+    for f in flats[1:]:
+        differing += [k for k in config.diff(flats[0], f) if k not in differing]
+    labels = []
+    for name, flat in zip(names, flats):
+        parts = [f"{k}={flat.get(k, '-')}" for k in differing]
+        labels.append(", ".join(parts) if parts else str(name))
+    if len(set(labels)) < len(labels):  # identical settings: tell the runs apart by name
+        labels = [f"{name}: {lab}" if lab != str(name) else lab for name, lab in zip(names, labels)]
+    return labels
+
+
+def compare_table(boots, labels) -> pd.DataFrame:
+    """The headline numbers of several runs side by side: one row per quantity, one column per
+    run with "value ± error" text, plus the paper's number."""
+    quantities, paper = [], {}
+    for b in boots:
+        quantities += [q for q in b.index if q not in quantities]
+        paper.update({q: PAPER.get(k, "") for q, k in b["key"].items()})
+    rows = []
+    for q in quantities:
+        row = {"quantity": q}
+        for b, lab in zip(boots, labels):
+            if q in b.index and np.isfinite(b.loc[q, "value"]):
+                v, e = b.loc[q, "value"], b.loc[q, "error"]
+                row[lab] = f"{v:.4g} ± {e:.2g}" if np.isfinite(e) else f"{v:.4g}"
+            else:
+                row[lab] = "nan"
+        row["paper"] = paper.get(q, "")
+        rows.append(row)
+    return pd.DataFrame(rows, columns=["quantity", *labels, "paper"])
+
+
+def write_compare(cubes, names, outdir, precision_grid=None, n_resamples: int = 100, seed: int = 0,
+                  dpi: int = 120, residuals: str = "observed"):
+    """``shapecube compare``: the headline table of several cubes side by side with bootstrap
+    errors (``compare.md``, ``compare.csv``), Figure 6 overlaid (``compare_fig6.png``) and
+    Figure 3 side by side (``compare_fig3.png``) in ``outdir``; returns the path of compare.md.
+
+    The precision grid has the same shape for every cube (``precision_grid``, else
+    :func:`grid_shape` of the smallest cube), its edges from each cube's own truth as in
+    ``shapecube report``; columns are labelled by the settings that differ (:func:`store_labels`).
+    residuals: the unit of delta_e (``calibrate``), the same for every cube.
+    """
+    if not cubes:
+        raise ConfigError("compare needs at least one store")
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    shape = grid_shape(min(c.sizes["galaxy"] for c in cubes), precision_grid)
+    labels = store_labels([c.attrs for c in cubes], names)
+    boots, cals, nes = [], [], []
+    for cube in cubes:
+        sub = _in_memory(cube)
+        edges = grid_edges("precision", sub["mag"].values, sub["size"].values, *shape)
+        boots.append(bootstrap(sub, edges=edges, n_resamples=n_resamples, seed=seed, residuals=residuals))
+        cal = calibrate(sub, edges=edges, residuals=residuals)
+        cals.append(cal)
+        nes.append(neff(with_delta_e(sub, cal)).compute())
+    table = compare_table(boots, labels)
+    long = pd.concat([b.reset_index().assign(run=lab) for b, lab in zip(boots, labels)], ignore_index=True)
+    long[["run", "quantity", "key", "value", "error", "n_finite"]].to_csv(outdir / "compare.csv", index=False)
+    for name, fig in (("compare_fig6.png", plots.compare_fig6(nes, labels)),
+                      ("compare_fig3.png", plots.compare_fig3(cals, labels))):
+        fig.savefig(outdir / name, dpi=dpi, bbox_inches="tight")
+    text = [
+        "# shapecube compare",
+        "",
+        "Runs (column label: store):",
+        "",
+        *[f"- `{lab}`: {name} ({c.sizes['galaxy']} galaxies)" for lab, name, c in zip(labels, names, cubes)],
+        "",
+        f"Precision grid {shape[0]} x {shape[1]} for every run (equal-percentile magnitude x equal-width "
+        "log-size bins of each run's truth). Value ± error: the error is the standard deviation over "
+        f"{int(n_resamples)} bootstrap resamplings of the galaxies (seed {int(seed)}; see shapecube.analysis). "
+        f"delta_e residuals: {residuals!r}.",
+        "",
+        table_markdown(table),
+        "",
+        "- Figure 6, all runs overlaid: ![N_eff / N_tot](compare_fig6.png)",
+        "- Figure 3, side by side: ![shrinkage histograms](compare_fig3.png)",
+        "",
+    ]
+    path = outdir / "compare.md"
     path.write_text("\n".join(text))
     return path

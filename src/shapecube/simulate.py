@@ -265,7 +265,7 @@ def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: Si
     config: SimConfig (default: Table 1 surveys, the embedded COSMOS sample).
     The truth is drawn eagerly (cheap); the stamps are ``xr.map_blocks`` with a template.
     """
-    from . import __version__
+    from ._version import __version__
     from .population import draw_population, load_default_catalogue, load_galsim_catalogue
 
     config = config or SimConfig()

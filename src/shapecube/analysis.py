@@ -1,8 +1,11 @@
-"""The headline numbers with statistical errors, and several runs side by side.
+"""The analysis chain: calibration -> delta_e -> N_eff -> the headline numbers, with errors.
 
-The headline numbers are those of ``shapecube.report.headline_rows`` (mean shrinkage of
-delta_e against jointpix, jointpix gains over catcomb in two regions, N_eff gains at i ~ 24.5
-and over 24.5-25.2), computed by the same code here: :func:`bootstrap` only changes the sample.
+Pure xarray functions above ``calibrate`` and ``neff``, below ``plots`` and ``report``:
+:func:`products` runs the chain once (precision calibration -> delta_e per galaxy -> accuracy
+calibration with robust weights -> N_eff), reusing whatever the caller already has;
+:func:`headline_rows` gives the headline numbers (mean shrinkage of delta_e against jointpix,
+jointpix gains over catcomb in two regions, N_eff gains at i ~ 24.5 and over 24.5-25.2) beside
+:data:`PAPER`; :func:`bootstrap` recomputes them on resampled galaxies for their errors.
 
 Bootstrap over galaxies (decisions)
 -----------------------------------
@@ -36,10 +39,120 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
+from . import neff as _neff
+from .calibrate import _edges_of, calibrate, grid_edges, with_delta_e
 from .errors import ConfigError, CubeError
 
-__all__ = ["MIN_PER_CELL", "bootstrap", "grid_shape", "precision_edges", "headline_values", "error_note",
-           "store_labels", "compare_table", "write_compare", "edges_of"]
+__all__ = ["MIN_PER_CELL", "PAPER", "bootstrap", "edges_of", "grid_shape", "headline_rows", "headline_values",
+           "precision_edges", "products"]
+
+#: The paper's numbers (docs/decisions.md#headline-numbers).
+PAPER = {
+    "shrinkage_lsst": "2.32",
+    "shrinkage_euclid": "1.55",
+    "shrinkage_catcomb": "1.14",
+    "neff_gain_245": "~45-50%",
+    "neff_gain_faint_lsst": "~45-55%",
+    "neff_gain_faint_jp_cc": "~5%",
+    "jp_over_cc_faint_mid": "~20%",
+    "jp_over_cc_bright_small": "~20%",
+    "max_abs_m_euclid": "1.4 +/- 0.4 (m = -1.4, lowest surface brightness)",
+    "frac_c_small": "most |c| < 5e-3",
+    "gelman_rubin": "within 1% of 1",
+}
+
+
+def products(ds=None, cal=None, cal_acc=None, ne=None, need=("cal", "cal_acc", "ne"), **cal_kwargs):
+    """The analysis products ``(ds_with_delta_e, cal, cal_acc, ne)``, computing missing ones.
+
+    cal: precision calibration (fitter weights); cal_acc: accuracy calibration with robust
+    weights (delta_e of ``cal``); ne: N_eff with delta_e and the default magnitude bins.
+    Only the products named in ``need`` (and what they depend on) are computed.
+    """
+    need = set(need)
+    if ds is not None:
+        if cal is None and ("cal" in need or "delta_e" not in ds):
+            cal = calibrate(ds, grid="precision", weights="fitter", **cal_kwargs)
+        if "delta_e" not in ds:
+            ds = with_delta_e(ds, cal)
+        if cal_acc is None and "cal_acc" in need:
+            cal_acc = calibrate(ds, grid="accuracy", weights="robust", **cal_kwargs)
+        if ne is None and "ne" in need:
+            ne = _neff.neff(ds).compute()
+    return ds, cal, cal_acc, ne
+
+
+def _ratio_mean(cal, num, den="jointpix"):
+    r = (cal["delta_e"].sel({"method": num}) / cal["delta_e"].sel({"method": den})).values
+    r = r[np.isfinite(r)]
+    return float(r.mean()) if r.size else np.nan
+
+
+def _region_gain(cal, mag_lo, mag_hi, size_lo, size_hi, num="catcomb", den="jointpix"):
+    """Mean fractional improvement (delta_e^num - delta_e^den)/delta_e^den over the cells whose
+    midpoints lie in the region."""
+    sel = cal.where(
+        (cal.mag_bin > mag_lo) & (cal.mag_bin < mag_hi)
+        & (cal.size_bin >= size_lo) & (cal.size_bin <= size_hi), drop=True)
+    if sel.sizes.get("mag_bin", 0) == 0 or sel.sizes.get("size_bin", 0) == 0:
+        return np.nan
+    f = ((sel.delta_e.sel({"method": num}) - sel.delta_e.sel({"method": den})) / sel.delta_e.sel({"method": den})).values
+    f = f[np.isfinite(f)]
+    return float(f.mean()) if f.size else np.nan
+
+
+def _neff_window(ds, ne, lo, hi):
+    """N_eff per method summed over true magnitudes in [lo, hi]: computed exactly from the cube
+    if there is one with delta_e, else from the bins of ``ne`` whose midpoints lie inside."""
+    if ds is not None and "delta_e" in ds and "s2n" in ds:
+        return _neff.neff(ds, mag_edges=[lo, hi])["neff"].isel(mag_bin=0).compute()
+    if ne is None:
+        return None
+    inside = (ne.mag_bin >= lo) & (ne.mag_bin <= hi)
+    if not bool(inside.any()):
+        return None
+    return ne["neff"].where(inside, 0.0).sum("mag_bin")
+
+
+def headline_rows(ds=None, cal=None, ne=None) -> list[dict]:
+    """The headline numbers of the precision calibration and N_eff (the rows of
+    :func:`summary_table` that the :func:`bootstrap` recomputes): a list of
+    dicts with key (into :data:`PAPER`), quantity (unique), ours, note.
+
+    cal: precision calibration; ds: the cube with ``delta_e`` (for the N_eff windows, exact),
+    else ``ne`` (N_eff per bin; windows from the bins inside). Rows whose inputs are missing are
+    left out.
+    """
+    rows = []
+
+    def add(key, quantity, ours, note=""):
+        rows.append({"key": key, "quantity": quantity, "ours": ours, "note": note})
+
+    if cal is not None:
+        n_cells = int(np.isfinite(cal.delta_e.sel({"method": "jointpix"})).sum())
+        for d in ("lsst", "euclid", "catcomb"):
+            add(f"shrinkage_{d}", f"mean shrinkage delta_e^{d} / delta_e^jointpix",
+                _ratio_mean(cal, d), f"mean over {n_cells} {cal.attrs.get('grid', '')} cells")
+        add("jp_over_cc_faint_mid", "jointpix gain over catcomb, m > 24, 0.2\"-0.7\"",
+            _region_gain(cal, 24.0, np.inf, 0.2, 0.7),
+            "mean (delta_e^cc - delta_e^jp)/delta_e^jp over cells (bin midpoints)")
+        add("jp_over_cc_bright_small", "jointpix gain over catcomb, m < 21, 0.1\"-0.5\"",
+            _region_gain(cal, -np.inf, 21.0, 0.1, 0.5), "as above")
+    w245 = _neff_window(ds, ne, 24.25, 24.75)
+    wfaint = _neff_window(ds, ne, 24.5, 25.2)
+    if w245 is not None:
+        for comb in ("catcomb", "jointpix"):
+            for single in ("lsst", "euclid"):
+                add("neff_gain_245", f"N_eff gain {comb} vs {single} at m ~ 24.5",
+                    float(w245.sel({"method": comb}) / w245.sel({"method": single}) - 1), "24.25 <= m <= 24.75")
+    if wfaint is not None:
+        for comb in ("catcomb", "jointpix"):
+            add("neff_gain_faint_lsst", f"N_eff gain {comb} vs lsst, 24.5-25.2",
+                float(wfaint.sel({"method": comb}) / wfaint.sel({"method": "lsst"}) - 1), "")
+        add("neff_gain_faint_jp_cc", "N_eff gain jointpix vs catcomb, 24.5-25.2",
+            float(wfaint.sel({"method": "jointpix"}) / wfaint.sel({"method": "catcomb"}) - 1), "")
+    return rows
+
 
 #: galaxies per precision cell below which the report and compare coarsen the grid
 MIN_PER_CELL = 200
@@ -65,8 +178,6 @@ def grid_shape(n_galaxies: int, precision_grid=None) -> tuple[int, int]:
 
 def precision_edges(ds: xr.Dataset, precision_grid=None):
     """(mag_edges, size_edges) of the precision grid of :func:`grid_shape` for this cube."""
-    from .calibrate import grid_edges
-
     truth = ds[["mag", "size"]].compute()
     n_mag, n_size = grid_shape(ds.sizes["galaxy"], precision_grid)
     return grid_edges("precision", truth["mag"].values, truth["size"].values, n_mag, n_size)
@@ -74,21 +185,16 @@ def precision_edges(ds: xr.Dataset, precision_grid=None):
 
 def edges_of(cal: xr.Dataset):
     """(mag_edges, size_edges) of a calibration result's grid."""
-    from .calibrate import _edges_of
-
     return _edges_of(cal, "mag_bin"), _edges_of(cal, "size_bin")
 
 
 def headline_values(ds: xr.Dataset, edges, n_bootstrap: int = 50, resample=None, residuals: str = "observed") -> dict:
-    """{quantity: (key, value)} of ``report.headline_rows`` on this cube: precision calibration
+    """{quantity: (key, value)} of ``headline_rows`` on this cube: precision calibration
     on ``edges`` with ``n_bootstrap`` internal resamplings, delta_e, N_eff windows.
 
     resample: optional galaxy indices (with repeats) of a bootstrap replicate: the calibration
     counts each galaxy as often as it is drawn (frequency weights, ``calibrate(counts=...)``),
     N_eff sums over the drawn galaxies. residuals: the unit of delta_e (``calibrate``)."""
-    from .calibrate import calibrate, with_delta_e
-    from .report import headline_rows
-
     counts = None if resample is None else np.bincount(resample, minlength=ds.sizes["galaxy"])
     cal = calibrate(ds, edges=edges, n_bootstrap=n_bootstrap, counts=counts, residuals=residuals)
     if resample is not None:
@@ -113,7 +219,7 @@ def bootstrap(ds: xr.Dataset, edges=None, n_resamples: int = 100, seed: int = 0,
     ``precision_grid``); n_resamples: bootstrap replicates; seed: their seed; cal_bootstrap: the
     calibration's internal resamplings inside a replicate (the nominal values use 50);
     residuals: the unit of delta_e (``calibrate``), for the nominal values and every replicate.
-    Returns a DataFrame indexed by quantity with columns key (into ``report.PAPER``), value,
+    Returns a DataFrame indexed by quantity with columns key (into ``PAPER``), value,
     error, n_finite (replicates with a finite value); ``attrs`` hold n_resamples, seed, cal_bootstrap.
     """
     if int(n_resamples) < 2:
@@ -141,121 +247,3 @@ def bootstrap(ds: xr.Dataset, edges=None, n_resamples: int = 100, seed: int = 0,
     out.attrs = {"n_resamples": int(n_resamples), "seed": int(seed), "cal_bootstrap": int(cal_bootstrap),
                  "grid": f"{len(edges[0]) - 1} x {len(edges[1]) - 1}", "residuals": residuals}
     return out
-
-
-def error_note(boot: pd.DataFrame) -> str:
-    """One sentence saying what the errors are (for tables)."""
-    a = boot.attrs
-    return (f"errors: standard deviation over {a['n_resamples']} bootstrap resamplings of the galaxies "
-            f"(seed {a['seed']}; precision grid {a['grid']} held fixed; {a['cal_bootstrap']} internal "
-            f"calibration resamplings per replicate; delta_e residuals {a.get('residuals', 'observed')!r})")
-
-
-def store_labels(attrs_list, names) -> list[str]:
-    """A label per run: the settings that differ between the runs (dotted keys, plus seed and
-    n_galaxies), e.g. ``euclid.depth_definition=sky, euclid.zeta=4.3213``; a run's name where
-    nothing recorded differs."""
-    from . import config
-
-    flats = []
-    for attrs in attrs_list:
-        sim, fit = config.from_attrs(attrs)
-        flat = config.flatten(sim, fit) if (sim or fit) else {}
-        for k in ("seed", "n_galaxies"):
-            if k in attrs:
-                flat[f"run.{k}"] = attrs[k]
-        flats.append(flat)
-    differing = []
-    for f in flats[1:]:
-        differing += [k for k in config.diff(flats[0], f) if k not in differing]
-    labels = []
-    for name, flat in zip(names, flats):
-        parts = [f"{k}={flat.get(k, '-')}" for k in differing]
-        labels.append(", ".join(parts) if parts else str(name))
-    if len(set(labels)) < len(labels):  # identical settings: tell the runs apart by name
-        labels = [f"{name}: {lab}" if lab != str(name) else lab for name, lab in zip(names, labels)]
-    return labels
-
-
-def compare_table(boots, labels) -> pd.DataFrame:
-    """The headline numbers of several runs side by side: one row per quantity, one column per
-    run with "value ± error" text, plus the paper's number."""
-    from .report import PAPER
-
-    quantities, paper = [], {}
-    for b in boots:
-        quantities += [q for q in b.index if q not in quantities]
-        paper.update({q: PAPER.get(k, "") for q, k in b["key"].items()})
-    rows = []
-    for q in quantities:
-        row = {"quantity": q}
-        for b, lab in zip(boots, labels):
-            if q in b.index and np.isfinite(b.loc[q, "value"]):
-                v, e = b.loc[q, "value"], b.loc[q, "error"]
-                row[lab] = f"{v:.4g} ± {e:.2g}" if np.isfinite(e) else f"{v:.4g}"
-            else:
-                row[lab] = "nan"
-        row["paper"] = paper.get(q, "")
-        rows.append(row)
-    return pd.DataFrame(rows, columns=["quantity", *labels, "paper"])
-
-
-def write_compare(cubes, names, outdir, precision_grid=None, n_resamples: int = 100, seed: int = 0,
-                  dpi: int = 120, residuals: str = "observed"):
-    """``shapecube compare``: the headline table of several cubes side by side with bootstrap
-    errors (``compare.md``, ``compare.csv``), Figure 6 overlaid (``compare_fig6.png``) and
-    Figure 3 side by side (``compare_fig3.png``) in ``outdir``; returns the path of compare.md.
-
-    The precision grid has the same shape for every cube (``precision_grid``, else
-    :func:`grid_shape` of the smallest cube), its edges from each cube's own truth as in
-    ``shapecube report``; columns are labelled by the settings that differ (:func:`store_labels`).
-    residuals: the unit of delta_e (``calibrate``), the same for every cube.
-    """
-    from pathlib import Path
-
-    from . import plots
-    from .calibrate import calibrate, grid_edges, with_delta_e
-    from .neff import neff
-    from .report import table_markdown
-
-    if not cubes:
-        raise ConfigError("compare needs at least one store")
-    outdir = Path(outdir)
-    outdir.mkdir(parents=True, exist_ok=True)
-    shape = grid_shape(min(c.sizes["galaxy"] for c in cubes), precision_grid)
-    labels = store_labels([c.attrs for c in cubes], names)
-    boots, cals, nes = [], [], []
-    for cube in cubes:
-        sub = _in_memory(cube)
-        edges = grid_edges("precision", sub["mag"].values, sub["size"].values, *shape)
-        boots.append(bootstrap(sub, edges=edges, n_resamples=n_resamples, seed=seed, residuals=residuals))
-        cal = calibrate(sub, edges=edges, residuals=residuals)
-        cals.append(cal)
-        nes.append(neff(with_delta_e(sub, cal)).compute())
-    table = compare_table(boots, labels)
-    long = pd.concat([b.reset_index().assign(run=lab) for b, lab in zip(boots, labels)], ignore_index=True)
-    long[["run", "quantity", "key", "value", "error", "n_finite"]].to_csv(outdir / "compare.csv", index=False)
-    for name, fig in (("compare_fig6.png", plots.compare_fig6(nes, labels)),
-                      ("compare_fig3.png", plots.compare_fig3(cals, labels))):
-        fig.savefig(outdir / name, dpi=dpi, bbox_inches="tight")
-    text = [
-        "# shapecube compare",
-        "",
-        "Runs (column label: store):",
-        "",
-        *[f"- `{lab}`: {name} ({c.sizes['galaxy']} galaxies)" for lab, name, c in zip(labels, names, cubes)],
-        "",
-        f"Precision grid {shape[0]} x {shape[1]} for every run (equal-percentile magnitude x equal-width "
-        "log-size bins of each run's truth). Value ± error: the error is the standard deviation over "
-        f"{int(n_resamples)} bootstrap resamplings of the galaxies (seed {int(seed)}; see shapecube.headline). "
-        f"delta_e residuals: {residuals!r}.",
-        "",
-        table_markdown(table),
-        "",
-        "- Figure 6, all runs overlaid: ![N_eff / N_tot](compare_fig6.png)",
-        "- Figure 3, side by side: ![shrinkage histograms](compare_fig3.png)",
-        "",
-    ]
-    path = outdir / "compare.md"
-    path.write_text("\n".join(text))
-    return path
