@@ -255,3 +255,15 @@ def test_method_helper():
     xr.testing.assert_identical(one.e, cube.sel({"method": "jointpix"}).e)
     with pytest.raises(sc.CubeError, match="lsst, euclid, catcomb, jointpix"):
         cube.shapecube.method("LSST")
+
+
+def test_missing_settings_are_an_error_not_a_default():
+    from shapecube.schema import decode_setting
+    from shapecube.testing import synthetic_cube
+
+    cube = synthetic_cube(8, seed=1, chunk=4, stamps=True)
+    with pytest.raises(sc.CubeError, match="lacks its 'simulation_config' attribute"):
+        cube.shapecube.fit(config=FAST)
+    with pytest.raises(sc.CubeError, match="not valid JSON"):
+        decode_setting({"fit_config": "{broken"}, "fit_config")
+    assert decode_setting({"fit_config": '{"a": 1}'}, "fit_config") == {"a": 1}

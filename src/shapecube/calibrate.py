@@ -62,6 +62,7 @@ from numba import njit, prange
 
 from .completeness import PARTIAL_ATTR, finished_only
 from .errors import ConfigError, CubeError
+from .schema import SIGMA_SN
 
 __all__ = [
     "ACCURACY_MAG_EDGES",
@@ -77,13 +78,10 @@ __all__ = [
     "wls_line",
 ]
 
-#: Intrinsic shape noise per component (paper 2.3, measured from COSMOS).
-SIGMA_SN = 0.28
 #: Accuracy grid (paper 2.3): magnitude edges and six log-spaced size bins 0.05"..3".
 ACCURACY_MAG_EDGES = np.array([20.0, 23.0, 24.0, 24.6, 25.2])
 ACCURACY_SIZE_EDGES = np.geomspace(0.05, 3.0, 7)
 GRIDS = ("precision", "accuracy")
-_METHODS = ("lsst", "euclid", "catcomb", "jointpix")
 
 
 # ------------------------------------------------------------------------------------------

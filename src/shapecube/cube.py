@@ -16,31 +16,17 @@ import numpy as np
 import xarray as xr
 
 from .errors import ConfigError, CubeError, StoreError
+from .schema import FIT_VARIABLES, METHODS, STAMP_VARIABLES, decode_setting, encode_setting
 
 __all__ = ["METHODS", "FIT_VARIABLES", "fit_cube", "fit_block", "to_store", "open_cube", "store_status",
            "verify_store", "check_store"]
 
 from .store import STORE_FORMAT, STORE_MARKER, store_status, verify_store  # noqa: E402  (public here too)
 
-METHODS = ("lsst", "euclid", "catcomb", "jointpix")
 #: object dtype: Zarr v3 stores it as variable-length UTF-8 (fixed-width strings have no v3 spec)
 _METHOD_COORD = np.array(METHODS, dtype=object)
 
-#: name -> (dims after galaxy, dtype, units, long_name)
-FIT_VARIABLES = {
-    "e": (("method", "component"), np.float64, "1", "estimated ellipticity (posterior mean; weighted mean for catcomb)"),
-    "e_err": (("method",), np.float64, "1", "Delta_e: the fitter's error, std of |e| over the thinned chain"),
-    "e_lm": (("method", "component"), np.float64, "1", "Levenberg-Marquardt maximum-posterior ellipticity (NaN for catcomb)"),
-    "s2n": (("method",), np.float64, "1", "signal-to-noise of the fit (s2n_w; quadrature sum for catcomb)"),
-    "T": (("method",), np.float64, "arcsec2", "fitted pre-PSF size T = Ixx + Iyy (posterior mean)"),
-    "T_err": (("method",), np.float64, "arcsec2", "posterior std of T"),
-    "F": (("method",), np.float64, "F0", "fitted total flux (posterior mean)"),
-    "F_err": (("method",), np.float64, "F0", "posterior std of F"),
-    "acceptance": (("method",), np.float64, "1", "MCMC acceptance fraction"),
-    "fit_flags": (("method",), np.int32, "1", "0 = good; nonzero bits say what failed (shapecube.fit FLAG_*)"),
-}
 _ANCILLARY = {"e": "e_err", "T": "T_err", "F": "F_err"}
-STAMP_VARIABLES = ("image_lsst", "weight_lsst", "image_euclid", "weight_euclid")
 
 
 def _require(ds: xr.Dataset, names, what: str):
@@ -63,7 +49,7 @@ def fit_block(block: xr.Dataset, seed: int, config_json: str) -> xr.Dataset:
     from .simulate import SimConfig
 
     config = FitConfig.from_dict(json.loads(config_json))
-    sim = SimConfig.from_dict(json.loads(block.attrs["simulation_config"])) if "simulation_config" in block.attrs else SimConfig()
+    sim = SimConfig.from_dict(decode_setting(block.attrs, "simulation_config", "fit(): the cube"))
     images = {s: block[f"image_{s}"].values for s in ("lsst", "euclid")}
     weights = {s: block[f"weight_{s}"].values for s in ("lsst", "euclid")}
     res = fit_galaxies(images, weights, block["e_lensed"].values, block["galaxy"].values, seed, config=config,
@@ -103,7 +89,8 @@ def fit_cube(ds: xr.Dataset, config=None, seed: int | None = None) -> xr.Dataset
         ds = ds.chunk({"galaxy": min(256, ds.sizes["galaxy"])})
     inputs = ds[list(STAMP_VARIABLES) + ["e_lensed"]]
     inputs.attrs = {k: v for k, v in ds.attrs.items() if k == "simulation_config"}
-    config_json = json.dumps(config.to_dict(), sort_keys=True)
+    decode_setting(ds.attrs, "simulation_config", "fit(): the cube")  # the surveys the stamps were made with
+    config_json = encode_setting(config.to_dict())
     fitted = xr.map_blocks(fit_block, inputs, kwargs={"seed": seed, "config_json": config_json},
                            template=_fit_template(ds))
     out = xr.merge([ds, fitted], combine_attrs="override")

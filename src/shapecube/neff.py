@@ -20,6 +20,7 @@ from xarray.groupers import BinGrouper
 
 from .completeness import PARTIAL_ATTR, finished_only
 from .errors import ConfigError, CubeError
+from .schema import SIGMA_SN
 
 __all__ = ["DEFAULT_MAG_EDGES", "catcomb_s2n", "neff", "neff_terms"]
 
@@ -28,7 +29,7 @@ __all__ = ["DEFAULT_MAG_EDGES", "catcomb_s2n", "neff", "neff_terms"]
 DEFAULT_MAG_EDGES = np.array([20.0, 20.5, 21.0, 21.5, 22.0, 22.5, 23.0, 23.5, 24.0, 24.5, 25.2])
 
 
-def neff_terms(delta_e, sigma_sn: float = 0.28):
+def neff_terms(delta_e, sigma_sn: float = SIGMA_SN):
     """Per-galaxy contribution sigma_SN^2 / (delta_e^2 + sigma_SN^2) (pure numpy; NaN -> 0)."""
     delta_e = np.asarray(delta_e, dtype=float)
     with np.errstate(invalid="ignore"):
@@ -51,7 +52,7 @@ def catcomb_s2n(s2n: xr.DataArray) -> xr.DataArray:
 def neff(
     ds: xr.Dataset,
     snr_min: float = 10.0,
-    sigma_sn: float = 0.28,
+    sigma_sn: float = SIGMA_SN,
     mag_edges=None,
     error: str = "delta_e",
     methods=None,

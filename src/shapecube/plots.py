@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from .survey import LSST
+
 __all__ = ["FIGURES", "METHOD_LABELS", "compare_fig3", "compare_fig6", "figure"]
 
 METHOD_LABELS = {"lsst": "LSST-like", "euclid": "Euclid-like", "catcomb": "CatComb", "jointpix": "JointPix"}
 _STYLE = {"lsst": ("C0", "o"), "euclid": ("C1", "s"), "catcomb": ("C2", "^"), "jointpix": ("C3", "D")}
-LSST_PSF_FWHM = 0.7  # arcsec (Table 1)
+LSST_PSF_FWHM = LSST.psf_fwhm  # arcsec (Table 1)
 EUCLID_DEPTH = 24.5  # i-band 10 sigma extended-source depth (Cropper et al. 2016)
 
 

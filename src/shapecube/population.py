@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CatalogueError, ConfigError
+from .schema import SHEAR_SIGMA
 from .seeds import population_rng
 
 __all__ = [
@@ -36,7 +37,6 @@ __all__ = [
 ]
 
 #: Per-component rms of the applied reduced shear (paper 2.1).
-SHEAR_SIGMA = 0.02
 #: Columns a GalSim COSMOS parametric catalogue must have for shapecube.
 REQUIRED_COLUMNS = ("IDENT", "mag_auto", "sersicfit", "use_bulgefit", "viable_sersic")
 _TABLE_COLUMNS = ("ident", "mag", "size", "sersic_n", "q", "beta")

@@ -17,6 +17,7 @@ from .analysis import PAPER, _in_memory, bootstrap, grid_shape, headline_rows, p
 from .calibrate import calibrate, grid_edges, with_delta_e
 from .errors import ConfigError
 from .neff import neff
+from .schema import decoded_attrs
 
 __all__ = ["compare_table", "error_note", "store_labels", "summary_table", "table_markdown", "write_compare",
            "write_report"]
@@ -97,13 +98,7 @@ def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=Non
         figures.append(path.name)
     table = summary_table(ds2, cal=cal, cal_acc=cal_acc, ne=ne, gr=gr,
                           errors=None if errors is None else errors["error"].to_dict())
-    config = {k: (v if isinstance(v, (str, int, float, bool)) else str(v)) for k, v in ds.attrs.items()}
-    for k, v in list(config.items()):
-        if isinstance(v, str) and v.strip().startswith("{"):
-            try:
-                config[k] = json.loads(v)
-            except ValueError:
-                pass
+    config = decoded_attrs({k: (v if isinstance(v, (str, int, float, bool)) else str(v)) for k, v in ds.attrs.items()})
     captions = [
         "input size vs magnitude", "delta_e over magnitude x size",
         "shrinkage delta_e^D / delta_e^jointpix", "fractional improvement of jointpix",

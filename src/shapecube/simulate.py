@@ -28,6 +28,7 @@ import numpy as np
 import xarray as xr
 
 from .errors import ConfigError
+from .schema import SHEAR_SIGMA, encode_setting
 from .seeds import galaxy_seed
 from .survey import EUCLID, LSST, Survey
 
@@ -51,7 +52,7 @@ class SimConfig:
     euclid: Survey = EUCLID
     random_rotation: bool = False
     weight_includes_source: bool = False
-    shear_sigma: float = 0.02
+    shear_sigma: float = SHEAR_SIGMA
     catalogue: str | None = None
     surveys: tuple = field(default=SURVEY_NAMES, repr=False)
 
@@ -279,7 +280,7 @@ def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: Si
         n_galaxies, seed, catalogue, random_rotation=config.random_rotation, shear_sigma=config.shear_sigma
     )
     truth = truth_dataset(pop, n_galaxies).chunk({"galaxy": int(chunk)})
-    config_json = json.dumps(config.to_dict(), sort_keys=True)
+    config_json = encode_setting(config.to_dict())
     stamps = xr.map_blocks(
         _stamp_block, truth[["mag", "size", "sersic_n", "e_true", "e_lensed"]],
         kwargs={"seed": int(seed), "config_json": config_json}, template=_stamp_template(truth, config),
@@ -296,7 +297,7 @@ def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: Si
         "shapecube_version": __version__,
         "seed": int(seed),
         "n_galaxies": int(n_galaxies),
-        "catalogue": json.dumps(catalogue.meta, sort_keys=True),
+        "catalogue": encode_setting(catalogue.meta),
         "simulation_config": config_json,
         "references": "Schuhmann, Heymans & Zuntz 2019, MNRAS; GalSim (Rowe et al. 2015)",
     }

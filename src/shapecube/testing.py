@@ -12,9 +12,10 @@ import contextlib
 import numpy as np
 import xarray as xr
 
+from .schema import METHODS, SHEAR_SIGMA, SIGMA_SN
+
 __all__ = ["METHODS", "assert_stores_equal", "poison_stamps", "raise_if_dask_computes", "synthetic_cube"]
 
-METHODS = ("lsst", "euclid", "catcomb", "jointpix")
 
 
 def _per_method(value, method, mag, size):
@@ -35,8 +36,8 @@ def synthetic_cube(
     e_err_scale=1.0,
     chunk: int | None = None,
     methods=METHODS,
-    sigma_e: float = 0.28,
-    shear_sigma: float = 0.02,
+    sigma_e: float = SIGMA_SN,
+    shear_sigma: float = SHEAR_SIGMA,
     mag_range=(20.0, 25.2),
     log_size_mean: float = -0.5,
     log_size_sigma: float = 0.3,

@@ -1,0 +1,77 @@
+"""The cube's schema in one place: dimension names, methods, the fit variables, the constants
+several stages share, and the one codec for settings kept in ``attrs``.
+
+A leaf module (it imports nothing of shapecube), so every layer can use it. The full schema,
+for users, is ``docs/cube.md``.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+__all__ = ["METHODS", "COMPONENTS", "FIT_VARIABLES", "STAMP_VARIABLES", "TRUTH_VARIABLES", "JSON_ATTRS",
+           "SIGMA_SN", "SHEAR_SIGMA", "encode_setting", "decode_setting", "decoded_attrs"]
+
+#: the four shape measurements, in the order of the ``method`` axis
+METHODS = ("lsst", "euclid", "catcomb", "jointpix")
+#: the ellipticity / shear components
+COMPONENTS = (1, 2)
+#: intrinsic shape noise per component, sigma_SN (docs/decisions.md#weights)
+SIGMA_SN = 0.28
+#: rms of each applied shear component (docs/decisions.md#shear)
+SHEAR_SIGMA = 0.02
+
+TRUTH_VARIABLES = ("mag", "size", "sersic_n", "source_id", "e_true", "g_true", "e_lensed", "flux")
+STAMP_VARIABLES = ("image_lsst", "weight_lsst", "image_euclid", "weight_euclid")
+
+#: name -> (dims after galaxy, dtype, units, long_name)
+FIT_VARIABLES = {
+    "e": (("method", "component"), np.float64, "1", "estimated ellipticity (posterior mean; weighted mean for catcomb)"),
+    "e_err": (("method",), np.float64, "1", "Delta_e: the fitter's error, std of |e| over the thinned chain"),
+    "e_lm": (("method", "component"), np.float64, "1", "Levenberg-Marquardt maximum-posterior ellipticity (NaN for catcomb)"),
+    "s2n": (("method",), np.float64, "1", "signal-to-noise of the fit (s2n_w; quadrature sum for catcomb)"),
+    "T": (("method",), np.float64, "arcsec2", "fitted pre-PSF size T = Ixx + Iyy (posterior mean)"),
+    "T_err": (("method",), np.float64, "arcsec2", "posterior std of T"),
+    "F": (("method",), np.float64, "F0", "fitted total flux (posterior mean)"),
+    "F_err": (("method",), np.float64, "F0", "posterior std of F"),
+    "acceptance": (("method",), np.float64, "1", "MCMC acceptance fraction"),
+    "fit_flags": (("method",), np.int32, "1", "0 = good; nonzero bits say what failed (shapecube.fit FLAG_*)"),
+}
+
+#: the attrs that hold a JSON-encoded setting (everything else in attrs is a plain value)
+JSON_ATTRS = ("simulation_config", "fit_config", "catalogue")
+
+
+def encode_setting(value) -> str:
+    """A setting (a dict, e.g. ``SimConfig.to_dict()``) as the canonical JSON text stored in attrs."""
+    return json.dumps(value, sort_keys=True)
+
+
+def decode_setting(attrs: dict, key: str, what: str = "this cube"):
+    """The setting ``key`` of ``attrs`` decoded; a missing or unreadable one is an error naming
+    it (never a silent default)."""
+    from .errors import CubeError
+
+    if key not in attrs:
+        raise CubeError(f"{what} lacks its {key!r} attribute (the run's settings); was it made by shapecube.simulate?")
+    value = attrs[key]
+    if not isinstance(value, str):
+        return value
+    try:
+        return json.loads(value)
+    except ValueError as err:
+        raise CubeError(f"{what}: attribute {key!r} is not valid JSON ({err})") from err
+
+
+def decoded_attrs(attrs: dict) -> dict:
+    """``attrs`` with the JSON settings decoded (for display: the report's configuration)."""
+    out = dict(attrs)
+    for key in JSON_ATTRS:
+        if isinstance(out.get(key), str):
+            try:
+                out[key] = json.loads(out[key])
+            except ValueError:
+                pass
+    return out
