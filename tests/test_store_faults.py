@@ -408,3 +408,23 @@ def test_store_attrs_list_every_variable(reference):
     assert {"e", "fit_flags", "status", "image_lsst", "galaxy", "method"} <= names
     assert json.loads(attrs["fit_config"])["nwalkers"] == 12
     assert names == set(xr.open_zarr(reference, consolidated=False).variables)
+
+
+def test_format_1_store_is_readable_but_not_resumed(copy):
+    """Stores of the first format (no checksums, no variable list) are still opened, verified
+    (stamps and truth) and reported, but a run does not resume them."""
+    import zarr
+
+    group = zarr.open_group(str(copy), mode="r+")
+    attrs = dict(group.attrs)
+    attrs["shapecube_store"] = 1
+    del attrs["shapecube_variables"]
+    group.attrs.clear()
+    group.attrs.update(attrs)
+    assert store_status(copy)["chunks_done"] == N // CHUNK
+    assert verify_store(copy) == []
+    _chunk_file(copy, "image_lsst", 1).unlink()
+    assert [(d.variable, d.start) for d in verify_store(copy)] == [("image_lsst", 4)]
+    assert open_cube(copy).sizes["galaxy"] == N
+    with pytest.raises(sc.StoreError, match="older shapecube .*format 1"):
+        to_store(_cube(), copy, scheduler="synchronous", progress=False)

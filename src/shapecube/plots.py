@@ -21,10 +21,19 @@ EUCLID_DEPTH = 24.5  # i-band 10 sigma extended-source depth (Cropper et al. 201
 
 def _figure(**kwargs):
     """A Figure of its own (matplotlib's object API): never registered with pyplot's global figure
-    manager, never touching the session's backend; Jupyter displays it, ``savefig`` writes it."""
+    manager, never touching the session's backend; ``savefig`` writes it, and Jupyter shows it
+    when it is a cell's value (``_repr_png_``), pyplot imported or not."""
     from matplotlib.figure import Figure
 
-    return Figure(**kwargs)
+    class ShapecubeFigure(Figure):
+        def _repr_png_(self):
+            import io
+
+            buf = io.BytesIO()
+            self.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+            return buf.getvalue()
+
+    return ShapecubeFigure(**kwargs)
 
 
 def _edges(cal, name):
