@@ -107,7 +107,7 @@ def main():
     gl = {"lsst": [], "euclid": []}
     wl = {"lsst": [], "euclid": []}
     es = []
-    for g in range(n):
+    for _ in range(n):
         t = truth.copy()
         t[2:4] = rng.uniform(-0.4, 0.4, 2)
         t[4] = np.exp(rng.uniform(np.log(0.05), np.log(2.0)))

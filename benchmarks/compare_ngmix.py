@@ -43,8 +43,14 @@ value at a pixel is flux x density x pixel area, so ngmix gets ``image * area`` 
 'gauss'). Priors: ngmix.joint_prior.PriorSimpleSep(CenPrior(0, 0, 3.2, 3.2),
 ZDisk2D(1), FlatPrior(0, 1e5), FlatPrior(0, 1e7)).
 
+(e) ``--timing``: only the whole-galaxy cost, the issue-12 measurement: per galaxy, ngmix's
+    three fits (LM + emcee on ``calc_lnprob``), shapecube's with ``sampler="emcee"`` (once with
+    stock emcee, once with ``LeanEnsembleSampler``: same chains) and with ``sampler="stretch"``, interleaved in one process on one core, ``--repeats`` times; prints
+    the CPU model, the per-galaxy CPU seconds, the ratios, and emcee's own Python per run
+    (trivial log-prob) for stock emcee and shapecube's ``LeanEnsembleSampler``.
+
 Options: --ngmix-path, --n (galaxies, default 8), --repeats (MCMC repeats, default 4),
---seed, --skip-mcmc, --quick (n=3, repeats=2).
+--seed, --skip-mcmc, --quick (n=3, repeats=2), --timing.
 """
 
 from __future__ import annotations
@@ -453,6 +459,105 @@ def time_loglike(ngmix, g, cfg):
     return rows
 
 
+# --- (e) timing mode: whole galaxies, same run -----------------------------------------------------
+def emcee_overhead(cfg, lean):
+    """CPU seconds of one emcee run at ``cfg``'s settings with a trivial vectorised log-prob:
+    stock ``emcee.EnsembleSampler`` (lean=False) or shapecube's ``LeanEnsembleSampler``."""
+    from shapecube.ensemble import run_emcee
+
+    def lp(x):
+        return -0.5 * np.einsum("ij,ij->i", x, x)
+
+    p0 = np.random.default_rng(0).standard_normal((cfg.nwalkers, 6))
+    seed = np.arange(8, dtype=np.uint32)
+    t0 = time.process_time()
+    run_emcee(lp, p0, cfg.nburn, cfg.nsteps, cfg.stretch_a, seed, lean=lean)
+    return time.process_time() - t0
+
+
+def ngmix_galaxy(ngmix, g, cfg, prior, seed):
+    """CPU seconds of ngmix's three fits (LM + emcee on ``calc_lnprob``) of one galaxy."""
+    t0 = time.process_time()
+    for names in FITS.values():
+        ims = {n: g["images"][n] for n in names}
+        wts = {n: g["weights"][n] for n in names}
+        guess = start_point(make_stampset(ims, wts, SURVEYS, cfg), g["e_lensed"])
+        ngmix_mcmc(ngmix, ngmix_obslist(ngmix, ims, wts, names), guess, prior, cfg,
+                   seed=[seed, g["index"], len(names)])
+    return time.process_time() - t0
+
+
+def shapecube_galaxy(g, cfg, seed, stock_emcee=False):
+    """CPU seconds of shapecube's three fits (``fit_one``: LM + MCMC) of one galaxy;
+    stock_emcee: with stock ``emcee.EnsembleSampler`` in place of ``LeanEnsembleSampler``
+    (the same chains, bit for bit: the before/after of the lean sampler in one run)."""
+    import functools
+
+    import shapecube.ensemble as ens
+
+    lean_run = ens.run_emcee
+    if stock_emcee:
+        ens.run_emcee = functools.partial(lean_run, lean=False)
+    try:
+        t0 = time.process_time()
+        for fit, names in FITS.items():
+            fit_one({n: g["images"][n] for n in names}, {n: g["weights"][n] for n in names},
+                    g["e_lensed"], g["index"], seed, fit, cfg, SURVEYS)
+        return time.process_time() - t0
+    finally:
+        ens.run_emcee = lean_run
+
+
+def timing_mode(ngmix, gals, cfg, repeats, seed):
+    """Per galaxy, interleaved in one process: ngmix, shapecube (emcee: stock emcee sampler, then
+    the lean one), shapecube (stretch),
+    ``repeats`` times (the first galaxy is fitted once before, at reduced settings, to load
+    both codes' numba kernels). Returns {code: (n_gal, repeats) CPU seconds} and the emcee
+    overheads {stock, lean: list of seconds}."""
+    prior = ngmix_prior(ngmix)
+    warm = cfg.replace(nwalkers=12, nburn=2, nsteps=2, thin=1)
+    ngmix_galaxy(ngmix, gals[0], warm, prior, seed)
+    for sampler in ("emcee", "stretch"):
+        shapecube_galaxy(gals[0], warm.replace(sampler=sampler), seed)
+    codes = {"ngmix": None, "emcee (stock EnsembleSampler)": cfg, "emcee": cfg,
+             "stretch": cfg.replace(sampler="stretch")}
+    t = {k: np.zeros((len(gals), repeats)) for k in codes}
+    ov = {"stock": [], "lean": []}
+    for r in range(repeats):
+        for gi, g in enumerate(gals):
+            for code, c in codes.items():
+                t[code][gi, r] = (ngmix_galaxy(ngmix, g, cfg, prior, seed + r) if c is None
+                                  else shapecube_galaxy(g, c.replace(repeat=r), seed, "stock" in code))
+            print(f"  timing repeat {r} galaxy {gi}: " + ", ".join(f"{k} {v[gi, r]:.3f} s" for k, v in t.items()),
+                  file=sys.stderr, flush=True)
+        for lean, key in ((False, "stock"), (True, "lean")):
+            ov[key].append(emcee_overhead(cfg, lean))
+    return t, ov
+
+
+def print_timing(t, ov, cfg):
+    from machine import cpu_model
+
+    print(f"\n### (e) CPU seconds per galaxy (three fits: LSST, Euclid, joint; LM + {cfg.nwalkers} walkers x "
+          f"({cfg.nburn} + {cfg.nsteps}) steps), one core, same run\n")
+    print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, load average before "
+          f"{os.getloadavg()[0]:.2f}; NUMBA_NUM_THREADS={os.environ['NUMBA_NUM_THREADS']}\n")
+    n, R = t["ngmix"].shape
+    rows = []
+    for code in t:
+        v = t[code]
+        ratio = t["ngmix"] / v  # per galaxy and repeat: same stamp, adjacent in time
+        rows.append((code, f"{v.mean():.3f}", f"{v.min():.3f}-{v.max():.3f}",
+                     f"{t['ngmix'].sum() / v.sum():.1f}", f"{ratio.min():.1f}-{ratio.max():.1f}"))
+    print(md_table(["code", "mean s / galaxy", "range over galaxies x repeats", "ratio ngmix / code (totals)",
+                    "per galaxy-repeat ratio range"], rows))
+    print(f"\n({n} galaxies x {R} repeats, interleaved: ngmix, shapecube emcee, shapecube stretch per galaxy.)")
+    st, le = np.array(ov["stock"]), np.array(ov["lean"])
+    print(f"\nemcee's own Python per run (trivial vectorised log-prob, same settings): stock emcee "
+          f"{st.mean():.3f} s ({st.min():.3f}-{st.max():.3f}), shapecube's LeanEnsembleSampler {le.mean():.3f} s "
+          f"({le.min():.3f}-{le.max():.3f}); ratio {st.sum() / le.sum():.2f}")
+
+
 # --- report ---------------------------------------------------------------------------------------
 def md_table(header, rows):
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -468,6 +573,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=20190101)
     ap.add_argument("--skip-mcmc", action="store_true")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--timing", action="store_true",
+                    help="only (e): whole-galaxy CPU time of ngmix vs shapecube (emcee, stretch), same run")
     args = ap.parse_args(argv)
     if args.quick:
         args.n, args.repeats = 3, 2
@@ -478,6 +585,9 @@ def main(argv=None):
     print(f"NUMBA_NUM_THREADS={os.environ['NUMBA_NUM_THREADS']}; galaxies n={args.n}, seed={args.seed}; "
           f"MCMC {cfg.nwalkers} walkers, {cfg.nburn}+{cfg.nsteps} steps, {args.repeats} repeats per code")
     gals = choose_galaxies(args.n, args.seed)
+    if args.timing:
+        print_timing(*timing_mode(ngmix, gals, cfg, args.repeats, args.seed), cfg)
+        return
     print()
     print(md_table(["galaxy", "index", "mag", "size (\")", "sersic n", "|e_lensed|", "T exact-model", "F"],
                    [(k, g["index"], f"{g['mag']:.2f}", f"{g['size']:.3f}", f"{g['sersic_n']:.2f}",

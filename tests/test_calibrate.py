@@ -21,7 +21,7 @@ def _cellwise(table):
     return f
 
 
-I, J = np.meshgrid(np.arange(4), np.arange(6), indexing="ij")
+I, J = np.meshgrid(np.arange(4), np.arange(6), indexing="ij")  # noqa: E741
 M_TABLE = {d: 0.02 * (I - 1.5) - 0.01 * (J - 2.5) + off
            for d, off in zip(NOISE, (0.05, -0.04, 0.0, 0.01))}
 C_TABLE = {d: 0.002 * (J - 2.5) * s for d, s in zip(NOISE, (1, -1, 0.5, 0))}

@@ -13,10 +13,10 @@ except PackageNotFoundError:  # running from a source tree
     __version__ = "0+unknown"
 
 from . import accessor as _accessor  # noqa: F401  (registers ds.shapecube)
+from . import validate  # noqa: E402  (sc.validate.gelman_rubin)
 from .cube import METHODS, open_cube
 from .errors import CatalogueError, ConfigError, CubeError, ShapecubeError, StoreError
 from .fit import FitConfig
-from . import validate  # noqa: E402  (sc.validate.gelman_rubin)
 from .simulate import SimConfig, simulate
 from .survey import EUCLID, LSST, Survey
 

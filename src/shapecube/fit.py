@@ -16,8 +16,9 @@ Per galaxy and fit (``fit_one``):
    best point is projected onto the support (flag FLAG_LM_AT_BOUND if it had to be moved). Its
    covariance is (J^T J)^-1 with J the central-difference Jacobian of all residuals (prior
    rows included) at the best point.
-3. MCMC: emcee.EnsembleSampler(nwalkers, 6, log_prob, vectorize=True) — one numba call
-   per half-step for all walkers (``StampSet.log_prob_fn``: the log-posterior with the model
+3. MCMC: emcee.EnsembleSampler(nwalkers, 6, log_prob, vectorize=True) with its StretchMove
+   (run as ``ensemble.LeanEnsembleSampler``: emcee's sampler with its per-step Python overhead
+   cut, bit-identical chains, see ``shapecube.ensemble``) — one numba call per half-step for all walkers (``StampSet.log_prob_fn``: the log-posterior with the model
    truncated at a noise-scaled level that provably changes the log-likelihood by at most
    MCMC_LOGL_TOL = 1e-3, see ``gmix.kernels``; LM, s2n and ``log_posterior`` use the exact
    model); walkers drawn from Normal(LM point, LM covariance) with the
@@ -459,19 +460,12 @@ def run_mcmc(ss: StampSet, centre, cov, rng: np.random.Generator, config: FitCon
         stretch_run(p0, config.nburn, config.nsteps, config.stretch_a, uz, uj, ua, ss.data,
                     ss.wts, ss.geoms, ss.pk, ss.fk, ss.prior, MCMC_LOGL_TOL, chain, nacc)
         return chain, nacc / config.nsteps
-    import emcee
+    from .ensemble import run_emcee
 
     seed = rng.integers(0, 2**32, size=8, dtype=np.uint64).astype(np.uint32)
-    sampler = emcee.EnsembleSampler(config.nwalkers, 6, ss.log_prob_fn(MCMC_LOGL_TOL),
-                                    vectorize=True, moves=emcee.moves.StretchMove(a=config.stretch_a))
-    sampler.random_state = np.random.RandomState(seed).get_state()
-    state = p0
-    if config.nburn > 0:
-        state = sampler.run_mcmc(p0, config.nburn, store=False, skip_initial_state_check=True)
-    acc0 = sampler.backend.accepted.copy()
-    sampler.run_mcmc(state, config.nsteps, store=True, skip_initial_state_check=True)
-    chain = sampler.get_chain()
-    acc = (sampler.backend.accepted - acc0) / config.nsteps
+    chain, nacc = run_emcee(ss.log_prob_fn(MCMC_LOGL_TOL), p0, config.nburn, config.nsteps,
+                            config.stretch_a, seed)
+    acc = nacc / config.nsteps
     return chain, acc
 
 
