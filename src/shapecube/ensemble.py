@@ -5,11 +5,16 @@ The MCMC of the paper is emcee's ``EnsembleSampler`` with its default ``StretchM
 sampler is kept — emcee's own ``sample`` loop, its ``State``, backend and random stream — and
 only the parts of each step that cost Python time without changing any number are replaced:
 
-* ``VectorStretchMove.propose``: the red-blue half-steps of ``RedBlueMove.propose`` with the
-  per-walker accept loop vectorised. The loop draws one ``rand()`` per walker of the half, in
-  walker order, and accepts when ``factor + logp_new - logp_old > log(u)``; here the same
-  uniforms are drawn as one ``rand(n)`` (numpy's legacy ``RandomState`` fills it with the same
-  sequence of doubles) and compared with the same float64 operations in the same order.
+* ``VectorStretchMove.propose``: the red-blue half-steps of ``RedBlueMove.propose`` and
+  ``StretchMove.get_proposal`` (two halves): the same random draws from the sampler's
+  ``RandomState`` in the same order (shuffle of the split, then per half ``rand`` for z,
+  ``randint`` for the partners, ``rand`` for the acceptances), z, the log factors and log(u)
+  with the same numpy expressions; the proposal arithmetic c - (c - s) z and the per-walker
+  accept loop (accept when factor + logp_new - logp_old > log(u)) as small numba loops doing
+  the same float64 operations in the same order (no fastmath). The loop's one ``rand()`` per
+  walker is drawn as one ``rand(n)``: numpy's legacy ``RandomState`` fills it with the same
+  sequence of doubles. Walkers are addressed by index arrays (no boolean masks, no
+  intermediate ``State`` per half-step; blobs unsupported; other than two splits: emcee's).
 * ``LeanEnsembleSampler.compute_log_prob``: a vectorised log-prob returning an (n,) float
   array is used as is (emcee converts each value with ``_scalar`` in a Python loop and checks
   the parameters for inf/NaN: kept, as one call each);
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import emcee
 import numpy as np
+from numba import njit
 
 __all__ = ["LeanEnsembleSampler", "VectorStretchMove", "run_emcee"]
 
@@ -40,21 +46,58 @@ class VectorStretchMove(emcee.moves.StretchMove):
         if nwalkers < 2 * ndim and not self.live_dangerously:
             raise RuntimeError("It is unadvisable to use a red-blue move with fewer walkers than "
                                "twice the number of dimensions.")
+        if self.nsplits != 2:
+            return super().propose(model, state)
         self.setup(state.coords)
+        random = model.random
+        a = self.a
         accepted = np.zeros(nwalkers, dtype=bool)
-        inds = np.arange(nwalkers) % self.nsplits
+        inds = np.arange(nwalkers) % 2
         if self.randomize_split:
-            model.random.shuffle(inds)
-        for split in range(self.nsplits):
-            in_split = inds == split
-            sets = [state.coords[inds == j] for j in range(self.nsplits)]
-            q, factors = self.get_proposal(sets[split], sets[:split] + sets[split + 1:], model.random)
-            new_log_probs, new_blobs = model.compute_log_prob_fn(q)
-            u = model.random.rand(q.shape[0])
-            accepted[in_split] = factors + new_log_probs - state.log_prob[in_split] > np.log(u)
-            new_state = emcee.State(q, log_prob=new_log_probs, blobs=new_blobs)
-            state = self.update(state, new_state, accepted, in_split)
+            random.shuffle(inds)
+        halves = (np.flatnonzero(inds == 0), np.flatnonzero(inds == 1))
+        coords, log_prob = state.coords, state.log_prob
+        q = np.empty((nwalkers - nwalkers // 2, ndim))
+        for split in range(2):
+            idx, other = halves[split], halves[1 - split]
+            ns = idx.size
+            # StretchMove.get_proposal: the same draws and float64 operations, in numba
+            zz = ((a - 1.0) * random.rand(ns) + 1) ** 2.0 / a
+            factors = (ndim - 1.0) * np.log(zz)
+            rint = random.randint(other.size, size=(ns,))
+            qs = q[:ns]
+            _stretch_proposal(coords, idx, other, rint, zz, qs)
+            new_log_probs, _ = model.compute_log_prob_fn(qs)
+            logu = np.log(random.rand(ns))
+            _accept(coords, log_prob, idx, qs, factors, new_log_probs, logu, accepted)
         return state, accepted
+
+
+@njit(cache=True, nogil=True)
+def _stretch_proposal(coords, idx, other, rint, zz, q):
+    """q[i] = c_r - (c_r - s_i) z_i with s_i = coords[idx[i]], c_r = coords[other[rint[i]]]:
+    StretchMove's proposal, operation for operation (no fastmath: no reassociation or FMA)."""
+    for i in range(idx.size):
+        k = idx[i]
+        j = other[rint[i]]
+        z = zz[i]
+        for d in range(coords.shape[1]):
+            c = coords[j, d]
+            q[i, d] = c - (c - coords[k, d]) * z
+
+
+@njit(cache=True, nogil=True)
+def _accept(coords, log_prob, idx, q, factors, new_log_probs, logu, accepted):
+    """RedBlueMove's accept loop: walker idx[i] moves to q[i] when
+    factor + new log-prob - old log-prob > log(u) (the same float64 operations in the same
+    order)."""
+    for i in range(idx.size):
+        k = idx[i]
+        if factors[i] + new_log_probs[i] - log_prob[k] > logu[i]:
+            accepted[k] = True
+            log_prob[k] = new_log_probs[i]
+            for d in range(coords.shape[1]):
+                coords[k, d] = q[i, d]
 
 
 class _OneMoveRandom:
