@@ -1,7 +1,11 @@
 """Benchmark of the fitting engine (not a test): likelihood evaluation, LM, emcee, per galaxy.
 
 Run single-threaded:  NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 python benchmarks/bench_fit.py
-Options: --quick (fewer repetitions), --galaxies N (galaxies in the per-galaxy timing).
+Options: --quick (fewer repetitions), --galaxies N (galaxies in the per-galaxy timing),
+--float32-budget N: the rounding budget single precision would have (see ``float32_budget``);
+--real N: instead, N galaxies of the real COSMOS mix (``shapecube.simulate``), each fitted in
+turn with stock emcee, shapecube's LeanEnsembleSampler and the stretch sampler (interleaved per
+galaxy, CPU time): per-galaxy cost and a check that the two emcee runs are bit-identical.
 """
 
 from __future__ import annotations
@@ -58,11 +62,99 @@ def emcee_overhead(cfg):
     return timeit(run, 1, 3)
 
 
+def real_mix(n, seed=20190101):
+    """Per-galaxy CPU seconds on ``n`` galaxies of the real mix: stock emcee / lean emcee /
+    stretch, interleaved per galaxy; the emcee outputs must be bit-identical."""
+    import functools
+
+    import shapecube as sc
+    import shapecube.ensemble as ens
+
+    cube = sc.simulate(n, seed=seed, chunk=n).compute()
+    images = {s: cube[f"image_{s}"].values.astype(np.float64) for s in SURVEYS}
+    weights = {s: cube[f"weight_{s}"].values.astype(np.float64) for s in SURVEYS}
+    e0 = cube["e_lensed"].values.astype(np.float64)
+    idx = np.arange(n)
+    lean_run = ens.run_emcee
+    cfg = FitConfig()
+    codes = {"emcee (stock EnsembleSampler)": (cfg, True), "emcee (LeanEnsembleSampler)": (cfg, False),
+             "stretch": (cfg.replace(sampler="stretch"), False)}
+    one = {k: v[:1] for k, v in images.items()}, {k: v[:1] for k, v in weights.items()}
+    fit_galaxies(*one, e0[:1], idx[:1], 7, cfg.replace(nburn=2, nsteps=2, thin=1, nwalkers=12))
+    fit_galaxies(*one, e0[:1], idx[:1], 7, cfg.replace(nburn=2, nsteps=2, thin=1, nwalkers=12, sampler="stretch"))
+    t = {k: np.zeros(n) for k in codes}
+    out = {k: [] for k in codes}
+    for g in range(n):
+        sl = slice(g, g + 1)
+        for code, (c, stock) in codes.items():
+            ens.run_emcee = functools.partial(lean_run, lean=False) if stock else lean_run
+            t0 = time.process_time()
+            out[code].append(fit_galaxies({k: v[sl] for k, v in images.items()},
+                                          {k: v[sl] for k, v in weights.items()}, e0[sl], idx[sl], 7, c))
+            t[code][g] = time.process_time() - t0
+            ens.run_emcee = lean_run
+    a, b = (out[k] for k in list(codes)[:2])
+    same = all(np.array_equal(x[key], y[key], equal_nan=True) for x, y in zip(a, b) for key in x)
+    print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs; {n} galaxies of the real mix (seed {seed}), "
+          f"3 fits + catcomb each, paper settings, CPU time per galaxy")
+    print("| sampler | mean s / galaxy | median | min-max |")
+    print("| --- | --- | --- | --- |")
+    for code, v in t.items():
+        print(f"| {code} | {v.mean():.3f} | {np.median(v):.3f} | {v.min():.3f}-{v.max():.3f} |")
+    st, le = t[list(codes)[0]], t[list(codes)[1]]
+    print(f"stock / lean emcee: {st.sum() / le.sum():.2f} (per-galaxy ratios {np.min(st / le):.2f}-"
+          f"{np.max(st / le):.2f}); stock emcee / stretch: {st.sum() / t['stretch'].sum():.2f}")
+    print(f"stock and lean emcee outputs bit-identical on all {n} galaxies: {same}")
+
+
+def float32_budget(n, seed=20190101, tol=0.5 * MCMC_LOGL_TOL):
+    """How many float32 roundings of the model a rigorous |Delta log L| <= tol allows, at the LM
+    point of each fit of ``n`` real-mix galaxies. With a model error |m' - m| <= eta m per pixel,
+    |Delta log L| <= eta sum w m |m - d| + eta^2 / 2 sum w m^2 <~ eta B, B = sum w m (|m - d| + m);
+    eta = k u (u = 2^-24, k roundings on the path to the pixel's value) then needs
+    k <= tol / (B u). The column recurrence of ``gmix.kernels`` takes ~4 roundings per row step
+    (k ~ 4 rows from the centre row + ~10), the row recurrence ~2 per pixel step."""
+    import shapecube as sc
+
+    cube = sc.simulate(n, seed=seed, chunk=n).compute()
+    u = 2.0**-24
+    ks = {m: [] for m in ("lsst", "euclid", "jointpix")}
+    cfg = FitConfig()
+    for g in range(n):
+        for method, names in (("lsst", ["lsst"]), ("euclid", ["euclid"]), ("jointpix", ["lsst", "euclid"])):
+            ims = {s: cube[f"image_{s}"].values[g].astype(np.float64) for s in names}
+            wts = {s: cube[f"weight_{s}"].values[g].astype(np.float64) for s in names}
+            ss = make_stampset(ims, wts, SURVEYS, cfg)
+            p, _, fl = _lm_on_stampset(ss, start_point(ss, cube["e_lensed"].values[g]), cfg)
+            if not np.all(np.isfinite(p)):
+                continue
+            m = ss.model_flat(p)
+            B = float(np.sum(ss.wts * m * (np.abs(m - ss.data) + m)))
+            ks[method].append(tol / (B * u))
+    print(f"float32 budget (tol {tol:g} for rounding, u = 2^-24): allowed roundings k = tol / (B u) at the LM "
+          f"point, {n} real-mix galaxies")
+    print("| fit | min k | 10% | median | 90% | fraction with k >= 60 (LSST column recurrence) / >= 120 (Euclid) |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for method, v in ks.items():
+        v = np.array(v)
+        need = 120 if method != "lsst" else 60
+        print(f"| {method} | {v.min():.0f} | {np.quantile(v, 0.1):.0f} | {np.median(v):.0f} | "
+              f"{np.quantile(v, 0.9):.0f} | {np.mean(v >= need):.2f} |")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--galaxies", type=int, default=10)
+    ap.add_argument("--real", type=int, default=0)
+    ap.add_argument("--float32-budget", type=int, default=0)
     args = ap.parse_args()
+    if args.float32_budget:
+        float32_budget(args.float32_budget)
+        return
+    if args.real:
+        real_mix(args.real)
+        return
     rng = np.random.default_rng(0)
     truth = np.array([0.02, -0.03, 0.2, -0.1, 0.3, 2.0])
     ims, wts = make_galaxy(truth, rng)

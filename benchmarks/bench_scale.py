@@ -11,6 +11,13 @@ Prints, as Markdown tables:
 
 Usage: python benchmarks/bench_scale.py [--galaxies 64] [--walkers 50 --burn 300 --steps 200]
                                         [--memory-sizes 1024 8192]
+       python benchmarks/bench_scale.py --cpu-per-galaxy 64 [--ref-src DIR]
+         end-to-end CPU seconds per galaxy (simulate + three fits + catcomb + Zarr writes), one
+         single-threaded process (``--scheduler synchronous``), for each sampler: CPU of an
+         N-galaxy run minus that of a 2-galaxy run (imports, numba cache loads), / (N - 2);
+         with --ref-src (a ``src`` directory of another shapecube version, e.g. from
+         ``git archive <commit> src``) the same runs of that version are interleaved (A/B in
+         one session), and the 2^20-galaxy cost in core-hours is printed for each.
 """
 
 import argparse
@@ -22,6 +29,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 
 def run(args_list, store):
@@ -47,6 +56,51 @@ def peak_rss_of(cmd) -> float:
     return int(out.stdout.strip().splitlines()[-1]) / 2**20
 
 
+def cpu_of(args_list, store, src=None):
+    """Children CPU seconds (user + sys) of one synchronous ``shapecube run``."""
+    import resource
+
+    env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    if src:
+        env["PYTHONPATH"] = src
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    proc = subprocess.run([sys.executable, "-m", "shapecube.cli", "run", *args_list, "--store", str(store),
+                           "--scheduler", "synchronous", "--no-progress"], capture_output=True, text=True, env=env)
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode != 0:
+        raise SystemExit(proc.stderr)
+    return (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+
+
+def cpu_per_galaxy(n, ref_src, chain, repeats=2):
+    sys.path.insert(0, str(Path(__file__).parent))
+    from machine import cpu_model
+
+    tmp = Path(tempfile.mkdtemp(prefix="shapecube-cpu-"))
+    versions = {"this tree": None} if not ref_src else {"reference": ref_src, "this tree": None}
+    for label, src in versions.items():  # warm numba's on-disk caches of each version
+        for sampler in ("emcee", "stretch"):
+            cpu_of(["--galaxies", "2", "--chunk", "2", "--walkers", "12", "--burn", "2", "--steps", "2",
+                    "--sampler", sampler], tmp / f"warm-{label[0]}-{sampler}.zarr", src)
+    res = {}
+    k = 0
+    for _ in range(repeats):
+        for sampler in ("emcee", "stretch"):
+            for label, src in versions.items():
+                base = ["--chunk", str(n), *chain, "--sampler", sampler]
+                small = cpu_of(["--galaxies", "2", *base], tmp / f"s{k}.zarr", src)
+                big = cpu_of(["--galaxies", str(n), *base], tmp / f"b{k}.zarr", src)
+                k += 1
+                res.setdefault((label, sampler), []).append((big - small) / (n - 2))
+    print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs; end to end, one process, CPU s per galaxy "
+          f"({n} - 2 galaxies, {repeats} repeats, interleaved)\n")
+    print("| version | sampler | core-s / galaxy (repeats) | 2^20 galaxies (core-hours) |")
+    print("| --- | --- | --- | --- |")
+    for (label, sampler), v in res.items():
+        print(f"| {label} | {sampler} | {' / '.join(f'{x:.3f}' for x in v)} | {np.mean(v) * 2**20 / 3600:,.0f} |")
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--galaxies", type=int, default=64)
@@ -56,10 +110,15 @@ def main():
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--memory-sizes", type=int, nargs=2, default=[1024, 8192])
     ap.add_argument("--memory-chunk", type=int, default=128)
+    ap.add_argument("--cpu-per-galaxy", type=int, default=0)
+    ap.add_argument("--ref-src", default=None)
     args = ap.parse_args()
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
-    tmp = Path(tempfile.mkdtemp(prefix="shapecube-bench-"))
     chain = ["--walkers", str(args.walkers), "--burn", str(args.burn), "--steps", str(args.steps)]
+    if args.cpu_per_galaxy:
+        cpu_per_galaxy(args.cpu_per_galaxy, args.ref_src, chain)
+        return
+    tmp = Path(tempfile.mkdtemp(prefix="shapecube-bench-"))
     print(f"# shapecube end-to-end scale benchmark, {platform.node()} ({os.cpu_count()} cores)\n")
     # warm numba's on-disk cache so no run pays the compilation
     run(["--galaxies", "2", "--chunk", "2", "--walkers", "12", "--burn", "2", "--steps", "2",

@@ -67,7 +67,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
-from machine import timeit  # noqa: E402  (benchmarks/machine.py)
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/machine.py, also when imported by tests
+from machine import cpu_model, timeit  # noqa: E402
 
 from shapecube.fit import FitConfig, fit_one, lm_fit, log_posterior, make_stampset, start_point  # noqa: E402
 from shapecube.gmix import F_MAX, T_MAX, mixture_T_over_rhalf2, model_image  # noqa: E402
@@ -513,7 +515,8 @@ def timing_mode(ngmix, gals, cfg, repeats, seed):
     the lean one), shapecube (stretch),
     ``repeats`` times (the first galaxy is fitted once before, at reduced settings, to load
     both codes' numba kernels). Returns {code: (n_gal, repeats) CPU seconds} and the emcee
-    overheads {stock, lean: list of seconds}."""
+    overheads {stock, lean: list of seconds}, and the load average at the start."""
+    load0 = os.getloadavg()[0]
     prior = ngmix_prior(ngmix)
     warm = cfg.replace(nwalkers=12, nburn=2, nsteps=2, thin=1)
     ngmix_galaxy(ngmix, gals[0], warm, prior, seed)
@@ -532,16 +535,14 @@ def timing_mode(ngmix, gals, cfg, repeats, seed):
                   file=sys.stderr, flush=True)
         for lean, key in ((False, "stock"), (True, "lean")):
             ov[key].append(emcee_overhead(cfg, lean))
-    return t, ov
+    return t, ov, load0
 
 
-def print_timing(t, ov, cfg):
-    from machine import cpu_model
-
+def print_timing(t, ov, load0, cfg):
     print(f"\n### (e) CPU seconds per galaxy (three fits: LSST, Euclid, joint; LM + {cfg.nwalkers} walkers x "
           f"({cfg.nburn} + {cfg.nsteps}) steps), one core, same run\n")
     print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, load average before "
-          f"{os.getloadavg()[0]:.2f}; NUMBA_NUM_THREADS={os.environ['NUMBA_NUM_THREADS']}\n")
+          f"{load0:.2f}, after {os.getloadavg()[0]:.2f}; NUMBA_NUM_THREADS={os.environ['NUMBA_NUM_THREADS']}\n")
     n, R = t["ngmix"].shape
     rows = []
     for code in t:
