@@ -8,8 +8,9 @@ only the parts of each step that cost Python time without changing any number ar
 * ``VectorStretchMove.propose``: the red-blue half-steps of ``RedBlueMove.propose`` and
   ``StretchMove.get_proposal`` (two halves): the same random draws from the sampler's
   ``RandomState`` in the same order (shuffle of the split, then per half ``rand`` for z,
-  ``randint`` for the partners, ``rand`` for the acceptances), z, the log factors and log(u)
-  with the same numpy expressions; the proposal arithmetic c - (c - s) z and the per-walker
+  ``randint`` for the partners, ``rand`` for the acceptances; all drawn at the start of the
+  step, which changes nothing as the log-prob consumes no random numbers), z, the log factors
+  and log(u) with the same elementwise numpy expressions (for both halves at once); the proposal arithmetic c - (c - s) z and the per-walker
   accept loop (accept when factor + logp_new - logp_old > log(u)) as small numba loops doing
   the same float64 operations in the same order (no fastmath). The loop's one ``rand()`` per
   walker is drawn as one ``rand(n)``: numpy's legacy ``RandomState`` fills it with the same
@@ -29,6 +30,8 @@ Only the vectorised, blob-free case used by ``fit.run_mcmc`` is supported.
 """
 
 from __future__ import annotations
+
+import math
 
 import emcee
 import numpy as np
@@ -51,26 +54,60 @@ class VectorStretchMove(emcee.moves.StretchMove):
         self.setup(state.coords)
         random = model.random
         a = self.a
-        accepted = np.zeros(nwalkers, dtype=bool)
         inds = np.arange(nwalkers) % 2
         if self.randomize_split:
             random.shuffle(inds)
-        halves = (np.flatnonzero(inds == 0), np.flatnonzero(inds == 1))
+        idx0, idx1 = _halves(inds)
+        n0, n1 = idx0.size, idx1.size
+        # every draw of the step, in the order RedBlueMove / StretchMove make them (the
+        # log-prob consumes none): per half rand (z), randint (partners), rand (acceptance)
+        r0 = random.rand(n0)
+        j0 = random.randint(n1, size=(n0,))
+        u0 = random.rand(n0)
+        r1 = random.rand(n1)
+        j1 = random.randint(n0, size=(n1,))
+        u1 = random.rand(n1)
+        # StretchMove's z and log factors, elementwise the same numpy operations
+        zz = ((a - 1.0) * np.concatenate((r0, r1)) + 1) ** 2.0 / a
+        factors = (ndim - 1.0) * np.log(zz)
+        accepted = np.zeros(nwalkers, dtype=bool)
         coords, log_prob = state.coords, state.log_prob
-        q = np.empty((nwalkers - nwalkers // 2, ndim))
-        for split in range(2):
-            idx, other = halves[split], halves[1 - split]
-            ns = idx.size
-            # StretchMove.get_proposal: the same draws and float64 operations, in numba
-            zz = ((a - 1.0) * random.rand(ns) + 1) ** 2.0 / a
-            factors = (ndim - 1.0) * np.log(zz)
-            rint = random.randint(other.size, size=(ns,))
-            qs = q[:ns]
-            _stretch_proposal(coords, idx, other, rint, zz, qs)
+        q = np.empty((max(n0, n1), ndim))
+        for idx, other, rint, u, z, f in ((idx0, idx1, j0, u0, zz[:n0], factors[:n0]),
+                                          (idx1, idx0, j1, u1, zz[n0:], factors[n0:])):
+            qs = q[: idx.size]
+            _stretch_proposal(coords, idx, other, rint, z, qs)
             new_log_probs, _ = model.compute_log_prob_fn(qs)
-            logu = np.log(random.rand(ns))
-            _accept(coords, log_prob, idx, qs, factors, new_log_probs, logu, accepted)
+            _accept(coords, log_prob, idx, qs, f, new_log_probs, np.log(u), accepted)
         return state, accepted
+
+
+@njit(cache=True, nogil=True)
+def _halves(inds):
+    """Walker indices of split 0 and split 1 (ascending, as emcee's boolean masks order them)."""
+    n1 = 0
+    for i in range(inds.size):
+        n1 += inds[i] == 1
+    idx0 = np.empty(inds.size - n1, np.int64)
+    idx1 = np.empty(n1, np.int64)
+    a = 0
+    b = 0
+    for i in range(inds.size):
+        if inds[i] == 1:
+            idx1[b] = i
+            b += 1
+        else:
+            idx0[a] = i
+            a += 1
+    return idx0, idx1
+
+
+@njit(cache=True, nogil=True)
+def _all_finite(x):
+    for v in x.ravel():
+        if not math.isfinite(v):
+            return False
+    return True
 
 
 @njit(cache=True, nogil=True)
@@ -145,7 +182,7 @@ class LeanEnsembleSampler(emcee.EnsembleSampler):
         return self._random.get_state()
 
     def compute_log_prob(self, coords):
-        if not np.isfinite(coords).all():
+        if not _all_finite(np.ascontiguousarray(coords)):
             raise ValueError("A parameter value was infinite or NaN")
         return np.asarray(self.log_prob_fn(coords), dtype=np.float64), None
 
