@@ -62,7 +62,7 @@ def emcee_overhead(cfg):
     return timeit(run, 1, 3)
 
 
-def real_mix(n, seed=20190101):
+def real_mix(n, seed=20190101, save=None):
     """Per-galaxy CPU seconds on ``n`` galaxies of the real mix: stock emcee / lean emcee /
     stretch, interleaved per galaxy; the emcee outputs must be bit-identical."""
     import functools
@@ -105,6 +105,9 @@ def real_mix(n, seed=20190101):
     print(f"stock / lean emcee: {st.sum() / le.sum():.2f} (per-galaxy ratios {np.min(st / le):.2f}-"
           f"{np.max(st / le):.2f}); stock emcee / stretch: {st.sum() / t['stretch'].sum():.2f}")
     print(f"stock and lean emcee outputs bit-identical on all {n} galaxies: {same}")
+    if save:
+        np.savez(save, **{f"{code.split()[0]}_{k}": np.concatenate([r[k] for r in out[code]])
+                          for code in list(codes)[1:] for k in out[code][0]})
 
 
 def float32_budget(n, seed=20190101, tol=0.5 * MCMC_LOGL_TOL):
@@ -147,13 +150,14 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--galaxies", type=int, default=10)
     ap.add_argument("--real", type=int, default=0)
+    ap.add_argument("--save", default=None, help="with --real: npz of the lean-emcee and stretch outputs")
     ap.add_argument("--float32-budget", type=int, default=0)
     args = ap.parse_args()
     if args.float32_budget:
         float32_budget(args.float32_budget)
         return
     if args.real:
-        real_mix(args.real)
+        real_mix(args.real, save=args.save)
         return
     rng = np.random.default_rng(0)
     truth = np.array([0.02, -0.03, 0.2, -0.1, 0.3, 2.0])

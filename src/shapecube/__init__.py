@@ -7,6 +7,8 @@ and precision, and report effective galaxy numbers.
 
 from importlib.metadata import PackageNotFoundError, version
 
+from . import simd as _simd  # noqa: F401  (first: applies SHAPECUBE_SIMD_WIDTH before numba loads)
+
 try:
     __version__ = version("shapecube")
 except PackageNotFoundError:  # running from a source tree

@@ -148,9 +148,11 @@ class FitConfig:
     "gauss". repeat: mixed into the MCMC seed stream (Gelman-Rubin repeats). lm_max_nfev,
     lm_ftol, lm_xtol: least_squares settings. min_acceptance: FLAG_LOW_ACCEPTANCE threshold.
     stretch_a: the stretch-move scale a. sampler: "emcee" (emcee.EnsembleSampler, vectorised:
-    the paper's/ngmix's sampler, default) or "stretch" (our numba implementation of the same
+    the paper's/ngmix's sampler, default; run through ``ensemble.LeanEnsembleSampler``, which
+    gives stock emcee's chains bit for bit) or "stretch" (our numba implementation of the same
     Goodman & Weare stretch move, ``gmix.kernels.stretch_run``: the same algorithm without
-    emcee's ~0.1 s of Python per run; different random streams, hence other chains).
+    emcee's Python per step, ~0.05 s per run even when lean; different random streams, hence
+    other chains).
     """
 
     nwalkers: int = 50
