@@ -5,6 +5,9 @@ four ways (LSST alone, Euclid alone, catalogue combination, joint-pixel), calibr
 and precision, and report effective galaxy numbers.
 """
 
+from . import simd as _simd  # noqa: F401  (first: applies SHAPECUBE_SIMD_WIDTH before numba loads)
+
+# isort: split
 from . import accessor as _accessor  # noqa: F401  (registers ds.shapecube)
 from . import validate  # noqa: E402  (sc.validate.gelman_rubin)
 from ._version import __version__
