@@ -35,8 +35,6 @@ FORBIDDEN = {
 #: Remove each entry once its file cites docs/decisions.md instead.
 ALLOWED = (
     "tests/test_docs.py",
-    "src/shapecube/fit.py",  # TODO: cite docs/decisions.md#start-point, #fit-outputs, #catalogue-combination
-    "src/shapecube/gmix/",  # TODO: cite docs/decisions.md#model, #priors
 )
 
 

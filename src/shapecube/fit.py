@@ -1,9 +1,9 @@
-"""The fitting engine (paper section 2.2, SPEC sections 4-5): Levenberg-Marquardt then emcee,
+"""The fitting engine (paper section 2.2; docs/decisions.md#model, #mcmc, #catalogue-combination): Levenberg-Marquardt then emcee,
 for LSST alone, Euclid alone and the joint-pixel fit, plus the catalogue combination.
 
 Per galaxy and fit (``fit_one``):
 
-1. Start (SPEC 4): centre (0, 0); e at the true lensed value (clipped to |e| <= 0.99);
+1. Start (docs/decisions.md#start-point): centre (0, 0); e at the true lensed value (clipped to |e| <= 0.99);
    F = sum(pixels) * pixel_area; T = discrete second moment of the pixels about the stamp
    centre minus the PSF's T; for a joint fit the F and T starts are the means over the stamps;
    T is then clipped to [2 pixel areas, 100 arcsec^2] (see T_START_FLOOR_PIXELS). A start F below the noise level of the flux sum
@@ -27,13 +27,13 @@ Per galaxy and fit (``fit_one``):
    from the same Generator, so results are bit-reproducible and independent of batching.
    nburn burn-in steps, then nsteps stored steps.
 4. Outputs: e = posterior mean of (e1, e2) over the post-burn-in chain (all walkers and steps);
-   e_err = std (ddof=0) of |e| over the chain thinned to every ``thin``-th step (SPEC 4; the
+   e_err = std (ddof=0) of |e| over the chain thinned to every ``thin``-th step (docs/decisions.md#fit-outputs; the
    true spread, not ngmix 1.x's off-by-one cov slice); T, F, T_err, F_err: mean and std over
    the post-burn-in chain; acceptance: mean acceptance fraction of the sampling phase;
    s2n = sum(d m w) / sqrt(sum(m^2 w)) at the LM point (at the posterior mean if LM failed);
    e_lm: the LM point's e.
 
-Catalogue combination (SPEC 5): w = e_err^-2, e = (wL eL + wE eE) / (wL + wE),
+Catalogue combination (docs/decisions.md#catalogue-combination): w = e_err^-2, e = (wL eL + wE eE) / (wL + wE),
 e_err = (wL + wE)^-1/2, s2n = sqrt(s2nL^2 + s2nE^2); e_lm, T, T_err, F, F_err, acceptance are
 NaN; flags are OR-ed.
 """
@@ -262,7 +262,7 @@ def make_stampset(images: dict, weights: dict, surveys: dict, config: FitConfig)
 
 
 def start_point(ss: StampSet, e_start) -> np.ndarray:
-    """The LM start (SPEC 4), see the module docstring."""
+    """The LM start (docs/decisions.md#start-point), see the module docstring."""
     e = np.asarray(e_start, dtype=np.float64).reshape(2)
     if not np.all(np.isfinite(e)):
         e = np.zeros(2)
@@ -541,7 +541,7 @@ def fit_one(images: dict, weights: dict, e_start, galaxy_index: int, master_seed
 
 
 def catcomb(e_l, e_err_l, s2n_l, e_e, e_err_e, s2n_e):
-    """Catalogue combination (SPEC 5), array-friendly: e (..., 2), e_err (...), s2n (...).
+    """Catalogue combination (docs/decisions.md#catalogue-combination), array-friendly: e (..., 2), e_err (...), s2n (...).
     Returns (e, e_err, s2n)."""
     e_l = np.asarray(e_l, dtype=np.float64)
     e_e = np.asarray(e_e, dtype=np.float64)

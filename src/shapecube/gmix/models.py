@@ -2,7 +2,7 @@
 
 Model "exp": the exponential profile as a fixed mixture of 6 concentric, co-elliptical Gaussians,
 Hogg & Lang (2013, PASP 125, 719), Table 1 (exp, M = 6). The published amplitudes and variances
-are normalised here (SPEC section 4) such that sum(p) = 1 and sum(p f) = 1, so that component k
+are normalised here (docs/decisions.md#model) such that sum(p) = 1 and sum(p f) = 1, so that component k
 has flux F p_k and second moment T_k = T f_k, and T is the total second moment of the mixture.
 Model "gauss": a single Gaussian (for tests).
 
@@ -38,7 +38,7 @@ __all__ = [
     "psf_variance",
 ]
 
-#: Hogg & Lang (2013) Table 1, "exp" M = 6, normalised per SPEC section 4: amplitudes p_k.
+#: Hogg & Lang (2013) Table 1, "exp" M = 6, normalised as in docs/decisions.md#model: amplitudes p_k.
 EXP_P = np.array([0.000616012, 0.00794614, 0.0532805, 0.217974, 0.454967, 0.265216])
 #: ... and the fractions f_k of the total second moment T carried by component k.
 EXP_F = np.array([0.00246712, 0.0181474, 0.0794406, 0.271377, 0.797823, 2.16233])

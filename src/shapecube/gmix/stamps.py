@@ -10,7 +10,7 @@ from .models import get_model, pixel_coords, psf_variance
 
 __all__ = ["StampSet", "model_image"]
 
-#: hard prior bounds (SPEC section 4)
+#: hard prior bounds (docs/decisions.md#priors)
 T_MAX = 1e5
 F_MAX = 1e7
 
