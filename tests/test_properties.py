@@ -2,7 +2,7 @@
 brute-force references."""
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -82,6 +82,7 @@ def test_wls_line_ignores_bad_points(x, k):
     y_bad[(k + 1) % x.size] = np.inf
     keep = np.ones(x.size, bool)
     keep[[k, (k + 1) % x.size]] = False
+    assume(np.ptp(x[keep]) > 1e-3)  # a well-posed line (degenerate x: both NaN or ill-conditioned)
     got = wls_line(x, y_bad, bad_sigma)
     want = wls_line(x[keep], y[keep], sigma[keep])
     np.testing.assert_allclose(got, want, rtol=1e-12, equal_nan=True)
