@@ -16,7 +16,8 @@ import xarray as xr
 
 import shapecube as sc
 from shapecube.cube import open_cube, to_store
-from shapecube.store import WriterLock, damaged_chunks, lock_holder, lock_path, mark_pending, store_status, verify_store
+from shapecube.lock import WriterLock, lock_holder, lock_path
+from shapecube.store import damaged_chunks, mark_pending, store_status, verify_store
 from shapecube.testing import assert_stores_equal, synthetic_cube
 
 FAST = sc.FitConfig(nwalkers=12, nburn=10, nsteps=10)
@@ -219,7 +220,7 @@ def test_sigkill_at_any_moment_of_a_run(tmp_path, reference):
 
 _HOLD = """
 import sys, time
-from shapecube.store import WriterLock
+from shapecube.lock import WriterLock
 lock = WriterLock(sys.argv[1]).acquire()
 print("locked", flush=True)
 time.sleep(120)
@@ -290,7 +291,7 @@ def test_partial_report(partial_store, tmp_path):
     r = _cli("report", str(partial_store), "--out", str(tmp_path / "a"))
     assert r.returncode == 2 and "500 of 4,000 galaxies are still pending" in r.stderr and "--partial" in r.stderr
     _no_traceback(r)
-    r = _cli("report", str(partial_store), "--out", str(tmp_path / "b"), "--partial")
+    r = _cli("report", str(partial_store), "--out", str(tmp_path / "b"), "--partial", "--bootstrap", "2")
     assert r.returncode == 0, r.stderr
     text = (tmp_path / "b" / "report.md").read_text().splitlines()
     assert text[0].startswith("# shapecube report — PARTIAL: computed on the 3,500 finished galaxies of 4,000")

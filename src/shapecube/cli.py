@@ -156,8 +156,9 @@ def cmd_run(args) -> int:
     import shapecube as sc
     from shapecube.cube import _image_pixels, check_store, open_cube, to_store
     from shapecube.execute import SCHEDULERS, connect
+    from shapecube.lock import check_unlocked
     from shapecube.simulate import CLIENT_BYTES_PER_GALAXY, check_memory
-    from shapecube.store import check_unlocked, estimate_store_bytes, store_status
+    from shapecube.store import estimate_store_bytes, store_status
     from shapecube.summary import quick_summary
 
     galaxies, chunk, sim, fit = _run_config(args)

@@ -217,7 +217,8 @@ def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True, verify
     ``distributed.Client`` or its address; None follows dask's configured scheduler.
     """
     from .execute import run_chunks, validate_scheduler
-    from .store import WriterLock, check_shapecube_store, create_store, damaged_chunks, mark_pending, repair_metadata
+    from .lock import WriterLock
+    from .store import check_shapecube_store, create_store, damaged_chunks, mark_pending, repair_metadata
 
     path = Path(path)
     validate_scheduler(scheduler)
