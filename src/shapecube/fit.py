@@ -153,6 +153,11 @@ class FitConfig:
     Goodman & Weare stretch move, ``gmix.kernels.stretch_run``: the same algorithm without
     emcee's Python per step, ~0.05 s per run even when lean; different random streams, hence
     other chains).
+
+    Limits (a ConfigError names the field otherwise): nwalkers an even integer >= 12 (twice the
+    6 parameters, as emcee's stretch move needs, and even for its red-blue half-steps); nburn
+    >= 0; nsteps >= 1; 1 <= thin <= nsteps; repeat >= 0; lm_max_nfev >= 10; lm_ftol, lm_xtol > 0;
+    0 <= min_acceptance < 1; stretch_a > 1; model in MODELS; sampler in SAMPLERS.
     """
 
     nwalkers: int = 50
