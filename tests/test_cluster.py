@@ -14,7 +14,7 @@ import pytest
 from shapecube.store import store_status, verify_store
 from shapecube.testing import assert_stores_equal
 
-ARGS = ["run", "--galaxies", "48", "--chunk", "8", "--walkers", "12", "--burn", "50", "--steps", "50",
+ARGS = ["run", "--galaxies", "72", "--chunk", "8", "--walkers", "12", "--burn", "100", "--steps", "100",
         "--seed", "11", "--no-progress"]
 ENV = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
 
@@ -100,7 +100,7 @@ def test_worker_killed_mid_chunk(tmp_path, scheduler, reference):
         assert run.returncode == 0, err
     finally:
         workers.close()
-    assert store_status(path)["chunks_done"] == 6
+    assert store_status(path)["chunks_done"] == 9
     assert verify_store(path) == []
     assert_stores_equal(path, reference)
 
@@ -115,7 +115,7 @@ def test_client_killed_then_rerun_resumes(tmp_path, scheduler, reference):
         run.send_signal(signal.SIGKILL)
         run.wait()
         done = store_status(path)["chunks_done"]
-        assert done < 6, "the kill should land part-way"
+        assert done < 9, "the kill should land part-way"
         r = _cli(*ARGS, "--scheduler", scheduler, "--store", str(path), timeout=300)
         assert r.returncode == 0, r.stderr
         assert "resuming:" in r.stdout
