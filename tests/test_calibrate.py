@@ -203,8 +203,11 @@ def test_bad_input():
         cal_mod.calibrate(ds.drop_vars("e"))
     with pytest.raises(CubeError, match="'e_err'"):
         cal_mod.calibrate(ds.drop_vars("e_err"))
-    with pytest.raises(CubeError, match="7200"):
-        cal_mod.calibrate(ds.isel(galaxy=slice(0, 5000)))
+    small = ds.isel(galaxy=slice(0, 5000))
+    with pytest.raises(CubeError, match="7200"):  # the paper's grid asked for explicitly
+        cal_mod.calibrate(small, edges=cal_mod.grid_edges("precision", small.mag.values, small["size"].values))
+    with pytest.raises(CubeError, match="need at least 20 .* edges="):
+        cal_mod.calibrate(ds.isel(galaxy=slice(0, 10)))
     with pytest.raises(ConfigError, match="grid"):
         cal_mod.calibrate(ds, grid="coarse")
     with pytest.raises(ConfigError, match="weights"):
@@ -229,3 +232,18 @@ def test_accessor_equals_function():
     acc = ds.shapecube.calibrate(grid="accuracy", seed=3)
     xr.testing.assert_identical(acc, cal_mod.calibrate(ds, grid="accuracy", seed=3))
     xr.testing.assert_identical(ds.shapecube.with_delta_e(acc), cal_mod.with_delta_e(ds, acc))
+
+
+def test_small_cube_gets_a_grid_it_can_fill_and_says_so():
+    """calibrate() on a cube too small for the named grid picks a coarser one, as the CLI does
+    (cal_mod.grid_shape), and says so in attrs and a warning."""
+    ds = synthetic_cube(5000, seed=1)
+    with pytest.warns(UserWarning, match="5000 galaxies are too few for the precision grid's 30 x 12 cells"):
+        cal = cal_mod.calibrate(ds)
+    assert (cal.sizes["mag_bin"], cal.sizes["size_bin"]) == cal_mod.grid_shape(5000) == (7, 3)
+    assert cal.attrs["grid"] == "coarse" and "using 7 x 3" in cal.attrs["grid_note"]
+    with pytest.warns(UserWarning, match="accuracy grid's 4 x 6"):
+        acc = cal_mod.calibrate(ds.isel(galaxy=slice(0, 400)), grid="accuracy")
+    assert (acc.sizes["mag_bin"], acc.sizes["size_bin"]) == (2, 2)
+    big = cal_mod.calibrate(synthetic_cube(8000, seed=2))  # enough for 30 x 12: unchanged
+    assert (big.sizes["mag_bin"], big.sizes["size_bin"]) == (30, 12) and big.attrs["grid"] == "precision"

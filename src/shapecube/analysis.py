@@ -40,7 +40,7 @@ import pandas as pd
 import xarray as xr
 
 from . import neff as _neff
-from .calibrate import _edges_of, calibrate, grid_edges, with_delta_e
+from .calibrate import MIN_PER_CELL, _edges_of, calibrate, grid_edges, grid_shape, with_delta_e  # noqa: F401
 from .errors import ConfigError, CubeError
 
 __all__ = ["MIN_PER_CELL", "PAPER", "bootstrap", "edges_of", "grid_shape", "headline_rows", "headline_values",
@@ -154,26 +154,8 @@ def headline_rows(ds=None, cal=None, ne=None) -> list[dict]:
     return rows
 
 
-#: galaxies per precision cell below which the report and compare coarsen the grid
-MIN_PER_CELL = 200
 #: variables the headline chain reads (stamps never)
 _NEEDED = ("mag", "size", "g_true", "e_true", "e", "e_err", "s2n", "fit_flags")
-
-
-def grid_shape(n_galaxies: int, precision_grid=None) -> tuple[int, int]:
-    """(n_mag, n_size) of the precision grid for a cube of ``n_galaxies``: ``precision_grid``
-    when given, the paper's 30 x 12 when every cell can hold >= MIN_PER_CELL galaxies, else
-    the largest coarser grid (aspect ratio kept near 30:12) that can."""
-    if precision_grid is not None:
-        n_mag, n_size = (int(v) for v in precision_grid)
-        if n_mag < 1 or n_size < 1:
-            raise ConfigError(f"precision grid must be two positive integers, got {precision_grid!r}")
-        return n_mag, n_size
-    n = int(n_galaxies)
-    if n >= 360 * MIN_PER_CELL:
-        return 30, 12
-    n_mag = max(1, min(30, int(np.sqrt(n / MIN_PER_CELL * 30 / 12))))
-    return n_mag, max(1, min(12, int(n / MIN_PER_CELL / n_mag)))
 
 
 def precision_edges(ds: xr.Dataset, precision_grid=None):

@@ -56,6 +56,8 @@ handful of full-length numpy passes per replicate (see ``benchmarks/bench_calibr
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import xarray as xr
 
@@ -68,6 +70,9 @@ __all__ = [
     "ACCURACY_MAG_EDGES",
     "ACCURACY_SIZE_EDGES",
     "GRIDS",
+    "MIN_PER_CELL",
+    "COARSE_ACCURACY_EDGES",
+    "grid_shape",
     "SIGMA_SN",
     "bootstrap_bin_means",
     "calibrate",
@@ -82,6 +87,26 @@ __all__ = [
 ACCURACY_MAG_EDGES = np.array([20.0, 23.0, 24.0, 24.6, 25.2])
 ACCURACY_SIZE_EDGES = np.geomspace(0.05, 3.0, 7)
 GRIDS = ("precision", "accuracy")
+#: galaxies per precision cell below which a coarser grid is chosen (20 shear bins x ~10)
+MIN_PER_CELL = 200
+#: the accuracy grid of a cube too small for the paper's 4 x 6: 2 x 2
+COARSE_ACCURACY_EDGES = (np.array([20.0, 24.0, 25.2]), np.array([0.05, 0.4, 3.0]))
+
+
+def grid_shape(n_galaxies: int, precision_grid=None) -> tuple[int, int]:
+    """(n_mag, n_size) of the precision grid for a cube of ``n_galaxies``: ``precision_grid``
+    when given, the paper's 30 x 12 when every cell can hold >= MIN_PER_CELL galaxies, else
+    the largest coarser grid (aspect ratio kept near 30:12) that can."""
+    if precision_grid is not None:
+        n_mag, n_size = (int(v) for v in precision_grid)
+        if n_mag < 1 or n_size < 1:
+            raise ConfigError(f"precision grid must be two positive integers, got {precision_grid!r}")
+        return n_mag, n_size
+    n = int(n_galaxies)
+    if n >= 360 * MIN_PER_CELL:
+        return 30, 12
+    n_mag = max(1, min(30, int(np.sqrt(n / MIN_PER_CELL * 30 / 12))))
+    return n_mag, max(1, min(12, int(n / MIN_PER_CELL / n_mag)))
 
 
 # ------------------------------------------------------------------------------------------
@@ -206,9 +231,19 @@ def calibrate(
 
     mag = sub["mag"].values.astype(float)
     size = sub["size"].values.astype(float)
+    grid_note = ""
     if edges is None:
         n_mag, n_size = (30, 12) if grid == "precision" else (4, 6)
         mag_edges, size_edges = grid_edges(grid, mag, size, n_mag, n_size)
+        n_in = int((cell_index(mag, size, mag_edges, size_edges) >= 0).sum())
+        if n_in < n_mag * n_size * int(n_shear_bins):  # a grid this cube can fill, as `shapecube report` picks
+            if grid == "precision":
+                mag_edges, size_edges = grid_edges("precision", mag, size, *grid_shape(n_in))
+            else:
+                mag_edges, size_edges = COARSE_ACCURACY_EDGES
+            grid_note = (f"{n_in} galaxies are too few for the {grid} grid's {n_mag} x {n_size} cells; using "
+                         f"{len(mag_edges) - 1} x {len(size_edges) - 1} (pass edges= to choose another)")
+            warnings.warn(grid_note, stacklevel=2)
     else:
         mag_edges, size_edges = (np.asarray(a, dtype=float) for a in edges)
         if mag_edges.ndim != 1 or size_edges.ndim != 1 or len(mag_edges) < 2 or len(size_edges) < 2 \
@@ -255,7 +290,8 @@ def calibrate(
         data_vars,
         coords=_bin_coords(mag_edges, size_edges, methods),
         attrs={
-            "grid": grid if edges is None else "custom",
+            "grid": ("coarse" if grid_note else grid) if edges is None else "custom",
+            **({"grid_note": grid_note} if grid_note else {}),
             "grid_base": grid,
             "weights": weights,
             "sigma_sn": float(sigma_sn),

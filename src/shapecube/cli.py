@@ -288,9 +288,8 @@ def _grids_for(cube, precision_grid=None, residuals="observed"):
     that a quick run still gets a report: precision n_mag x n_size with >= MIN_PER_CELL
     galaxies per cell, accuracy 2 x 2 (edges 20, 24, 25.2 and 0.05", 0.4", 3"). residuals: the
     unit of delta_e (``shapecube.calibrate``), applied to both grids."""
-    import numpy as np
 
-    from shapecube.calibrate import calibrate, grid_edges, with_delta_e
+    from shapecube.calibrate import COARSE_ACCURACY_EDGES, calibrate, grid_edges, with_delta_e
 
     n = cube.sizes["galaxy"]
     if precision_grid is None and n >= 360 * MIN_PER_CELL and residuals == "observed":
@@ -305,7 +304,7 @@ def _grids_for(cube, precision_grid=None, residuals="observed"):
     small_acc = n < 24 * MIN_PER_CELL
     if small_acc or residuals != "observed":
         cal_acc = calibrate(with_delta_e(cube, cal), grid="accuracy", weights="robust", residuals=residuals,
-                            edges=(np.array([20.0, 24.0, 25.2]), np.array([0.05, 0.4, 3.0])) if small_acc else None)
+                            edges=COARSE_ACCURACY_EDGES if small_acc else None)
     notes = []
     if precision_grid is not None:
         notes.append(f"precision grid {n_mag} x {n_size} as asked ({n / (n_mag * n_size):.0f} galaxies per cell)")
