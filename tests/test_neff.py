@@ -101,3 +101,18 @@ def test_errors_and_accessor():
         neff_mod.neff(ds, mag_edges=[22, 21])
     xr.testing.assert_identical(ds.shapecube.neff(snr_min=5, mag_edges=[20, 22]).compute(),
                                 neff_mod.neff(ds, snr_min=5, mag_edges=[20, 22]).compute())
+
+
+def test_galaxies_on_interior_edges_bin_as_in_calibrate():
+    """Bins are [lo, hi) with the last closed, in N_eff as in the calibration: a galaxy exactly
+    on an interior edge belongs to the upper bin."""
+    from shapecube.calibrate import _bin_index
+
+    ds = hand_cube()
+    edges = np.array([20.0, 21.0, 22.0])
+    mags = np.resize([20.0, 21.0, 22.0, 20.5], ds.sizes["galaxy"])
+    ds = ds.assign(mag=("galaxy", mags, ds.mag.attrs))
+    ne = neff_mod.neff(ds, mag_edges=edges, error="delta_e").compute()
+    exp, ntot = brute(ds, edges)
+    np.testing.assert_allclose(ne.neff.transpose("mag_bin", "method").values, exp, rtol=1e-12)
+    np.testing.assert_array_equal(ne.ntot.isel(method=0).values, np.bincount(_bin_index(mags, edges), minlength=2))

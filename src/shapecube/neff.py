@@ -96,11 +96,11 @@ def neff(
         },
         coords={"mag": ds["mag"]},
     )
-    # the last edge is closed, as in shapecube.calibrate: nudge it up by one ulp
+    # bins [lo, hi) with the last one closed, as in shapecube.calibrate: the last edge nudged up
+    # by one ulp
     grouper_edges = edges.copy()
     grouper_edges[-1] = np.nextafter(edges[-1], np.inf)
-    grouper_edges[0] = np.nextafter(edges[0], -np.inf)
-    out = parts.groupby(mag=BinGrouper(bins=grouper_edges, right=True)).sum()
+    out = parts.groupby(mag=BinGrouper(bins=grouper_edges, right=False)).sum()
     out = out.rename({"mag_bins": "mag_bin"})
     out = out.assign_coords(
         mag_bin=("mag_bin", 0.5 * (edges[:-1] + edges[1:]), {"units": "mag", "long_name": "true magnitude bin midpoint"}),
