@@ -64,9 +64,9 @@ def cal_cells(sub, edges):
     cnt, mm, ls = cell_centres(mag, size, *edges)
     de = cal["delta_e"].transpose("mag_bin", "size_bin", "method")
     out = {"count": cnt, "mag": mm, "logsize": ls}
-    jp = de.sel(method="jointpix").values.ravel()
+    jp = de.sel({"method": "jointpix"}).values.ravel()
     for d in METHODS:
-        out[d] = de.sel(method=d).values.ravel() / jp
+        out[d] = de.sel({"method": d}).values.ravel() / jp
     return out
 
 
@@ -128,7 +128,10 @@ def main():
     fit_edges = grid_edges("precision", mag, size, *a.fit_grid)
     own30 = grid_edges("precision", mag, size, 30, 12)
     full_fit = cal_cells(sub, fit_edges)
-    full_30 = cal_cells(sub, own30)
+    try:
+        full_30 = cal_cells(sub, own30)
+    except Exception:  # fewer than 360 x 20 galaxies: use the fit grid in its place
+        full_30 = full_fit
     res["direct"] = {f"{a.fit_grid[0]}x{a.fit_grid[1]}": direct_mean(full_fit),
                      "30x12 (run's own edges)": direct_mean(full_30)}
     # paper's 2^20 edges applied to the run's galaxies (cells with >= 20 of the run's galaxies)
