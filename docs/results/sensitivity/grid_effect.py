@@ -175,5 +175,120 @@ def main():
             f.write(text + "\n")
 
 
+
+
+# ------------------------------------------------------------------------------------------
+# Second estimator ("hybrid") and the noise bias of a mean of per-cell ratios
+# ------------------------------------------------------------------------------------------
+def raw_cells(sub, edges, idx=None, n_bootstrap=20):
+    """Per-cell ratios on ``edges`` from calibrate_arrays (no minimum-size refusal), optionally
+    on the galaxies ``idx`` only; plus the median per-galaxy fitter-error ratio per cell."""
+    from shapecube.calibrate import calibrate_arrays
+
+    s = sub if idx is None else sub.isel(galaxy=idx)
+    mag, size = s["mag"].values, s["size"].values
+    me, se = edges
+    cell = cell_index(mag, size, me, se)
+    n_cells = (len(me) - 1) * (len(se) - 1)
+    meth = ["lsst", "euclid", "catcomb", "jointpix"]
+    e = s["e"].sel({"method": meth}).transpose("galaxy", "method", "component").values
+    err = s["e_err"].sel({"method": meth}).transpose("galaxy", "method").values
+    good = np.isfinite(e).all(-1) & np.isfinite(err) & (s["fit_flags"].sel({"method": meth}).transpose("galaxy", "method").values == 0)
+    out = calibrate_arrays(cell, s["g_true"].transpose("galaxy", "component").values,
+                           s["e_true"].transpose("galaxy", "component").values, e, err, good, n_cells,
+                           n_bootstrap=n_bootstrap)
+    de = out["delta_e"]
+    res = {"count": np.bincount(cell[cell >= 0], minlength=n_cells).astype(float)}
+    for k, d in enumerate(meth[:3]):
+        res[d] = de[:, k] / de[:, 3]
+        lr = np.log(err[:, k] / err[:, 3])
+        med = np.full(n_cells, np.nan)
+        for c in np.unique(cell[cell >= 0]):
+            v = lr[(cell == c) & np.isfinite(lr)]
+            if v.size:
+                med[c] = np.median(v)
+        res[f"{d}_errratio"] = med
+    return res
+
+
+def hybrid_mean(cells, keep, model=None, centres=None):
+    """Mean over the ``keep`` cells: the direct ratio where the cells hold a calibration, else
+    exp(a + b * median log fitter-error ratio) with (a, b) fitted on the direct cells, else the
+    smooth model (clamped) at the cell centre. Returns ({method: mean}, {how: n_cells})."""
+    out, how = {}, {}
+    for d in METHODS:
+        r = cells[d].copy()
+        direct = np.isfinite(r) & (r > 0)
+        x = cells[f"{d}_errratio"]
+        fit = direct & np.isfinite(x)
+        b, a = np.polyfit(x[fit], np.log(r[fit]), 1, w=np.sqrt(cells["count"][fit]))
+        proxy = ~direct & np.isfinite(x)
+        r[proxy] = np.exp(a + b * x[proxy])
+        rest = ~direct & ~proxy
+        if model is not None:
+            m, ls = centres
+            r[rest] = model.predict(d, np.nan_to_num(m[rest]), np.nan_to_num(ls[rest]))
+        sel = keep & np.isfinite(r)
+        out[d] = float(r[sel].mean())
+        bounds = {}
+        for v in (1.0, 2.0, 3.0):  # the cells without any run galaxy set to v instead
+            rb = r.copy()
+            rb[rest] = v
+            bounds[f"no-galaxy cells = {v}"] = float(rb[keep].mean())
+        how[d] = {"bounds": bounds, "mean size of no-galaxy cells (arcsec)":
+                  float(10 ** np.mean(centres[1][keep & rest])) if centres is not None and (keep & rest).any() else None,
+                  "direct": int((keep & direct).sum()), "fitter-error proxy": int((keep & proxy).sum()),
+                  "smooth model": int((keep & rest & np.isfinite(r)).sum()), "a": float(a), "b": float(b)}
+    return out, how
+
+
+def hybrid_main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("store")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    sub = open_cube(a.store)[["mag", "size", "g_true", "e_true", "e", "e_err", "fit_flags"]].compute()
+    n = sub.sizes["galaxy"]
+    pop = draw_population(2**20, 1)
+    pe = grid_edges("precision", pop["mag"], pop["size"], 30, 12)
+    pcnt, pm, pls = cell_centres(pop["mag"], pop["size"], *pe)
+    keep = pcnt >= MIN_COUNT
+    res = {"store": a.store, "grid": "30 x 12, edges of 2^20 draws (seed 1)", "kept cells": int(keep.sum())}
+    full = raw_cells(sub, pe)
+    smooth = Model(cal_cells(sub, grid_edges("precision", sub["mag"].values, sub["size"].values, 14, 5)), 2)
+    res["run direct (cells with >= 20 of the run)"] = direct_mean(full)
+    res["2^20 hybrid prediction"] = hybrid_mean(full, keep, smooth, (pm, pls))
+    # noise bias of the mean of ratios: halves vs full on the common cells (Richardson: bias ~ 1/N)
+    rng = np.random.default_rng(a.seed)
+    perm = rng.permutation(n)
+    A, B = np.sort(perm[: n // 2]), np.sort(perm[n // 2:])
+    hA, hB = raw_cells(sub, pe, A), raw_cells(sub, pe, B)
+    bias = {}
+    for d in METHODS:
+        common = np.isfinite(full[d]) & np.isfinite(hA[d]) & np.isfinite(hB[d])
+        f, h = full[d][common].mean(), 0.5 * (hA[d][common].mean() + hB[d][common].mean())
+        bias[d] = {"cells": int(common.sum()), "full": float(f), "halves": float(h),
+                   "noise-free (2 full - halves)": float(2 * f - h)}
+    res["noise bias, common direct cells"] = bias
+    # check: from half A alone, predict the full run's direct mean over the full run's direct cells
+    fullcells = np.isfinite(full["lsst"])
+    smoothA = Model(cal_cells(sub.isel(galaxy=A), grid_edges("precision", sub["mag"].values, sub["size"].values, 14, 5)), 2)
+    predA, howA = hybrid_mean(hA, fullcells, smoothA, (pm, pls))
+    res["check: half A -> full-run direct cells"] = {"predicted": predA, "how": howA,
+                                                     "direct (full run)": direct_mean(full)}
+    text = json.dumps(res, indent=1, default=float)
+    print(text)
+    if a.out:
+        with open(a.out, "w") as f:
+            f.write(text + "\n")
+
+
 if __name__ == "__main__":
-    main()
+    import sys
+
+    if "--hybrid" in sys.argv:
+        sys.argv.remove("--hybrid")
+        hybrid_main()
+    else:
+        main()
