@@ -93,16 +93,21 @@ def _ratio(cal, d):
         "mag_bin", "size_bin").values
 
 
+def _ratio_hist(ax, cal, d, bins, fontsize):
+    """Histogram of delta_e^d / delta_e^jointpix over the cells, with its mean marked."""
+    r = _ratio(cal, d).ravel()
+    r = r[np.isfinite(r)]
+    if r.size:
+        ax.hist(r, bins=bins, color="0.4")
+        ax.axvline(r.mean(), color="k", ls="--", label=f"mean {r.mean():.2f}")
+        ax.legend(fontsize=fontsize)
+
+
 def _fig3(cal, figsize=(13, 3.8), bins=30, **_):
     fig = _figure(figsize=figsize, constrained_layout=True)
     axes = fig.subplots(1, 3)
     for ax, d in zip(axes, ("lsst", "euclid", "catcomb")):
-        r = _ratio(cal, d).ravel()
-        r = r[np.isfinite(r)]
-        if r.size:
-            ax.hist(r, bins=bins, color="0.4")
-            ax.axvline(r.mean(), color="k", ls="--", label=f"mean {r.mean():.2f}")
-            ax.legend(fontsize=8)
+        _ratio_hist(ax, cal, d, bins, fontsize=8)
         ax.set_xlabel(rf"$\delta\epsilon^{{\rm {METHOD_LABELS[d]}}} / \delta\epsilon^{{\rm JointPix}}$")
         ax.set_ylabel("number of magnitude-size bins")
         ax.set_title(METHOD_LABELS[d])
@@ -204,10 +209,9 @@ def compare_fig6(nes, labels, figsize=(7, 6.5)):
     """Figure 6 of several runs overlaid: N_eff / N_tot per magnitude bin (top; colour = method,
     line style = run) and N_tot per bin (bottom, one step line per run). ``nes``: N_eff results
     (``shapecube.neff.neff``) in the order of ``labels``. Returns a matplotlib Figure."""
-    from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
 
-    fig = Figure(figsize=figsize, constrained_layout=True)
+    fig = _figure(figsize=figsize, constrained_layout=True)
     top, bottom = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [2, 1]})
     methods = []
     for i, (ne, label) in enumerate(zip(nes, labels)):
@@ -236,19 +240,12 @@ def compare_fig3(cals, labels, bins=30, figsize=None):
     """Figure 3 of several runs side by side: one row per run, histograms of
     delta_e^D / delta_e^jointpix over the precision cells for D = lsst, euclid, catcomb (shared
     x axis per column). Returns a matplotlib Figure."""
-    from matplotlib.figure import Figure
-
     n = len(cals)
-    fig = Figure(figsize=figsize or (12, 2.8 * n), constrained_layout=True)
+    fig = _figure(figsize=figsize or (12, 2.8 * n), constrained_layout=True)
     axes = fig.subplots(n, 3, sharex="col", squeeze=False)
     for i, (cal, label) in enumerate(zip(cals, labels)):
         for ax, d in zip(axes[i], ("lsst", "euclid", "catcomb")):
-            r = _ratio(cal, d).ravel()
-            r = r[np.isfinite(r)]
-            if r.size:
-                ax.hist(r, bins=bins, color="0.4")
-                ax.axvline(r.mean(), color="k", ls="--", label=f"mean {r.mean():.2f}")
-                ax.legend(fontsize=7)
+            _ratio_hist(ax, cal, d, bins, fontsize=7)
             ax.set_title(f"{METHOD_LABELS[d]} — {label}", fontsize=8)
             ax.set_ylabel("cells")
     for ax, d in zip(axes[-1], ("lsst", "euclid", "catcomb")):
