@@ -117,3 +117,31 @@ def test_bad_arguments(kw, match):
 def test_missing_catalogue_refused(tmp_path):
     with pytest.raises(sc.CatalogueError, match="does not exist"):
         simulate(4, config=SimConfig(catalogue=str(tmp_path / "missing.fits")))
+
+
+def _moments_T(image: np.ndarray) -> float:
+    """Unweighted second-moment size Ixx + Iyy (pixels^2) of a noiseless image, by brute force."""
+    y, x = np.indices(image.shape, dtype=float)
+    f = image.sum()
+    xc, yc = (image * x).sum() / f, (image * y).sum() / f
+    return float((image * ((x - xc) ** 2 + (y - yc) ** 2)).sum() / f)
+
+
+def test_size_convention_scales_the_area_by_one_over_q():
+    # an exponential's second moments scale with hlr^2; the area-preserving shear keeps the ratio,
+    # so major_axis / circularised = 1 / q exactly (up to the drawing's truncation)
+    e_abs = 0.5
+    q = (1 - e_abs) / (1 + e_abs)
+    e = (0.3, 0.4)  # |e| = 0.5
+    kw = dict(nx=300, ny=300, scale=0.01, method="no_pixel")
+    circ = galaxy_profile(0.1, 1.0, e_abs, e, 1.0).drawImage(**kw).array
+    major = galaxy_profile(0.1, 1.0, e_abs, e, 1.0, size_convention="major_axis").drawImage(**kw).array
+    assert _moments_T(major) / _moments_T(circ) == pytest.approx(1 / q, rel=0.01)
+    # round galaxies: the two conventions are the same profile
+    a = galaxy_profile(0.3, 1.0, 0.0, (0.0, 0.0), 1.0).drawImage(**kw).array
+    b = galaxy_profile(0.3, 1.0, 0.0, (0.0, 0.0), 1.0, size_convention="major_axis").drawImage(**kw).array
+    np.testing.assert_array_equal(a, b)
+    with pytest.raises(sc.ConfigError, match="size_convention"):
+        galaxy_profile(0.3, 1.0, 0.0, (0.0, 0.0), 1.0, size_convention="minor")
+    with pytest.raises(sc.ConfigError, match="size_convention"):
+        SimConfig(size_convention="circular")

@@ -32,9 +32,12 @@ from .schema import SHEAR_SIGMA, encode_setting
 from .seeds import galaxy_seed
 from .survey import EUCLID, LSST, Survey
 
-__all__ = ["SimConfig", "simulate", "galaxy_profile", "draw_stamp", "aperture_snr", "euclid_depth_zeta"]
+__all__ = ["SIZE_CONVENTIONS", "SimConfig", "simulate", "galaxy_profile", "draw_stamp", "aperture_snr",
+           "euclid_depth_zeta"]
 
 SURVEY_NAMES = ("lsst", "euclid")
+#: How the catalogue's major-axis half-light radius is given to GalSim (see galaxy_profile).
+SIZE_CONVENTIONS = ("circularised", "major_axis")
 
 
 @dataclass(frozen=True)
@@ -45,7 +48,9 @@ class SimConfig:
     the catalogue's orientation (docs/decisions.md#population); weight_includes_source: add the source's Poisson
     variance (from the noiseless image) to the weights (default: sky only, docs/decisions.md#stamps);
     shear_sigma: per-component rms of the applied shear; catalogue: path of a user's GalSim
-    COSMOS catalogue, or None for the embedded sample.
+    COSMOS catalogue, or None for the embedded sample; size_convention: how the catalogue's
+    major-axis half-light radius ``size`` becomes GalSim's ``half_light_radius`` (one of
+    :data:`SIZE_CONVENTIONS`; see :func:`galaxy_profile` and docs/decisions.md#population).
     """
 
     lsst: Survey = LSST
@@ -54,6 +59,7 @@ class SimConfig:
     weight_includes_source: bool = False
     shear_sigma: float = SHEAR_SIGMA
     catalogue: str | None = None
+    size_convention: str = "circularised"
     surveys: tuple = field(default=SURVEY_NAMES, repr=False)
 
     def __post_init__(self):
@@ -61,6 +67,9 @@ class SimConfig:
             raise ConfigError("SimConfig: lsst and euclid must be shapecube.Survey instances")
         if not (self.shear_sigma >= 0):
             raise ConfigError(f"SimConfig: shear_sigma must be >= 0, got {self.shear_sigma!r}")
+        if self.size_convention not in SIZE_CONVENTIONS:
+            raise ConfigError(f"SimConfig: size_convention must be one of {SIZE_CONVENTIONS}, "
+                              f"got {self.size_convention!r}")
 
     def survey(self, name: str) -> Survey:
         return {"lsst": self.lsst, "euclid": self.euclid}[name]
@@ -78,16 +87,25 @@ class SimConfig:
         return cls(**d)
 
 
-def galaxy_profile(size: float, sersic_n: float, e_true_abs: float, e_lensed, flux: float) -> galsim.GSObject:
+def galaxy_profile(size: float, sersic_n: float, e_true_abs: float, e_lensed, flux: float,
+                   size_convention: str = "circularised") -> galsim.GSObject:
     """The lensed Sersic galaxy, with total ``flux``.
 
-    GalSim's COSMOS convention: Sersic(n, half_light_radius = circularised hlr = size * sqrt(q))
-    sheared to the intrinsic shape; the lensing shear then acts on it. The composition of the
-    two shears is a shear to e_lensed plus a rotation, invisible on the circular profile, so the
-    lensed galaxy is the circular profile sheared directly to e_lensed.
+    ``size`` is the catalogue's half-light radius along the major axis. size_convention
+    "circularised" (the default, GalSim's COSMOS convention): Sersic(n, half_light_radius =
+    size * sqrt(q)), whose sheared image has ``size`` as its major-axis radius; "major_axis":
+    ``size`` given to GalSim as the (circular) half_light_radius unchanged, so that the sheared
+    galaxy is 1/sqrt(q) larger along its major axis (a reading of the paper, docs/decisions.md).
+    The circular profile is sheared to the intrinsic shape and the lensing shear then acts on
+    it; the composition of the two shears is a shear to e_lensed plus a rotation, invisible on
+    the circular profile, so the lensed galaxy is the circular profile sheared directly to
+    e_lensed.
     """
+    if size_convention not in SIZE_CONVENTIONS:
+        raise ConfigError(f"size_convention must be one of {SIZE_CONVENTIONS}, got {size_convention!r}")
     q = (1.0 - e_true_abs) / (1.0 + e_true_abs)
-    gal = galsim.Sersic(n=float(sersic_n), half_light_radius=float(size) * math.sqrt(q), flux=float(flux))
+    hlr = float(size) * (math.sqrt(q) if size_convention == "circularised" else 1.0)
+    gal = galsim.Sersic(n=float(sersic_n), half_light_radius=hlr, flux=float(flux))
     return gal.shear(g1=float(e_lensed[0]), g2=float(e_lensed[1]))
 
 
@@ -147,7 +165,8 @@ def _simulate_arrays(truth: dict, index: np.ndarray, seed: int, config: SimConfi
         sky_var = survey.sky_electrons
         for k, i in enumerate(index):
             electrons = survey.electrons(truth["mag"][k])
-            gal = galaxy_profile(truth["size"][k], truth["sersic_n"][k], e_abs[k], truth["e_lensed"][k], electrons)
+            gal = galaxy_profile(truth["size"][k], truth["sersic_n"][k], e_abs[k], truth["e_lensed"][k], electrons,
+                                 config.size_convention)
             noisy, noiseless = draw_stamp(
                 survey, gal, galaxy_seed(seed, int(i), f"noise:{name}"), need_noiseless=config.weight_includes_source
             )
