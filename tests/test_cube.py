@@ -267,3 +267,15 @@ def test_missing_settings_are_an_error_not_a_default():
     with pytest.raises(sc.CubeError, match="not valid JSON"):
         decode_setting({"fit_config": "{broken"}, "fit_config")
     assert decode_setting({"fit_config": '{"a": 1}'}, "fit_config") == {"a": 1}
+
+
+def test_one_seed_drives_the_fit_and_missing_seed_is_an_error():
+    cube = sc.simulate(4, seed=3, chunk=4)
+    fitted = cube.shapecube.fit(config=FAST)
+    assert "fit_seed" not in fitted.attrs and fitted.attrs["seed"] == 3
+    with pytest.raises(TypeError):
+        cube.shapecube.fit(config=FAST, seed=5)  # no second seed: FitConfig(repeat=k) gives other chains
+    bare = cube.copy()
+    bare.attrs = {k: v for k, v in cube.attrs.items() if k != "seed"}
+    with pytest.raises(sc.CubeError, match="'seed'"):
+        bare.shapecube.fit(config=FAST)

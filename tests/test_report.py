@@ -41,7 +41,7 @@ def test_write_report(tmp_path):
     text = path.read_text()
     assert "| quantity | ours | paper | note |" in text
     assert "mean shrinkage delta_e^lsst / delta_e^jointpix" in text
-    assert '"grid": "precision"' in text and '"master_seed": 5' in text
+    assert '"grid": "precision"' in text and '"seed": 5' in text
     for n in range(1, 7):
         png = tmp_path / "rep" / f"fig{n}.png"
         assert png.exists() and png.stat().st_size > 1000

@@ -16,7 +16,7 @@ import numpy as np
 import xarray as xr
 
 from .errors import ConfigError, CubeError, StoreError
-from .schema import FIT_VARIABLES, METHODS, STAMP_VARIABLES, decode_setting, encode_setting
+from .schema import FIT_VARIABLES, METHODS, STAMP_VARIABLES, decode_setting, encode_setting, run_seed
 
 __all__ = ["METHODS", "FIT_VARIABLES", "fit_cube", "fit_block", "to_store", "open_cube", "store_status",
            "verify_store", "check_store"]
@@ -72,11 +72,12 @@ def _fit_template(ds: xr.Dataset) -> xr.Dataset:
     return out
 
 
-def fit_cube(ds: xr.Dataset, config=None, seed: int | None = None) -> xr.Dataset:
+def fit_cube(ds: xr.Dataset, config=None) -> xr.Dataset:
     """Add the fit variables of the four methods, lazily (``xr.map_blocks`` over galaxy chunks).
 
-    config: ``shapecube.FitConfig`` (default: the paper's settings); seed: master seed of the MCMC
-    starts (default: the cube's ``seed`` attribute, so one seed drives the whole run).
+    config: ``shapecube.FitConfig`` (default: the paper's settings). The MCMC streams derive
+    from the cube's ``seed`` attribute, so one seed drives the whole run; independent chains of
+    the same galaxies come from ``FitConfig(repeat=k)``.
     """
     from .fit import FitConfig
 
@@ -84,7 +85,7 @@ def fit_cube(ds: xr.Dataset, config=None, seed: int | None = None) -> xr.Dataset
     config = config or FitConfig()
     if not isinstance(config, FitConfig):
         raise ConfigError(f"config must be a shapecube.FitConfig, got {type(config).__name__}")
-    seed = int(ds.attrs.get("seed", 0) if seed is None else seed)
+    seed = run_seed(ds.attrs, "fit(): the cube")
     if ds.chunks is None or "galaxy" not in ds.chunks:
         ds = ds.chunk({"galaxy": min(256, ds.sizes["galaxy"])})
     inputs = ds[list(STAMP_VARIABLES) + ["e_lensed"]]
@@ -96,14 +97,13 @@ def fit_cube(ds: xr.Dataset, config=None, seed: int | None = None) -> xr.Dataset
     out = xr.merge([ds, fitted], combine_attrs="override")
     out.attrs = dict(ds.attrs)
     out.attrs["fit_config"] = config_json
-    out.attrs["fit_seed"] = seed
     out["method"].attrs = {"long_name": "shape measurement method", "units": "1"}
     return out
 
 
 # --- the store -----------------------------------------------------------------------------
 
-_RUN_KEYS = ("seed", "n_galaxies", "simulation_config", "fit_config", "fit_seed", "catalogue")
+_RUN_KEYS = ("seed", "n_galaxies", "simulation_config", "fit_config", "catalogue")
 
 
 def _run_identity(attrs: dict) -> dict:

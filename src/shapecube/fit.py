@@ -22,7 +22,7 @@ Per galaxy and fit (``fit_one``):
    truncated at a noise-scaled level that provably changes the log-likelihood by at most
    MCMC_LOGL_TOL = 1e-3, see ``gmix.kernels``; LM, s2n and ``log_posterior`` use the exact
    model); walkers drawn from Normal(LM point, LM covariance) with the
-   per-galaxy Generator ``galaxy_rng(master_seed, index, "mcmc:<method>[:<repeat>]")``, walkers
+   per-galaxy Generator ``galaxy_rng(seed, index, "mcmc:<method>[:<repeat>]")``, walkers
    outside the prior redrawn (up to 100 rounds, then a small ball); emcee's RandomState seeded
    from the same Generator, so results are bit-reproducible and independent of batching.
    nburn burn-in steps, then nsteps stored steps.
@@ -91,7 +91,7 @@ def _empty_result(flags):
     return r
 
 
-def fit_one(images: dict, weights: dict, e_start, galaxy_index: int, master_seed: int,
+def fit_one(images: dict, weights: dict, e_start, galaxy_index: int, seed: int,
             method: str, config: FitConfig | None = None, surveys: dict | None = None,
             return_chain: bool = False) -> dict[str, Any]:
     """LM + MCMC fit of one galaxy's stamps (``images``: {survey: 2-D}); ``method`` names the MCMC
@@ -114,7 +114,7 @@ def fit_one(images: dict, weights: dict, e_start, galaxy_index: int, master_seed
         centre = params
         mcov = None if flags & FLAG_LM_COV_BAD else cov
         out["e_lm"] = params[2:4].copy()
-    rng = galaxy_rng(master_seed, int(galaxy_index), mcmc_stream(method, config.repeat))
+    rng = galaxy_rng(seed, int(galaxy_index), mcmc_stream(method, config.repeat))
     try:
         chain, acc = run_mcmc(ss, centre, mcov, rng, config)
     except Exception as exc:  # noqa: BLE001 - a failed fit is flagged, never kills the batch
@@ -190,7 +190,7 @@ def _check_batch(images, weights, e_start, galaxy_index, surveys):
 
 
 def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], e_start: np.ndarray,
-                 galaxy_index: np.ndarray, master_seed: int, config: FitConfig | None = None,
+                 galaxy_index: np.ndarray, seed: int, config: FitConfig | None = None,
                  surveys: dict | None = None, return_chains: bool = False,
                  progress: bool = False) -> dict[str, np.ndarray]:
     """images/weights: {"lsst": (n, 32, 32), "euclid": (n, 64, 64)} float arrays; e_start: (n, 2)
@@ -231,7 +231,7 @@ def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], 
         for method, names in FIT_METHODS.items():
             ims = {s: images[s][g] for s in names}
             wts = {s: weights[s][g] for s in names}
-            r = fit_one(ims, wts, e_start[g], int(galaxy_index[g]), master_seed, method, config,
+            r = fit_one(ims, wts, e_start[g], int(galaxy_index[g]), seed, method, config,
                         surveys, return_chain=return_chains)
             j = mi[method]
             res["e"][g, j] = r["e"]

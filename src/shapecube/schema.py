@@ -12,7 +12,7 @@ import json
 import numpy as np
 
 __all__ = ["METHODS", "COMPONENTS", "FIT_VARIABLES", "STAMP_VARIABLES", "TRUTH_VARIABLES", "JSON_ATTRS",
-           "SIGMA_SN", "SHEAR_SIGMA", "encode_setting", "decode_setting", "decoded_attrs"]
+           "SIGMA_SN", "SHEAR_SIGMA", "encode_setting", "decode_setting", "decoded_attrs", "run_seed"]
 
 #: the four shape measurements, in the order of the ``method`` axis
 METHODS = ("lsst", "euclid", "catcomb", "jointpix")
@@ -63,6 +63,18 @@ def decode_setting(attrs: dict, key: str, what: str = "this cube"):
         return json.loads(value)
     except ValueError as err:
         raise CubeError(f"{what}: attribute {key!r} is not valid JSON ({err})") from err
+
+
+def run_seed(attrs: dict, what: str = "this cube") -> int:
+    """The run's seed (attribute ``seed``): the one seed from which the population, the noise
+    and the MCMC streams all derive (docs/cube.md); missing is an error naming it."""
+    from .errors import CubeError
+
+    value = decode_setting(attrs, "seed", what)
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        raise CubeError(f"{what}: attribute 'seed' must be an integer, got {value!r}") from None
 
 
 def decoded_attrs(attrs: dict) -> dict:

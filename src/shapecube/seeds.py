@@ -18,20 +18,20 @@ def _stream_key(stream: str) -> int:
     return zlib.crc32(stream.encode())
 
 
-def galaxy_seed(master_seed: int, index: int, stream: str) -> int:
+def galaxy_seed(seed: int, index: int, stream: str) -> int:
     """A 63-bit integer seed for galaxy ``index`` and the named ``stream``
     ("noise", "mcmc", ...); suitable for ``galsim.BaseDeviate``."""
-    ss = np.random.SeedSequence([int(master_seed), int(index), _stream_key(stream)])
+    ss = np.random.SeedSequence([int(seed), int(index), _stream_key(stream)])
     return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
 
 
-def galaxy_rng(master_seed: int, index: int, stream: str) -> np.random.Generator:
+def galaxy_rng(seed: int, index: int, stream: str) -> np.random.Generator:
     """A numpy Generator for galaxy ``index`` and the named ``stream``."""
-    ss = np.random.SeedSequence([int(master_seed), int(index), _stream_key(stream)])
+    ss = np.random.SeedSequence([int(seed), int(index), _stream_key(stream)])
     return np.random.Generator(np.random.PCG64(ss))
 
 
-def population_rng(master_seed: int) -> np.random.Generator:
+def population_rng(seed: int) -> np.random.Generator:
     """The Generator of the population draw (objects, shears) for a whole run."""
-    ss = np.random.SeedSequence([int(master_seed), _stream_key("population")])
+    ss = np.random.SeedSequence([int(seed), _stream_key("population")])
     return np.random.Generator(np.random.PCG64(ss))

@@ -117,7 +117,7 @@ def synthetic_cube(
             "method": ("method", list(methods), {"units": "1", "long_name": "shape measurement method"}),
             "component": ("component", [1, 2], {"units": "1", "long_name": "ellipticity component"}),
         },
-        attrs={"master_seed": int(seed), "synthetic": 1, "config": "{}"},
+        attrs={"seed": int(seed), "synthetic": 1, "config": "{}"},
     )
     if stamps:
         ds = ds.assign(poison_stamps(n, chunk or n))

@@ -18,6 +18,7 @@ import numpy as np
 import xarray as xr
 
 from .errors import ConfigError, CubeError
+from .schema import run_seed
 
 __all__ = ["E_PARAMS", "gelman_rubin", "gelman_rubin_statistic"]
 
@@ -60,7 +61,7 @@ def gelman_rubin(
     repeats: int = 32,
     config=None,
     methods=("lsst", "euclid", "jointpix"),
-    master_seed=None,
+    seed=None,
 ) -> xr.Dataset:
     """Gelman-Rubin R per galaxy and method from ``repeats`` independent fits (docs/decisions.md#convergence).
 
@@ -87,8 +88,8 @@ def gelman_rubin(
     weights = {"lsst": sub["weight_lsst"].values, "euclid": sub["weight_euclid"].values}
     e_start = sub["e_lensed"].transpose("galaxy", "component").values
     galaxy_index = (sub["galaxy"].values if "galaxy" in sub.coords else np.arange(n)).astype(np.int64)
-    if master_seed is None:
-        master_seed = int(cube.attrs.get("master_seed", cube.attrs.get("seed", 0)))
+    if seed is None:
+        seed = run_seed(cube.attrs, "gelman_rubin(): the cube")
     if config is None:
         config = _fit.FitConfig()
     nsteps = getattr(config, "nsteps", None)
@@ -96,7 +97,7 @@ def gelman_rubin(
 
     chains = {meth: [] for meth in methods}
     for r in range(repeats):
-        res = _fit.fit_galaxies(images, weights, e_start, galaxy_index, master_seed,
+        res = _fit.fit_galaxies(images, weights, e_start, galaxy_index, seed,
                                 config=config.replace(repeat=r), return_chains=True)
         for meth in methods:
             chains[meth].append(_pooled(res["chains"][meth], nsteps)[:, :, list(E_PARAMS)])
