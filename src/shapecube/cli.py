@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -249,9 +248,10 @@ def cmd_report(args) -> int:
     gr = None
     if args.gelman_rubin:
         from shapecube.fit import FitConfig
+        from shapecube.schema import decode_setting
         from shapecube.validate import gelman_rubin
 
-        config = FitConfig.from_dict(json.loads(cube.attrs["fit_config"])) if "fit_config" in cube.attrs else None
+        config = FitConfig.from_dict(decode_setting(cube.attrs, "fit_config", str(args.store)))
         galaxies, repeats = args.gelman_rubin
         print(f"Gelman-Rubin: {galaxies} galaxies x {repeats} repeats ...", flush=True)
         gr = gelman_rubin(cube, galaxies=galaxies, repeats=repeats, config=config)

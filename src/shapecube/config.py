@@ -36,6 +36,7 @@ from pathlib import Path
 
 from .errors import ConfigError
 from .fit import FitConfig
+from .schema import decode_setting
 from .simulate import SimConfig
 from .survey import Survey
 
@@ -314,9 +315,9 @@ def from_attrs(attrs: dict) -> tuple[SimConfig | None, FitConfig | None]:
     """The ``(SimConfig, FitConfig)`` recorded in a cube's or store's attrs (None where absent)."""
     sim = fit = None
     if attrs.get("simulation_config"):
-        sim = SimConfig.from_dict(json.loads(attrs["simulation_config"]))
+        sim = SimConfig.from_dict(decode_setting(attrs, "simulation_config"))
     if attrs.get("fit_config"):
-        fit = FitConfig.from_dict(json.loads(attrs["fit_config"]))
+        fit = FitConfig.from_dict(decode_setting(attrs, "fit_config"))
     return sim, fit
 
 

@@ -17,6 +17,7 @@ import xarray as xr
 
 from .errors import ConfigError, CubeError, StoreError
 from .schema import FIT_VARIABLES, METHODS, STAMP_VARIABLES, decode_setting, encode_setting, run_seed
+from .schema import require as _require
 
 __all__ = ["METHODS", "FIT_VARIABLES", "fit_cube", "fit_block", "to_store", "open_cube", "store_status",
            "verify_store", "check_store"]
@@ -27,12 +28,6 @@ from .store import STORE_FORMAT, STORE_MARKER, store_status, verify_store  # noq
 _METHOD_COORD = np.array(METHODS, dtype=object)
 
 _ANCILLARY = {"e": "e_err", "T": "T_err", "F": "F_err"}
-
-
-def _require(ds: xr.Dataset, names, what: str):
-    missing = [n for n in names if n not in ds.variables]
-    if missing:
-        raise CubeError(f"{what} needs variable(s) {', '.join(missing)}, missing from the cube")
 
 
 def _fit_attrs(name):

@@ -12,7 +12,8 @@ import json
 import numpy as np
 
 __all__ = ["METHODS", "COMPONENTS", "FIT_VARIABLES", "STAMP_VARIABLES", "TRUTH_VARIABLES", "JSON_ATTRS",
-           "SIGMA_SN", "SHEAR_SIGMA", "encode_setting", "decode_setting", "decoded_attrs", "run_seed"]
+           "SIGMA_SN", "SHEAR_SIGMA", "encode_setting", "decode_setting", "decoded_attrs", "run_seed", "require",
+           "pixel_centres"]
 
 #: the four shape measurements, in the order of the ``method`` axis
 METHODS = ("lsst", "euclid", "catcomb", "jointpix")
@@ -63,6 +64,24 @@ def decode_setting(attrs: dict, key: str, what: str = "this cube"):
         return json.loads(value)
     except ValueError as err:
         raise CubeError(f"{what}: attribute {key!r} is not valid JSON ({err})") from err
+
+
+def require(ds, names, what: str) -> None:
+    """Refuse a cube that lacks any of the variables ``names``, naming them and ``what`` needs them."""
+    from .errors import CubeError
+
+    missing = [n for n in names if n not in ds.variables]
+    if missing:
+        raise CubeError(f"{what} needs variable(s) {', '.join(missing)}, missing from the cube")
+
+
+def pixel_centres(n: int, pixel_scale: float):
+    """Offsets (arcsec) of the centres of ``n`` pixels from the stamp's centre: the stamps'
+    ``<survey>_x`` / ``<survey>_y`` coordinates (the galaxy sits at 0, between the central
+    pixels of an even-sized stamp)."""
+    import numpy as np
+
+    return (np.arange(n, dtype=np.float64) - 0.5 * (n - 1)) * float(pixel_scale)
 
 
 def run_seed(attrs: dict, what: str = "this cube") -> int:

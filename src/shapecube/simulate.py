@@ -28,7 +28,7 @@ import numpy as np
 import xarray as xr
 
 from .errors import ConfigError
-from .schema import SHEAR_SIGMA, encode_setting
+from .schema import SHEAR_SIGMA, encode_setting, pixel_centres
 from .seeds import galaxy_seed
 from .survey import EUCLID, LSST, Survey
 
@@ -309,7 +309,7 @@ def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: Si
         s = config.survey(name)
         for ax in ("y", "x"):
             n = s.stamp_size
-            cube = cube.assign_coords({f"{name}_{ax}": (f"{name}_{ax}", (np.arange(n) - (n - 1) / 2) * s.pixel_scale,
+            cube = cube.assign_coords({f"{name}_{ax}": (f"{name}_{ax}", pixel_centres(n, s.pixel_scale),
                                                          {"units": "arcsec", "long_name": f"{name.upper()} pixel-centre {ax} offset"})})
     cube.attrs = {
         "title": "shapecube: LSST-like x Euclid-like shape measurement cube",
@@ -344,7 +344,7 @@ def aperture_snr(survey: Survey, mag, galaxy_fwhm: float = DEPTH_GALAXY_FWHM,
         gal = galsim.Sersic(n=sersic_n, half_light_radius=hlr)
     n = survey.stamp_size
     im = galsim.Convolve(gal, _psf(survey)).drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto").array
-    c = (np.arange(n) - (n - 1) / 2) * survey.pixel_scale
+    c = pixel_centres(n, survey.pixel_scale)
     inside = np.hypot(c[None, :], c[:, None]) <= aperture_diameter / 2
     s = np.asarray(survey.electrons(np.asarray(mag, dtype=float))) * float(im[inside].sum())
     return s / np.sqrt(s + inside.sum() * survey.sky_electrons)
@@ -356,7 +356,7 @@ def euclid_depth_zeta(survey: Survey = EUCLID, depth: float = 24.5, snr: float =
     n = survey.stamp_size
     gal = galsim.Exponential(scale_radius=DEPTH_GALAXY_FWHM / (2.0 * math.log(2.0)))
     im = galsim.Convolve(gal, _psf(survey)).drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto").array
-    c = (np.arange(n) - (n - 1) / 2) * survey.pixel_scale
+    c = pixel_centres(n, survey.pixel_scale)
     inside = np.hypot(c[None, :], c[:, None]) <= DEPTH_APERTURE_DIAMETER / 2
     b = inside.sum() * survey.sky_electrons
     s = 0.5 * (snr**2 + math.sqrt(snr**4 + 4 * snr**2 * b))
