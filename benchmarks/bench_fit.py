@@ -115,7 +115,7 @@ def float32_budget(n, seed=20190101, tol=0.5 * MCMC_LOGL_TOL):
     point of each fit of ``n`` real-mix galaxies. With a model error |m' - m| <= eta m per pixel,
     |Delta log L| <= eta sum w m |m - d| + eta^2 / 2 sum w m^2 <~ eta B, B = sum w m (|m - d| + m);
     eta = k u (u = 2^-24, k roundings on the path to the pixel's value) then needs
-    k <= tol / (B u). The column recurrence of ``gmix.kernels`` takes ~4 roundings per row step
+    k <= tol / (B u). The column recurrence of ``gmix.likelihood`` takes ~4 roundings per row step
     (k ~ 4 rows from the centre row + ~10), the row recurrence ~2 per pixel step."""
     import shapecube as sc
 

@@ -403,4 +403,4 @@ def test_lm_fit_bad_input_and_log_posterior_api():
     lp = log_posterior(np.array([truth, truth * 1.01]), ims, wts, SURVEYS)
     assert lp.shape == (2,) and lp[0] > lp[1]
     ss = make_stampset(ims, wts, SURVEYS, FitConfig())
-    assert ss.prior[0] == pytest.approx(0.5 * LSST.stamp_side)
+    assert ss.prior.sigma_c == pytest.approx(0.5 * LSST.stamp_side)

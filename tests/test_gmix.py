@@ -179,7 +179,7 @@ def test_batched_logpost_equals_brute_force(surveys):
     pars[5, 0] = np.nan
     pars[6, 0] = 2.5  # far off-centre: cut ranges clamp at the stamp edge
     got = ss.log_posterior(pars)
-    ref = brute_force_logpost(pars, stamps, ss.prior[0])
+    ref = brute_force_logpost(pars, stamps, ss.prior.sigma_c)
     assert np.array_equal(np.isfinite(got), np.isfinite(ref))
     assert not np.isfinite(got[[2, 3, 4, 5]]).any()
     fin = np.isfinite(ref)
@@ -215,7 +215,7 @@ def test_residuals_and_s2n():
 
 
 def test_vexp_accuracy():
-    from shapecube.gmix.kernels import vexp
+    from shapecube.gmix.mixture import vexp
 
     x = np.concatenate([np.linspace(-745, 710, 20001), np.random.default_rng(0).uniform(-50, 50, 5000)])
     y = x.copy()
@@ -228,7 +228,7 @@ def test_vexp_accuracy():
 @pytest.mark.parametrize("tol", [1e-6, 1e-3, 1e-1])
 def test_truncated_loglike_within_bound(surveys, tol):
     """log_posterior(tol) differs from the exact one by <= tol (the proven bound of the
-    noise-scaled truncation, kernels docstring), for random parameters (incl. very elongated,
+    noise-scaled truncation, gmix.likelihood docstring), for random parameters (incl. very elongated,
     narrow, off-centre and faint ones) on noisy stamps with masked pixels; and it does
     truncate (not identical for all)."""
     rng = np.random.default_rng(11)
@@ -257,7 +257,8 @@ def test_truncated_loglike_within_bound(surveys, tol):
 
 def test_column_kernel_equals_row_kernel():
     """The column-recurrence kernel (default) and the row kernel (fallback) agree to rounding."""
-    from shapecube.gmix.kernels import CHI2_CUT, _setup, _stamp_cols, _stamp_cross, _workspace
+    from shapecube.gmix.likelihood import _stamp_cols, _stamp_cross
+    from shapecube.gmix.mixture import CHI2_CUT, _setup, _workspace
 
     rng = np.random.default_rng(2)
     truth = np.array([0.0, 0.0, 0.3, -0.2, 0.4, 5.0])

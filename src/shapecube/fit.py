@@ -20,7 +20,7 @@ Per galaxy and fit (``fit_one``):
    (run as ``ensemble.LeanEnsembleSampler``: emcee's sampler with its per-step Python overhead
    cut, bit-identical chains, see ``shapecube.ensemble``) — one numba call per half-step for all walkers (``StampSet.log_prob_fn``: the log-posterior with the model
    truncated at a noise-scaled level that provably changes the log-likelihood by at most
-   MCMC_LOGL_TOL = 1e-3, see ``gmix.kernels``; LM, s2n and ``log_posterior`` use the exact
+   MCMC_LOGL_TOL = 1e-3, see ``gmix.likelihood``; LM, s2n and ``log_posterior`` use the exact
    model); walkers drawn from Normal(LM point, LM covariance) with the
    per-galaxy Generator ``galaxy_rng(master_seed, index, "mcmc:<method>[:<repeat>]")``, walkers
    outside the prior redrawn (up to 100 rounds, then a small ball); emcee's RandomState seeded
@@ -109,7 +109,7 @@ def fit_one(images: dict, weights: dict, e_start, galaxy_index: int, master_seed
     out["lm_params"] = params
     out["lm_cov"] = cov
     if flags & FLAG_LM_FAILED:
-        centre, mcov = _project(guess)[0], None
+        centre, mcov = _project(guess, ss.prior)[0], None
     else:
         centre = params
         mcov = None if flags & FLAG_LM_COV_BAD else cov

@@ -61,7 +61,7 @@ T_START_MAX = 100.0
 SAMPLERS = ("emcee", "stretch")
 
 #: bound on |log-likelihood - exact log-likelihood| of the model truncation used by the MCMC
-#: (``StampSet.log_posterior(tol)``, proof in ``gmix.kernels``): a change of at most
+#: (``StampSet.log_posterior(tol)``, proof in ``gmix.likelihood``): a change of at most
 #: exp(2 MCMC_LOGL_TOL) - 1 = 0.2% in any acceptance ratio, far below the Monte Carlo noise.
 MCMC_LOGL_TOL = 1e-3
 
@@ -89,7 +89,7 @@ class FitConfig:
     stretch_a: the stretch-move scale a. sampler: "emcee" (emcee.EnsembleSampler, vectorised:
     the paper's/ngmix's sampler, default; run through ``ensemble.LeanEnsembleSampler``, which
     gives stock emcee's chains bit for bit) or "stretch" (our numba implementation of the same
-    Goodman & Weare stretch move, ``gmix.kernels.stretch_run``: the same algorithm without
+    Goodman & Weare stretch move, ``gmix.stretch.stretch_run``: the same algorithm without
     emcee's Python per step, ~0.05 s per run even when lean; different random streams, hence
     other chains).
 

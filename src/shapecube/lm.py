@@ -1,5 +1,6 @@
-"""The Levenberg-Marquardt stage of a fit: the start point, the projection onto the hard prior
-and its penalty, the analytic Jacobian, ``lm_fit`` (docs/decisions.md#levenberg-marquardt)."""
+"""The Levenberg-Marquardt stage of a fit: the start point, the residuals (the prior's part, its
+projection onto the hard prior and penalty, from ``gmix.prior.Prior``), the central-difference
+Jacobian, ``lm_fit`` (docs/decisions.md#levenberg-marquardt)."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ from .fitconfig import (
     make_stampset,
     stamp_ok,
 )
-from .gmix import F_MAX, T_MAX, StampSet
+from .gmix import Prior, StampSet
 
 __all__ = ["lm_fit", "log_posterior", "start_point"]
 
@@ -65,38 +66,24 @@ def start_point(ss: StampSet, e_start) -> np.ndarray:
     return np.array([0.0, 0.0, e[0], e[1], T, float(np.mean(Fs))])
 
 
-def _project(p):
-    """Nearest point of the hard-prior support (|e| <= E_MAX_LM, T, F in [0, max]) and the
-    distances outside (e, T, F)."""
-    q = np.array(p, dtype=np.float64)
-    emod = math.hypot(q[2], q[3])
-    de = 0.0
-    if emod > E_MAX_LM:
-        de = emod - E_MAX_LM
-        q[2:4] *= E_MAX_LM / emod
-    dT = max(-q[4], q[4] - T_MAX, 0.0)
-    q[4] = min(max(q[4], 0.0), T_MAX)
-    dF = max(-q[5], q[5] - F_MAX, 0.0)
-    q[5] = min(max(q[5], 0.0), F_MAX)
-    return q, de, dT, dF
+def _project(p, prior: Prior):
+    """The LM's projection of p onto the hard-prior support (|e| <= E_MAX_LM, T, F in
+    [0, max]) and the distances outside (e, T, F): ``prior.project``."""
+    return prior.project(p, E_MAX_LM)
 
 
 def _lm_residuals(ss: StampSet):
     npix = ss.npix
-    sig_c = ss.prior[0]
+    prior = ss.prior
     out = np.empty(npix + 5)
+    tail = out[npix:]
 
     def fun(p):
         if not np.all(np.isfinite(p)):
             out[:] = 1e100
             return out.copy()
-        q, de, dT, dF = _project(p)
+        q = prior.lm_residuals(p, E_MAX_LM, LM_PENALTY, tail)
         ss.residuals(q, out)
-        out[npix] = q[0] / sig_c
-        out[npix + 1] = q[1] / sig_c
-        out[npix + 2] = LM_PENALTY * de
-        out[npix + 3] = LM_PENALTY * dT
-        out[npix + 4] = LM_PENALTY * dF
         if not np.all(np.isfinite(out[:npix])):
             out[:npix] = 1e100
         return out.copy()
@@ -119,11 +106,11 @@ def _jacobian(ss: StampSet, p):
         if k in (2, 3):
             for v in (pp, pm):  # stay inside the disk
                 emod = math.hypot(v[2], v[3])
-                if emod >= 1:
-                    v[2:4] *= (1 - 1e-12) / emod
+                if emod >= ss.prior.e_max:
+                    v[2:4] *= ss.prior.e_max * (1 - 1e-12) / emod
         J[:npix, k] = (ss.residuals(pp) - ss.residuals(pm)) / (pp[k] - pm[k])
-    J[npix, 0] = 1.0 / ss.prior[0]
-    J[npix + 1, 1] = 1.0 / ss.prior[0]
+    J[npix, 0] = ss.prior.centre_jacobian()
+    J[npix + 1, 1] = ss.prior.centre_jacobian()
     return J
 
 
@@ -145,11 +132,12 @@ def _lm_on_stampset(ss: StampSet, guess, config: FitConfig):
         x = np.asarray(guess, dtype=np.float64)
     if not ok:
         return np.full(6, np.nan), np.full((6, 6), np.nan), FLAG_LM_FAILED
-    q, de, dT, dF = _project(x)
+    q, de, dT, dF = _project(x, ss.prior)
     if de > 0 or dT > 0 or dF > 0:
         flags |= FLAG_LM_AT_BOUND
-    if math.hypot(q[2], q[3]) >= 1.0 - 1e-9:  # keep the point strictly inside the disk
-        q[2:4] *= (1.0 - 1e-6) / math.hypot(q[2], q[3])
+    e_max = ss.prior.e_max
+    if math.hypot(q[2], q[3]) >= e_max - 1e-9:  # keep the point strictly inside the disk
+        q[2:4] *= e_max * (1.0 - 1e-6) / math.hypot(q[2], q[3])
     cov = np.full((6, 6), np.nan)
     try:
         J = _jacobian(ss, q)

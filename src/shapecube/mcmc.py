@@ -50,14 +50,14 @@ def run_mcmc(ss: StampSet, centre, cov, rng: np.random.Generator, config: FitCon
     during the sampling phase)."""
     p0 = _initial_walkers(ss, centre, cov, config.nwalkers, rng)
     if config.sampler == "stretch":
-        from .gmix.kernels import stretch_run
+        from .gmix.stretch import stretch_run
 
         ntot = config.nburn + config.nsteps
         uz, uj, ua = (rng.random((ntot, config.nwalkers)) for _ in range(3))
         chain = np.empty((config.nsteps, config.nwalkers, 6))
         nacc = np.zeros(config.nwalkers, dtype=np.int64)
         stretch_run(p0, config.nburn, config.nsteps, config.stretch_a, uz, uj, ua, ss.data,
-                    ss.wts, ss.geoms, ss.pk, ss.fk, ss.prior, MCMC_LOGL_TOL, chain, nacc)
+                    ss.wts, ss.geoms, ss.pk, ss.fk, ss.prior_arr, MCMC_LOGL_TOL, chain, nacc)
         return chain, nacc / config.nsteps
     from .ensemble import run_emcee
 

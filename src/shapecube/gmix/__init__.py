@@ -1,6 +1,14 @@
-"""Gaussian-mixture galaxy models and fast numba kernels (our own ngmix-like engine)."""
+"""Gaussian-mixture galaxy models and fast numba kernels (our own ngmix-like engine).
 
-from .kernels import CHI2_CUT, logpost_batch, render_flat, residuals_flat
+Modules: ``models`` (mixture coefficients, numpy reference images), ``prior`` (the fit's prior,
+the one definition), ``stamps`` (``StampSet``: a fit's stamps packed for the kernels, and the
+Python entry points); the numba kernels by job: ``mixture`` (a mixture on a pixel grid, shared),
+``likelihood`` (batched log-posteriors, truncation bound), ``render`` (model images, residuals),
+``stretch`` (the numba stretch-move sampler).
+"""
+
+from .likelihood import logpost_batch
+from .mixture import CHI2_CUT
 from .models import (
     EXP_F,
     EXP_P,
@@ -13,7 +21,9 @@ from .models import (
     pixel_coords,
     psf_variance,
 )
-from .stamps import F_MAX, T_MAX, StampSet, model_image
+from .prior import F_MAX, T_MAX, Prior
+from .render import render_flat, residuals_flat
+from .stamps import StampSet, model_image
 
 __all__ = [
     "CHI2_CUT",
@@ -21,6 +31,7 @@ __all__ = [
     "EXP_P",
     "F_MAX",
     "MODELS",
+    "Prior",
     "T_MAX",
     "StampSet",
     "distortion_from_e",

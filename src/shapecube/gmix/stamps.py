@@ -5,26 +5,27 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kernels import NGEOM, logpost_batch, render_flat, residuals_flat
+from .likelihood import logpost_batch
+from .mixture import NGEOM
 from .models import get_model, pixel_coords, psf_variance
+from .prior import Prior
+from .render import render_flat, residuals_flat
 
 __all__ = ["StampSet", "model_image"]
 
-#: hard prior bounds (docs/decisions.md#priors)
-T_MAX = 1e5
-F_MAX = 1e7
-
 
 class StampSet:
-    """The stamps of one fit, packed flat, with geometry, model coefficients and priors.
+    """The stamps of one fit, packed flat, with geometry, model coefficients and prior.
 
     images, weights: sequences of 2-D ``[y, x]`` arrays (surface brightness, inverse variance);
-    pixel_scales, psf_sigmas: per stamp (arcsec). The centre prior's sigma is half the angular
-    side of the FIRST stamp (LSST's and Euclid's stamps are both 6.4").
+    pixel_scales, psf_sigmas: per stamp (arcsec). ``prior``: a ``Prior``; default
+    ``Prior.for_stamps`` (the centre prior's sigma half the smallest angular side over all
+    stamps, 3.2" for LSST's and Euclid's 6.4" stamps), or that with sigma ``sigma_c``.
+    Attributes ``prior`` (the ``Prior``) and ``prior_arr`` (its packed array, for the kernels).
     """
 
     def __init__(self, images, weights, pixel_scales, psf_sigmas, model="exp",
-                 pixel_response=False, sigma_c=None):
+                 pixel_response=False, sigma_c=None, prior: Prior | None = None):
         self.pk, self.fk = get_model(model)
         self.model = model
         shapes = [np.shape(im) for im in images]
@@ -49,9 +50,12 @@ class StampSet:
         self.sqrtw = np.sqrt(self.wts)
         self.pixel_scales = [float(h) for h in pixel_scales]
         self.psf_sigmas = [float(p) for p in psf_sigmas]
-        if sigma_c is None:
-            sigma_c = 0.5 * shapes[0][1] * self.pixel_scales[0]
-        self.prior = np.array([float(sigma_c), T_MAX, F_MAX])
+        if prior is None:
+            prior = Prior.for_stamps(shapes, self.pixel_scales) if sigma_c is None else Prior(sigma_c)
+        elif sigma_c is not None:
+            raise ValueError("give prior or sigma_c, not both")
+        self.prior = prior
+        self.prior_arr = prior.packed()
         self._model = np.empty(offs[-1])
 
     @property
@@ -63,10 +67,10 @@ class StampSet:
 
         tol = 0: the exact model (each component to 1e-16 of its peak). tol > 0: components
         truncated where below a noise-scaled level, such that the log-likelihood (summed over
-        the stamps) differs from the tol = 0 one by at most tol (``kernels`` docstring)."""
+        the stamps) differs from the tol = 0 one by at most tol (proof: ``likelihood`` docstring)."""
         pars = np.ascontiguousarray(np.atleast_2d(pars), dtype=np.float64)
         out = np.empty(pars.shape[0])
-        logpost_batch(pars, self.data, self.wts, self.geoms, self.pk, self.fk, self.prior,
+        logpost_batch(pars, self.data, self.wts, self.geoms, self.pk, self.fk, self.prior_arr,
                       float(tol), out)
         return out
 
@@ -74,7 +78,7 @@ class StampSet:
         """The thin vectorised log-probability handed to emcee: f(x (nw, 6)) -> (nw,), equal to
         ``log_posterior(x, tol)`` with the attribute look-ups and checks hoisted out (emcee
         passes fresh C-contiguous float64 arrays)."""
-        data, wts, geoms, pk, fk, prior = self.data, self.wts, self.geoms, self.pk, self.fk, self.prior
+        data, wts, geoms, pk, fk, prior = self.data, self.wts, self.geoms, self.pk, self.fk, self.prior_arr
         tol = float(tol)
         empty = np.empty
         asc = np.ascontiguousarray
@@ -88,12 +92,8 @@ class StampSet:
         return log_prob
 
     def log_prior(self, pars) -> np.ndarray:
-        pars = np.atleast_2d(np.asarray(pars, dtype=np.float64))
-        c1, c2, e1, e2, T, F = pars.T
-        ok = (T >= 0) & (T <= T_MAX) & (F >= 0) & (F <= F_MAX) & (e1 * e1 + e2 * e2 < 1.0)
-        ok &= np.isfinite(c1) & np.isfinite(c2)
-        lp = -0.5 * (c1 * c1 + c2 * c2) / self.prior[0] ** 2
-        return np.where(ok, lp, -np.inf)
+        """(nw,) log prior of a (nw, 6) batch: ``Prior.log_prior``."""
+        return self.prior.log_prior(pars)
 
     def model_flat(self, par) -> np.ndarray:
         out = np.empty(self.npix)

@@ -1,0 +1,222 @@
+"""numba kernels, part 1: one Gaussian mixture on a pixel grid, the pieces that the likelihood
+(``likelihood``) and the model images (``render``) share.
+
+Stamps are passed packed: all pixels of all stamps of one fit in one flat float64 array
+(``data``, ``wts``), and one row of ``geoms`` per stamp (``NGEOM`` columns):
+
+    geoms[s] = (ny, nx, offset, x0, y0, h, psf_var, sum_w_d2, sum_w_absd, sum_w)
+
+(x0, y0) the sky position (arcsec) of pixel (0, 0), h the pixel scale, psf_var the per-axis PSF
+variance added to each component, sum_w_d2 = sum(w d^2), sum_w_absd = sum(w |d|), sum_w =
+sum(w) of the stamp (precomputed once, ``stamps.StampSet``).
+
+Here: ``_setup`` (each component's inverse covariance, marginal y variance, normalisation and
+row ratio from (e1, e2, T, F) and the PSF); ``vexp`` (exp as a vectorisable loop); the row
+kernel's pieces ``_prepass`` and ``_accumulate_row``, and ``_workspace`` (its scratch arrays).
+
+* No exp per pixel. Along a pixel row a Gaussian is a geometric recurrence, g_{j+1} = g_j r_j,
+  r_{j+1} = r_j q with q = exp(-A h^2): two multiplies per pixel and component, plus two exps
+  per row and component to start it (``_prepass``, all of them in one ``vexp`` call). Model
+  images and residuals always use this row kernel; the log-posterior uses it where its column
+  kernel does not apply (``likelihood``).
+* Exact mode: each component is evaluated where its value exceeds exp(-CHI2_CUT / 2) = 1e-16 of
+  its own peak (ranges computed analytically from the row's conditional Gaussian, so no
+  underflow/overflow in the recurrence). The model value ignored at any pixel is < 1e-16 of the
+  sum of the component peaks, i.e. at the float64 rounding level of the model itself.
+* Single-threaded (``nogil``): parallelism is over galaxies.
+* ``_JIT`` (the kernels' numba options): fastmath omits 'nnan'/'ninf', so the NaN checks
+  (``not (det > 0)``, the column kernel's NaN return) stay valid; ``cache=True``. numba checks
+  only the source file of a cached function itself, not those of the functions it calls: after
+  editing one kernel module, remove ``gmix/__pycache__`` (the callers in the other modules would
+  otherwise keep their cached machine code).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["CHI2_CUT", "NGEOM", "vexp"]
+
+#: components are evaluated where chi^2 < CHI2_CUT, i.e. value > exp(-CHI2_CUT/2) ~ 1e-16 peak
+CHI2_CUT = 73.7
+#: columns of ``geoms`` (module docstring)
+NGEOM = 10
+
+_FM = {"nsz", "arcp", "contract", "afn", "reassoc"}
+_JIT = {"fastmath": _FM, "cache": True, "nogil": True}
+_TWO_PI = 2.0 * math.pi
+
+
+@njit(**_JIT)
+def _setup(e1, e2, T, F, psf_var, h, pk, fk, A, B, C, Syy, norm, q):
+    """Per-component inverse-covariance terms (quadratic form A dx^2 + 2B dx dy + C dy^2),
+    marginal y variance, normalisation (F p_k / (2 pi sqrt det)) and row ratio factor q.
+    Returns False when the parameters give no valid Gaussian."""
+    esq = e1 * e1 + e2 * e2
+    if not (esq < 1.0):
+        return False
+    fac = 2.0 / (1.0 + esq)
+    d1 = fac * e1
+    d2 = fac * e2
+    for k in range(pk.size):
+        half = 0.5 * T * fk[k]
+        sxx = half * (1.0 + d1) + psf_var
+        syy = half * (1.0 - d1) + psf_var
+        sxy = half * d2
+        det = sxx * syy - sxy * sxy
+        if not (det > 0.0):
+            return False
+        idet = 1.0 / det
+        A[k] = syy * idet
+        B[k] = -sxy * idet
+        C[k] = sxx * idet
+        Syy[k] = syy
+        norm[k] = F * pk[k] / (_TWO_PI * math.sqrt(det))
+        q[k] = math.exp(-A[k] * h * h)
+    return True
+
+
+_LOG2E = 1.4426950408889634
+_LN2_HI = 6.93147180369123816490e-01  # Cody & Waite split of ln 2 (fdlibm's constants)
+_LN2_LO = 1.90821492927058770002e-10
+# Taylor coefficients 1/n! of exp on |r| <= ln2/2 (degree 12: truncation < 2e-16 relative)
+_C = (1.0, 1.0, 1 / 2, 1 / 6, 1 / 24, 1 / 120, 1 / 720, 1 / 5040, 1 / 40320, 1 / 362880,
+      1 / 3628800, 1 / 39916800, 1 / 479001600)
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def vexp(x, bits, n):
+    """x[:n] = exp(x[:n]) in place, as a loop LLVM can vectorise (numba's math.exp is a scalar
+    libm call, ~14 ns here): Cody-Waite range reduction x = k ln2 + r, degree-12 Taylor
+    polynomial for exp(r), 2^k built from its IEEE bits (``bits``: int64 scratch of size >= n).
+    Arguments are clamped to [-700, 700]; accuracy ~2 ulp (tested against math.exp)."""
+    for t in range(n):
+        v = x[t]
+        v = min(max(v, -700.0), 700.0)
+        k = np.floor(v * _LOG2E + 0.5)
+        r = (v - k * _LN2_HI) - k * _LN2_LO
+        p = _C[12]
+        p = p * r + _C[11]
+        p = p * r + _C[10]
+        p = p * r + _C[9]
+        p = p * r + _C[8]
+        p = p * r + _C[7]
+        p = p * r + _C[6]
+        p = p * r + _C[5]
+        p = p * r + _C[4]
+        p = p * r + _C[3]
+        p = p * r + _C[2]
+        p = p * r + _C[1]
+        p = p * r + _C[0]
+        x[t] = p
+        bits[t] = (np.int64(k) + 1023) << 52
+    scale = bits.view(np.float64)
+    for t in range(n):
+        x[t] *= scale[t]
+
+
+@njit(**_JIT)
+def _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits, cut):
+    """For every (component k, row i): the pixel range [jlo, jhi] where the component exceeds
+    the cut (jlo > jhi: none; the range is where the row's chi^2 = A (dx - dx*)^2 + dy^2/Syy
+    is < cut[k]), and exp of the value at jlo and of the ratio to the next pixel, in
+    ex[2 (k ny + i)], ex[2 (k ny + i) + 1]. All loops branch-free (vectorisable)."""
+    for k in range(ncomp):
+        Ak = A[k]
+        Bk = B[k]
+        Ck = C[k]
+        iS = 1.0 / Syy[k]
+        iA = 1.0 / Ak
+        ck = cut[k]
+        for i in range(ny):
+            t = k * ny + i
+            dy = y0 + i * h - c2
+            my = dy * dy * iS
+            hw = math.sqrt(max(ck - my, 0.0) * iA)
+            xc = c1 - Bk * dy * iA
+            flo = max(np.ceil((xc - hw - x0) / h), 0.0)
+            fhi = min(np.floor((xc + hw - x0) / h), nx - 1.0)
+            flo = min(flo, nx - 1.0)
+            fhi = max(fhi, -1.0)
+            if not (my < ck):
+                fhi = -1.0
+            jlo[t] = np.int64(flo)
+            jhi[t] = np.int64(fhi)
+            dx = x0 + flo * h - c1
+            ex[2 * t] = -0.5 * (Ak * dx * dx + 2.0 * Bk * dx * dy + Ck * dy * dy)
+            ex[2 * t + 1] = -0.5 * (Ak * (2.0 * dx * h + h * h) + 2.0 * Bk * h * dy)
+    vexp(ex, bits, 2 * ncomp * ny)
+
+
+@njit(**_JIT)
+def _accumulate_row(buf, lo, hi, v0, r0, q):
+    """buf[lo..hi] += v0 * prod of ratios (r0, r0 q, r0 q^2, ...): the component on one row.
+    Four interleaved chains (pixels j, j+1, j+2, j+3; ratio over 4 pixels r^4 q^(4m+6),
+    updated by q^16) break the multiply latency chain; narrow components (A h^2 > 40, where
+    q^16 could underflow and r0^4 overflow; such ranges span <= 3 pixels) and short ranges use
+    the plain two-multiply recurrence. Indices are unsigned (lo >= 0 always): numba then emits
+    no negative-index wraparound per access (measured 1.6x on this loop)."""
+    n = hi - lo + 1
+    if n < 8 or q < 1e-17:
+        val = v0
+        r = r0
+        for j in range(lo, hi + 1):
+            buf[np.uint64(j)] += val
+            val *= r
+            r *= q
+        return
+    q2 = q * q
+    q4 = q2 * q2
+    q16 = q4 * q4
+    q16 = q16 * q16
+    a = v0
+    b = a * r0
+    c = b * r0 * q
+    d = c * r0 * q2
+    r4 = r0 * r0
+    r4 = r4 * r4
+    Ra = r4 * q4 * q2
+    Rb = Ra * q4
+    Rc = Rb * q4
+    Rd = Rc * q4
+    j = np.uint64(lo)
+    end = np.uint64(hi + 1)
+    one = np.uint64(1)
+    two = np.uint64(2)
+    three = np.uint64(3)
+    four = np.uint64(4)
+    while j + four <= end:
+        buf[j] += a
+        buf[j + one] += b
+        buf[j + two] += c
+        buf[j + three] += d
+        a *= Ra
+        b *= Rb
+        c *= Rc
+        d *= Rd
+        Ra *= q16
+        Rb *= q16
+        Rc *= q16
+        Rd *= q16
+        j += four
+    if j < end:
+        buf[j] += a
+    if j + one < end:
+        buf[j + one] += b
+    if j + two < end:
+        buf[j + two] += c
+
+
+@njit(**_JIT)
+def _workspace(geoms, ncomp):
+    maxnx = 1
+    maxny = 1
+    for s in range(geoms.shape[0]):
+        maxny = max(maxny, int(geoms[s, 0]))
+        maxnx = max(maxnx, int(geoms[s, 1]))
+    m = ncomp * maxny
+    return (np.zeros(maxnx), np.empty(m, np.int64), np.empty(m, np.int64), np.empty(2 * m),
+            np.empty(2 * m, np.int64))

@@ -1,0 +1,62 @@
+"""numba kernels, part 3: the model images and the LM's residuals of one parameter vector
+(exact mode, row kernel of ``mixture``): ``render_flat`` (all stamps' model images into one flat
+array), ``residuals_flat`` (sqrt(w) (d - m)), and ``_render_stamp`` (one stamp)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .mixture import _JIT, CHI2_CUT, _accumulate_row, _prepass, _setup, _workspace
+
+__all__ = ["render_flat", "residuals_flat"]
+
+
+@njit(**_JIT)
+def _render_stamp(c1, c2, out, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q,
+                  jlo, jhi, ex, bits, cut):
+    """out[off + i*nx + j] += model (out must be zeroed by the caller)."""
+    _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits, cut)
+    for i in range(ny):
+        row = out[off + i * nx: off + (i + 1) * nx]
+        for k in range(ncomp):
+            t = k * ny + i
+            if jlo[t] > jhi[t]:
+                continue
+            _accumulate_row(row, jlo[t], jhi[t], norm[k] * ex[2 * t], ex[2 * t + 1], q[k])
+
+
+@njit(**_JIT)
+def render_flat(par, geoms, pk, fk, out):
+    """Model images of all stamps for one parameter vector into the flat ``out`` (overwritten).
+    Returns False (out undefined) for parameters giving no valid Gaussian."""
+    ncomp = pk.size
+    A = np.empty(ncomp)
+    B = np.empty(ncomp)
+    C = np.empty(ncomp)
+    Syy = np.empty(ncomp)
+    norm = np.empty(ncomp)
+    q = np.empty(ncomp)
+    buf, jlo, jhi, ex, bits = _workspace(geoms, ncomp)
+    cut = np.full(ncomp, CHI2_CUT)
+    out[:] = 0.0
+    for s in range(geoms.shape[0]):
+        h = geoms[s, 5]
+        if not _setup(par[2], par[3], par[4], par[5], geoms[s, 6], h, pk, fk, A, B, C, Syy, norm, q):
+            return False
+        _render_stamp(
+            par[0], par[1], out, int(geoms[s, 2]), int(geoms[s, 0]), int(geoms[s, 1]),
+            geoms[s, 3], geoms[s, 4], h, ncomp, A, B, C, Syy, norm, q, jlo, jhi, ex, bits, cut,
+        )
+    return True
+
+
+@njit(**_JIT)
+def residuals_flat(par, data, sqrtw, geoms, pk, fk, model, out):
+    """out[:npix] = sqrt(w) (d - m) for all stamps; ``model`` is scratch of the same size.
+    Returns False for parameters giving no valid Gaussian."""
+    if not render_flat(par, geoms, pk, fk, model):
+        return False
+    for n in range(data.size):
+        out[n] = sqrtw[n] * (data[n] - model[n])
+    return True
