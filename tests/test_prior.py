@@ -316,3 +316,20 @@ def test_log_posterior_unchanged(key):
     assert np.array_equal(np.isfinite(got), np.isfinite(ref)) and not np.isnan(got).any()
     fin = np.isfinite(ref)
     assert np.allclose(got[fin], ref[fin], rtol=1e-13, atol=0)
+
+
+def test_stale_kernel_cache_is_dropped(tmp_path):
+    # numba checks a cached kernel against its own file only; the guard drops every cached
+    # kernel of the folder when any source of it changed
+    from shapecube.gmix._cache import drop_if_stale
+
+    (tmp_path / "a.py").write_text("x = 1\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+    assert drop_if_stale(tmp_path) is False  # nothing cached yet: the sources are recorded
+    (cache / "a.f-1.py311.nbi").write_bytes(b"index")
+    (cache / "a.f-1.py311.1.nbc").write_bytes(b"code")
+    assert drop_if_stale(tmp_path) is False and len(list(cache.glob("*.nb?"))) == 2  # unchanged: kept
+    (tmp_path / "b.py").write_text("y = 2\n")  # a callee's module changed
+    assert drop_if_stale(tmp_path) is True and not list(cache.glob("*.nb?"))
+    assert drop_if_stale(tmp_path) is False

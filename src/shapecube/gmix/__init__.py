@@ -4,9 +4,13 @@ Modules: ``models`` (mixture coefficients, numpy reference images), ``prior`` (t
 the one definition), ``stamps`` (``StampSet``: a fit's stamps packed for the kernels, and the
 Python entry points); the numba kernels by job: ``mixture`` (a mixture on a pixel grid, shared),
 ``likelihood`` (batched log-posteriors, truncation bound), ``render`` (model images, residuals),
-``stretch`` (the numba stretch-move sampler).
+``stretch`` (the numba stretch-move sampler). ``_cache`` keeps numba's on-disk cache in step
+with these sources (numba alone would miss an edit of a callee in another module).
 """
 
+from pathlib import Path as _Path
+
+from ._cache import drop_if_stale as _drop_if_stale
 from .likelihood import logpost_batch
 from .mixture import CHI2_CUT
 from .models import (
@@ -46,3 +50,6 @@ __all__ = [
     "render_flat",
     "residuals_flat",
 ]
+
+# numba compiles or loads a kernel at its first call, never at import: checking here is in time
+_drop_if_stale(_Path(__file__).parent)

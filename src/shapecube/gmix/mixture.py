@@ -26,9 +26,9 @@ kernel's pieces ``_prepass`` and ``_accumulate_row``, and ``_workspace`` (its sc
 * Single-threaded (``nogil``): parallelism is over galaxies.
 * ``_JIT`` (the kernels' numba options): fastmath omits 'nnan'/'ninf', so the NaN checks
   (``not (det > 0)``, the column kernel's NaN return) stay valid; ``cache=True``. numba checks
-  only the source file of a cached function itself, not those of the functions it calls: after
-  editing one kernel module, remove ``gmix/__pycache__`` (the callers in the other modules would
-  otherwise keep their cached machine code).
+  only the source file of a cached function itself, not those of the functions it calls, so
+  ``gmix/__init__`` drops the whole folder's cached kernels whenever any of its sources changed
+  (``gmix/_cache.py``).
 """
 
 from __future__ import annotations
