@@ -24,7 +24,7 @@ from .fitconfig import (
     make_stampset,
     stamp_ok,
 )
-from .gmix import Prior, StampSet
+from .gmix import Prior, StampSet, pixel_coords
 
 __all__ = ["lm_fit", "log_posterior", "start_point"]
 
@@ -50,8 +50,7 @@ def start_point(ss: StampSet, e_start) -> np.ndarray:
         with np.errstate(divide="ignore"):
             var = np.where(w > 0, 1.0 / np.where(w > 0, w, 1.0), 0.0)
         fnoise = area * math.sqrt(float(var.sum()))
-        x = (np.arange(nx) - 0.5 * (nx - 1)) * h
-        y = (np.arange(ny) - 0.5 * (ny - 1)) * h
+        x, y = pixel_coords(nx, h), pixel_coords(ny, h)
         tsum = float(d.sum())
         r2 = x[None, :] ** 2 + y[:, None] ** 2
         t_obs = float((d * r2).sum()) / tsum if tsum > 0 else np.nan

@@ -25,6 +25,8 @@ import math
 
 import numpy as np
 
+from ..schema import pixel_centres
+
 __all__ = [
     "EXP_F",
     "EXP_P",
@@ -94,8 +96,9 @@ def moments_from_e(e1, e2, T):
 
 
 def pixel_coords(n: int, pixel_scale: float) -> np.ndarray:
-    """Sky coordinate (arcsec) of pixel centres 0..n-1 along one axis (true centre at 0)."""
-    return (np.arange(n, dtype=np.float64) - 0.5 * (n - 1)) * pixel_scale
+    """Sky coordinate (arcsec) of pixel centres 0..n-1 along one axis (true centre at 0): the
+    cube's stamp coordinates (``shapecube.schema.pixel_centres``)."""
+    return pixel_centres(n, pixel_scale)
 
 
 def psf_variance(psf_sigma: float, pixel_scale: float, pixel_response: bool = False) -> float:
