@@ -169,21 +169,52 @@ def _splitmix(x):
     return z ^ (z >> np.uint64(31))
 
 
-def test_bootstrap_kernel_matches_reference():
-    rng = np.random.default_rng(0)
-    counts = np.array([3, 5, 1, 7])
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    vw = rng.random((counts.sum(), 4))
-    out = cal_mod.bootstrap_bin_means(vw, starts, counts, 3, 42)
-    for b in range(3):
+def _poisson1_reference(z):
+    """Poisson(1) inverse CDF of the 64-bit uniform z / 2^64, in exact integers."""
+    from math import exp, factorial
+
+    k, cdf = 0, exp(-1.0)
+    while k < 20 and int(z) >= min(int(cdf * 2.0**64), 2**64 - 1):
+        k += 1
+        cdf += exp(-1.0) / factorial(k)
+    return k
+
+
+def test_replicate_weights_match_reference_and_are_poisson():
+    from shapecube.calibrate_core import replicate_weights
+
+    ids = np.array([0, 1, 7, 12345, 2**40 + 3])
+    got = replicate_weights(ids, 4, 42)
+    for b in range(4):
         with np.errstate(over="ignore"):
             base = _splitmix(np.uint64(42) * np.uint64(1000003) + np.uint64(b))
-        for j, (s0, n) in enumerate(zip(starts, counts)):
+        for j, i in enumerate(ids):
             with np.errstate(over="ignore"):
-                picks = [s0 + int(float(_splitmix(base + np.uint64(s0 + r)) >> np.uint64(11)) * 2.0**-53 * n)
-                         for r in range(n)]
-            acc = vw[picks].sum(0)
-            np.testing.assert_allclose(out[b, j], acc[2:] / acc[:2], rtol=1e-13)
+                assert got[j, b] == _poisson1_reference(_splitmix(base + np.uint64(i)))
+    many = replicate_weights(np.arange(200_000), 5, 0).astype(float)
+    assert abs(many.mean() - 1) < 0.01 and abs(many.var() - 1) < 0.02
+    np.testing.assert_allclose(np.bincount(many.astype(int).ravel())[:4] / many.size,
+                               [np.exp(-1), np.exp(-1), np.exp(-1) / 2, np.exp(-1) / 6], atol=3e-3)
+
+
+def test_bootstrap_group_sums_are_weighted_sums_and_chunk_independent():
+    from shapecube.calibrate_core import bootstrap_group_sums, replicate_weights
+
+    rng = np.random.default_rng(0)
+    n, q, groups = 500, 3, 7
+    lab = rng.integers(-1, groups, n)  # -1: left out
+    ids = rng.permutation(10 * n)[:n]
+    vals = rng.random((n, q))
+    out = bootstrap_group_sums(lab, ids, vals, groups, 6, 9)
+    p = replicate_weights(ids, 6, 9).astype(float)  # (n, B)
+    for g in range(groups):
+        sel = lab == g
+        np.testing.assert_allclose(out[:, 0, g], p[sel].sum(0), rtol=1e-13)
+        np.testing.assert_allclose(out[:, 1:, g], p[sel].T @ vals[sel], rtol=1e-12)
+    # any split of the entries into chunks adds up to the same sums
+    parts = sum(bootstrap_group_sums(lab[s], ids[s], vals[s], groups, 6, 9)
+                for s in (slice(0, 123), slice(123, 400), slice(400, None)))
+    np.testing.assert_allclose(parts, out, rtol=1e-12)
 
 
 def test_wls_line_matches_polyfit():

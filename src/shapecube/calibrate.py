@@ -23,14 +23,15 @@ How the calibration is computed (decisions, all visible in the result's ``attrs`
   precision calibration's ``delta_e`` mapped onto the galaxies (``weights="robust"``).
   e^true is the intrinsic ellipticity, so e^D - e^true is shape-noise free: (1+m) g + c + eta.
 * Bootstrap. sigma_g is the standard deviation (ddof=1) of g_obs over ``n_bootstrap``
-  resamplings, with replacement, of the entries of each shear bin (:func:`bootstrap_bin_means`,
-  a numba kernel over the bin-sorted entries: each replicate of a bin draws as many entries as
-  the bin holds, uniformly among them, and sums w and w*y of all methods at once; the same
-  resampling serves every method). The uniforms come from a counter-based generator
-  (splitmix64 of seed, replicate and entry position), so the same seed gives the same numbers
-  whatever the chunking of the input or the order of evaluation. (A numpy version, one
-  ``bincount`` of resampling counts and a segmented ``np.add.reduceat`` per replicate, took
-  ~10 s for 2^20 galaxies; the kernel does the same work in about a second.)
+  Poisson bootstrap replicates: in replicate b every entry counts P times, P ~ Poisson(1) (the
+  large-sample limit of resampling a bin with replacement), so the replicate's g_obs of a bin
+  is sum(P w y)/sum(P w); the same weights serve every method. P comes from a counter-based
+  generator, the Poisson(1) inverse CDF of splitmix64(splitmix64(seed * 1000003 + b) + entry)
+  with entry = 2 * galaxy + component - 1 (:func:`calibrate_core.replicate_weights`), so each
+  chunk of galaxies draws its own weights and a seed gives the same numbers whatever the
+  chunking of the input. (Until shapecube 0.1.0+880e7c0 each replicate drew, per bin, as many
+  entries as the bin holds, uniformly among them: a multinomial resampling that needs the whole
+  bin at once; the two give statistically the same sigma_g, benchmarks/RESULTS.md#calibration.)
 * Fit. Weighted least squares of g_obs = (1+m) g_true + c over the shear bins with weights
   1/sigma_g^2 (bins with sigma_g = 0 or non-finite are dropped); m_err, c_err are the square
   roots of the diagonal of the inverse normal matrix (not rescaled by the reduced chi^2).
@@ -50,18 +51,46 @@ How the calibration is computed (decisions, all visible in the result's ``attrs`
   shear bins with fewer than 2 usable entries are dropped from the fit; a cube
   with fewer galaxies in the grid than n_cells x n_shear_bins is refused (CubeError).
 
-Speed: the whole precision calibration of 2^20 galaxies x 4 methods x 50 bootstraps is a
-handful of full-length numpy passes per replicate (see ``benchmarks/bench_calibrate.py``).
+How it runs: the truth (``mag``, ``size``, ``g_true``) is loaded for the grid's percentile edges
+and the shear bins' ranks, global order statistics; everything else is one pass over the cube,
+chunk by chunk (``CHUNK_GALAXIES``): per entry the terms of ``calibrate_core.TERMS`` summed per
+(magnitude bin, size bin, shear bin, method) by ``Dataset.groupby`` with ``BinGrouper``s on
+``mag`` and ``size`` (:func:`bin_grouper`) and the shear-bin labels (flox underneath), and the
+bootstrap's per-replicate sums by the same groupers through a flox ``Aggregation`` (a numba kernel
+that draws the replicate weights as it sums). The small per-bin tables then go to
+``calibrate_core.estimate`` (sigma_g, the fit, delta_e). See ``benchmarks/bench_calibrate.py``.
 """
 
 from __future__ import annotations
 
+import functools
+import uuid
 import warnings
 
+import dask
+import dask.array as da
 import numpy as np
+import pandas as pd
 import xarray as xr
+from flox import Aggregation
+from flox.xarray import xarray_reduce
+from xarray.groupers import BinGrouper, UniqueGrouper
 
-from .calibrate_core import _bin_index, bootstrap_bin_means, calibrate_arrays, cell_index, wls_line  # noqa: F401
+from .calibrate_core import (  # noqa: F401
+    CHUNK_GALAXIES,
+    TERMS,
+    _bin_index,
+    bootstrap_columns,
+    bootstrap_group_sums,
+    calibrate_arrays,
+    cell_index,
+    check_settings,
+    closed_edges,
+    entry_terms,
+    estimate,
+    shear_bins,
+    wls_line,
+)
 from .completeness import PARTIAL_ATTR, finished_only
 from .errors import ConfigError, CubeError
 from .schema import SIGMA_SN
@@ -74,7 +103,7 @@ __all__ = [
     "COARSE_ACCURACY_EDGES",
     "grid_shape",
     "SIGMA_SN",
-    "bootstrap_bin_means",
+    "bin_grouper",
     "calibrate",
     "calibrate_arrays",
     "cell_index",
@@ -148,11 +177,103 @@ def _require(ds: xr.Dataset, names):
         )
 
 
-def _good_mask(sub: xr.Dataset, err_name: str) -> np.ndarray:
+def _good_mask(sub: xr.Dataset, err_name: str) -> xr.DataArray:
+    """(galaxy, method) usable galaxies: finite e and error, ``fit_flags == 0``; lazy."""
     good = np.isfinite(sub["e"]).all("component") & np.isfinite(sub[err_name])
     if "fit_flags" in sub:
         good = good & (sub["fit_flags"] == 0)
-    return good.transpose("galaxy", "method").values
+    return good.transpose("galaxy", "method")
+
+
+def bin_grouper(edges) -> BinGrouper:
+    """The xarray grouper of the bins of ``edges``: [lo, hi) with the last one closed, the
+    convention of :func:`cell_index` (both bin on ``calibrate_core.closed_edges``); used by the
+    calibration and by ``shapecube.neff``."""
+    return BinGrouper(bins=closed_edges(edges), right=False)
+
+
+def _flox_bootstrap_chunk(group_idx, array, *, size, n_bootstrap, seed, **_):
+    """flox chunk function of the bootstrap sums: ``array`` (n_bootstrap, 1 + 2k, N) is the
+    bootstrap input (:func:`bootstrap_columns`) broadcast along the replicate axis (a view, not a
+    copy: the kernel reads its first row, and draws replicate b's weights itself)."""
+    if array.shape[0] != n_bootstrap:
+        raise ValueError(f"the replicate axis must be one chunk of {n_bootstrap}, got {array.shape[0]}")
+    cols = array[0]
+    return bootstrap_group_sums(np.asarray(group_idx, dtype=np.int64), cols[0].astype(np.int64), cols[1:].T,
+                                int(size), int(n_bootstrap), int(seed))
+
+
+def _bootstrap_aggregation(n_bootstrap: int, seed: int) -> Aggregation:
+    """A flox Aggregation: per group and replicate, sum(P) and sum(P x) of the bootstrap input,
+    with P the counter-based Poisson(1) replicate weights; chunks combine by summing."""
+    chunk = functools.partial(_flox_bootstrap_chunk, n_bootstrap=int(n_bootstrap), seed=int(seed))
+    return Aggregation("shapecube_bootstrap_sums", numpy=chunk, chunk=chunk, combine="sum", fill_value=0.0,
+                       final_fill_value=0.0, dtypes=np.float64, final_dtype=np.float64)
+
+
+def _terms_block(g_true, e_true, e, err, good, counts=None, *, sigma_sn):
+    return entry_terms(g_true, e_true, e, err, good, counts, sigma_sn)
+
+
+def _boot_block(e, e_true, err, good, galaxy, counts=None, *, sigma_sn):
+    return bootstrap_columns(e, e_true, err, good, counts, galaxy, sigma_sn)
+
+
+def binned_sums(sub: xr.Dataset, err_name: str, mag_edges, size_edges, shear_bin, n_shear_bins: int = 20,
+                n_bootstrap: int = 50, seed: int = 0, sigma_sn: float = SIGMA_SN, counts=None,
+                chunk: int = CHUNK_GALAXIES):
+    """The calibration's binned reductions, lazily: ``(sums, boot)`` as dask-backed DataArrays.
+
+    sub: the cube's ``mag``, ``size``, ``g_true``, ``e_true``, ``e``, ``err_name`` (and
+    ``fit_flags``), numpy- or dask-backed, (re)chunked to ``chunk`` galaxies, so that the sums
+    are the same, bit for bit, whatever the input's chunking. shear_bin: (galaxy, component) numpy
+    labels (:func:`calibrate_core.shear_bins`). sums: :data:`TERMS` summed per (mag_bins,
+    size_bins, shear_bin, method, term), by ``groupby`` with :func:`bin_grouper` on ``mag`` and
+    ``size``; boot: (replicate, mag, size, shear_bin, column) the bootstrap sums (sum P, then
+    sum P w and sum P w y per method) by the same groupers through flox. Nothing is computed.
+    """
+    token = uuid.uuid4().hex  # names the in-memory arrays' chunks, instead of hashing their data
+    sub = sub.chunk({"galaxy": int(chunk), "method": -1, "component": -1}, token=token)
+    n, k = sub.sizes["galaxy"], sub.sizes["method"]
+    gchunks = sub.chunks["galaxy"]
+    # the group variables, dask-backed like the data (xarray then factorizes them lazily, chunk
+    # by chunk, instead of listing every group's members), without index coordinates
+    groups = {
+        "mag": xr.DataArray(sub["mag"].data.astype(float), dims="galaxy", name="mag"),
+        "size": xr.DataArray(sub["size"].data.astype(float), dims="galaxy", name="size"),
+        "shear_bin": xr.DataArray(da.from_array(np.asarray(shear_bin), chunks=(gchunks, 2), name=f"sb-{token}"),
+                                  dims=("galaxy", "component"), name="shear_bin"),
+    }
+    good = _good_mask(sub, err_name).data
+    g = sub["g_true"].transpose("galaxy", "component").data
+    et = sub["e_true"].transpose("galaxy", "component").data
+    e = sub["e"].transpose("galaxy", "method", "component").data
+    err = sub[err_name].transpose("galaxy", "method").data
+    extra = [] if counts is None else [da.from_array(np.asarray(counts, dtype=float), chunks=(gchunks,),
+                                                     name=f"counts-{token}"), "g"]
+    meta = np.empty((0, 0, 0), dtype=float)
+    terms = da.blockwise(_terms_block, "tkgc", g, "gc", et, "gc", e, "gkc", err, "gk", good, "gk", *extra,
+                         new_axes={"t": len(TERMS)}, dtype=float, concatenate=True, sigma_sn=float(sigma_sn),
+                         meta=np.empty((0, 0, 0, 0), dtype=float))
+    pos = da.arange(n, chunks=(gchunks,))
+    bcols = da.blockwise(_boot_block, "qgc", e, "gkc", et, "gc", err, "gk", good, "gk", pos, "g", *extra,
+                         new_axes={"q": 1 + 2 * k}, dtype=float, concatenate=True, sigma_sn=float(sigma_sn),
+                         meta=meta)
+    groupers = {"mag": bin_grouper(mag_edges), "size": bin_grouper(size_edges),
+                "shear_bin": UniqueGrouper(labels=np.arange(int(n_shear_bins)))}
+    cube = xr.Dataset({"terms": (("term", "method", "galaxy", "component"), terms)},
+                      coords={"term": list(TERMS), **groups})
+    sums = cube.groupby(**groupers).sum(skipna=False, min_count=0, fill_value=0.0)
+    sums = sums["terms"]
+    sums = sums.transpose("mag_bins", "size_bins", "shear_bin", "method", "term")
+    codes = [groupers[name].factorize(groups[name]).codes.rename(name) for name in groupers]
+    rep = xr.DataArray(bcols, dims=("column", "galaxy", "component")).expand_dims(replicate=int(n_bootstrap))
+    boot = xarray_reduce(rep, *codes, func=_bootstrap_aggregation(n_bootstrap, seed),
+                         expected_groups=tuple(pd.RangeIndex(len(e) - 1) for e in (mag_edges, size_edges))
+                         + (pd.RangeIndex(int(n_shear_bins)),),
+                         isbin=False, dim=("galaxy", "component"))
+    boot = boot.transpose("replicate", "mag", "size", "shear_bin", "column")
+    return sums, boot
 
 
 def _bin_coords(mag_edges, size_edges, methods):
@@ -201,7 +322,8 @@ def calibrate(
 
     ds: the cube; reads only ``mag``, ``size`` (galaxy), ``g_true``, ``e_true`` (galaxy,
     component), ``e`` (galaxy, method, component), ``e_err`` or ``delta_e`` (galaxy, method) and
-    ``fit_flags`` if present; these are loaded (a few 1-D/2-D arrays), stamps never are.
+    ``fit_flags`` if present: the truth (mag, size, g_true) is loaded, the rest read chunk by
+    chunk in one pass (:func:`binned_sums`); stamps never are.
     grid: ``"precision"`` (30 x 12) or ``"accuracy"`` (4 x 6). weights: ``"fitter"`` (Delta_e =
     ``e_err``) or ``"robust"`` (Delta_e = ``delta_e``, see :func:`with_delta_e`).
     edges: optional ``(mag_edges, size_edges)`` (mag, arcsec) replacing the grid's edges.
@@ -224,18 +346,27 @@ def calibrate(
     if methods is None:
         methods = [str(v) for v in ds["method"].values]
     methods = list(methods)
+    check_settings(residuals, n_bootstrap, n_shear_bins)
     names = ["mag", "size", "g_true", "e_true", "e", err_name]
     if "fit_flags" in ds:
         names.append("fit_flags")
-    sub = ds[names].sel({"method": methods}).sel(component=[1, 2]).compute()
+    sub = ds[names]
+    if [str(v) for v in sub["method"].values] != methods:
+        sub = sub.sel({"method": methods})
+    if list(sub["component"].values) != [1, 2]:
+        sub = sub.sel(component=[1, 2])
+    # the truth pass: grid edges and shear-bin ranks are order statistics of all galaxies
+    truth = sub[["mag", "size", "g_true"]].compute()
+    sub = sub.assign(truth)
 
-    mag = sub["mag"].values.astype(float)
-    size = sub["size"].values.astype(float)
+    mag = truth["mag"].values.astype(float)
+    size = truth["size"].values.astype(float)
     grid_note = ""
     if edges is None:
         n_mag, n_size = (30, 12) if grid == "precision" else (4, 6)
         mag_edges, size_edges = grid_edges(grid, mag, size, n_mag, n_size)
-        n_in = int((cell_index(mag, size, mag_edges, size_edges) >= 0).sum())
+        cell = cell_index(mag, size, mag_edges, size_edges)
+        n_in = int((cell >= 0).sum())
         if n_in < n_mag * n_size * int(n_shear_bins):  # a grid this cube can fill, as `shapecube report` picks
             if grid == "precision":
                 mag_edges, size_edges = grid_edges("precision", mag, size, *grid_shape(n_in))
@@ -244,14 +375,15 @@ def calibrate(
             grid_note = (f"{n_in} galaxies are too few for the {grid} grid's {n_mag} x {n_size} cells; using "
                          f"{len(mag_edges) - 1} x {len(size_edges) - 1} (pass edges= to choose another)")
             warnings.warn(grid_note, stacklevel=2)
+            cell = cell_index(mag, size, mag_edges, size_edges)
     else:
         mag_edges, size_edges = (np.asarray(a, dtype=float) for a in edges)
         if mag_edges.ndim != 1 or size_edges.ndim != 1 or len(mag_edges) < 2 or len(size_edges) < 2 \
                 or np.any(np.diff(mag_edges) <= 0) or np.any(np.diff(size_edges) <= 0):
             raise ConfigError("edges must be two increasing 1-D arrays (mag_edges, size_edges)")
+        cell = cell_index(mag, size, mag_edges, size_edges)
     n_mag, n_size = len(mag_edges) - 1, len(size_edges) - 1
     n_cells = n_mag * n_size
-    cell = cell_index(mag, size, mag_edges, size_edges)
     n_inside = int((cell >= 0).sum())
     minimum = n_cells * int(n_shear_bins)
     if n_inside < minimum:
@@ -261,22 +393,14 @@ def calibrate(
             f"edges=shapecube.calibrate.grid_edges({grid!r}, mag, size, n_mag, n_size) (`shapecube report` "
             "picks one with >= 200 galaxies per cell), or simulate more galaxies"
         )
-    good = _good_mask(sub, err_name)
-    out = calibrate_arrays(
-        cell,
-        sub["g_true"].transpose("galaxy", "component").values.astype(float),
-        sub["e_true"].transpose("galaxy", "component").values.astype(float),
-        sub["e"].transpose("galaxy", "method", "component").values.astype(float),
-        sub[err_name].transpose("galaxy", "method").values.astype(float),
-        good,
-        n_cells,
-        sigma_sn=sigma_sn,
-        n_bootstrap=n_bootstrap,
-        n_shear_bins=n_shear_bins,
-        seed=seed,
-        residuals=residuals,
-        counts=counts,
-    )
+    g_true = truth["g_true"].transpose("galaxy", "component").values.astype(float)
+    sb = shear_bins(cell, g_true, n_cells, int(n_shear_bins))
+    sums, boot = binned_sums(sub, err_name, mag_edges, size_edges, sb, n_shear_bins=int(n_shear_bins),
+                             n_bootstrap=int(n_bootstrap), seed=int(seed), sigma_sn=sigma_sn, counts=counts)
+    sums, boot = dask.compute(sums.data, boot.data)  # the one pass over the cube
+    nsb, k = int(n_shear_bins), len(methods)
+    out = estimate(sums.reshape(n_cells, nsb, k, len(TERMS)), boot.reshape(int(n_bootstrap), n_cells, nsb, -1),
+                   np.bincount(cell[cell >= 0], minlength=n_cells), nsb, residuals)
     data_vars = {}
     for key, (units, long_name, anc) in _CAL_ATTRS.items():
         attrs = {"units": units, "long_name": long_name}

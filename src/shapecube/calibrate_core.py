@@ -1,25 +1,77 @@
-"""The calibration kernels (pure numpy / numba, no xarray): binning, the weighted
-least-squares line, the counter-based bootstrap of shear-bin means and ``calibrate_arrays``,
-the whole estimator on arrays. The method is described in ``shapecube.calibrate`` and
-docs/decisions.md#calibration; the xarray layer is ``shapecube.calibrate``."""
+"""The calibration kernels (pure numpy / numba, no xarray), as the named steps of the estimator.
+
+The method is described in ``shapecube.calibrate`` and docs/decisions.md#calibration; the xarray
+layer there runs the same steps, with the binned sums done by xarray's ``groupby`` (flox) chunk
+by chunk. :func:`calibrate_arrays` runs them on numpy arrays:
+
+1. :func:`shear_bins` (the truth only): every galaxy enters twice, (g_1, e_1) and (g_2, e_2);
+   the entries of each cell are ranked by true shear and split into equal-count bins;
+2. :func:`entry_terms`: per entry and method the terms to be summed per shear bin
+   (:data:`TERMS`: counts, w, w^2, w g, w y, ..., y = e - e_true), and
+   :func:`bootstrap_columns`, the bootstrap's input;
+3. :func:`bin_sums` and :func:`bootstrap_sums`: those summed per (cell, shear bin), the latter
+   once per bootstrap replicate with counter-based Poisson replicate weights
+   (:func:`bootstrap_group_sums`);
+4. :func:`estimate`: from the small per-bin tables, :func:`shear_bin_means`,
+   :func:`bootstrap_sigma`, :func:`fit_cells` (weighted least squares for m and c) and
+   :func:`robust_errors` (delta_e, delta_e_direct).
+"""
 
 from __future__ import annotations
 
+from math import exp, factorial
+
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from .errors import ConfigError
 from .schema import SIGMA_SN
 
-__all__ = ["bootstrap_bin_means", "calibrate_arrays", "cell_index", "wls_line"]
+__all__ = [
+    "CHUNK_GALAXIES",
+    "TERMS",
+    "bin_sums",
+    "bootstrap_group_sums",
+    "bootstrap_sigma",
+    "bootstrap_sums",
+    "calibrate_arrays",
+    "cell_index",
+    "check_settings",
+    "closed_edges",
+    "bootstrap_columns",
+    "entry_terms",
+    "estimate",
+    "fit_cells",
+    "replicate_weights",
+    "robust_errors",
+    "shear_bin_means",
+    "shear_bins",
+    "wls_line",
+]
+
+#: galaxies per chunk of the binned reductions (numpy blocks here, dask chunks in the xarray layer)
+CHUNK_GALAXIES = 65536
+
+
+# ------------------------------------------------------------------------------------------
+# binning: bins [lo, hi), the last one closed
+# ------------------------------------------------------------------------------------------
+def closed_edges(edges) -> np.ndarray:
+    """``edges`` with the last one moved up by one ulp (``np.nextafter``): half-open bins
+    [lo, hi) on these edges are the bins of ``edges`` with the last one closed, since no float
+    lies between the last edge and its successor. The one binning convention of the package:
+    :func:`_bin_index` here and the ``BinGrouper`` of ``shapecube.calibrate.bin_grouper``
+    (calibration and N_eff) both bin on these edges. (An infinite last edge stays open.)"""
+    out = np.array(edges, dtype=float)
+    out[-1] = np.nextafter(out[-1], np.inf)
+    return out
 
 
 def _bin_index(x, edges):
     """Index of the bin of ``edges`` holding each ``x`` (last bin closed); -1 outside / NaN."""
     x = np.asarray(x, dtype=float)
-    i = np.searchsorted(edges, x, side="right") - 1
-    i[x == edges[-1]] = len(edges) - 2
-    i[~((x >= edges[0]) & (x <= edges[-1]))] = -1
+    i = np.searchsorted(closed_edges(edges), x, side="right") - 1
+    i[i >= len(edges) - 1] = -1  # beyond the last edge, or NaN (sorted last)
     return i
 
 
@@ -55,17 +107,15 @@ def wls_line(x, y, sigma, axis=-1):
         return slope, intercept, s / det, sxx / det, -sx / det
 
 
-def _segment_sum(values, starts):
-    """Sums of ``values`` (n, k) over the contiguous, non-empty segments beginning at ``starts``."""
-    return np.add.reduceat(values, starts, axis=0)
-
-
+# ------------------------------------------------------------------------------------------
+# counter-based bootstrap replicate weights
+# ------------------------------------------------------------------------------------------
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
 _MIX2 = np.uint64(0x94D049BB133111EB)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _splitmix64(x):
     z = x + _GOLDEN
     z = (z ^ (z >> np.uint64(30))) * _MIX1
@@ -73,38 +123,322 @@ def _splitmix64(x):
     return z ^ (z >> np.uint64(31))
 
 
-@njit(cache=True, parallel=True)
-def bootstrap_bin_means(vw, bin_start, bin_count, n_bootstrap, seed):
-    """Bootstrap weighted means of contiguous bins (numba kernel).
+#: Poisson(1) inverse CDF on a 64-bit uniform z: the weight is the number of thresholds
+#: floor(P(X <= j) 2^64), j = 0, 1, ..., that z reaches (P(X > 19) < 2^-64).
+_POISSON_T = np.array([min(int(sum(exp(-1.0) / factorial(i) for i in range(j + 1)) * 2.0**64), 2**64 - 1)
+                       for j in range(20)], dtype=np.uint64)
+# the same by the top 16 bits of z, 255 where a threshold falls inside that 2^48-wide slice
+_lo16 = np.arange(65536, dtype=np.uint64) << np.uint64(48)
+_POISSON_TOP = np.where(np.searchsorted(_POISSON_T, _lo16, side="right")
+                        == np.searchsorted(_POISSON_T, _lo16 | np.uint64(2**48 - 1), side="right"),
+                        np.searchsorted(_POISSON_T, _lo16, side="right"), 255).astype(np.uint8)
+del _lo16
 
-    vw: (n_entries, 2k) with the weights w of k methods in columns [0, k) and w*y in [k, 2k);
-    bin_start, bin_count: the bins as contiguous runs of entries. Replicate b of bin j resamples
-    its ``bin_count[j]`` entries with replacement; draw r of it picks entry
-    ``start + floor(u * count)`` with u = splitmix64(splitmix64(seed + b) + start + r) / 2^64:
-    a counter-based stream, so every draw is fixed by (seed, replicate, entry position) alone.
-    Returns (n_bootstrap, n_bins, k): sum(w y)/sum(w) of each replicate (NaN where sum(w) = 0).
-    """
-    n_bins = bin_start.size
-    k = vw.shape[1] // 2
-    out = np.empty((n_bootstrap, n_bins, k))
-    scale = 1.0 / 9007199254740992.0  # 2^-53
+
+@njit(cache=True, nogil=True)
+def _poisson1(z):
+    p = _POISSON_TOP[z >> np.uint64(48)]
+    if p == 255:
+        p = 0
+        while p < 20 and z >= _POISSON_T[p]:
+            p += 1
+    return p
+
+
+@njit(cache=True, nogil=True)
+def _replicate_bases(n_bootstrap, seed):
     bases = np.empty(n_bootstrap, dtype=np.uint64)
     for b in range(n_bootstrap):
         bases[b] = _splitmix64(np.uint64(seed) * np.uint64(1000003) + np.uint64(b))
-    for j in prange(n_bins):  # bins are independent: parallel, and still deterministic
-        s0 = bin_start[j]
-        n = bin_count[j]
-        acc = np.empty(2 * k)
+    return bases
+
+
+@njit(cache=True, nogil=True)
+def replicate_weights(entry_ids, n_bootstrap, seed):
+    """Poisson(1) bootstrap weight of each entry in each replicate, (n, n_bootstrap) uint8.
+
+    Counter-based: the weight of entry ``i`` (``2 * galaxy + component - 1``) in replicate
+    ``b`` is the Poisson(1) inverse CDF of z = splitmix64(splitmix64(seed * 1000003 + b) + i),
+    a function of (seed, replicate, entry) alone, so any chunk of galaxies draws its own weights
+    independently and the same seed gives the same weights whatever the chunking."""
+    bases = _replicate_bases(n_bootstrap, seed)
+    out = np.empty((entry_ids.size, n_bootstrap), dtype=np.uint8)
+    for i in range(entry_ids.size):
         for b in range(n_bootstrap):
-            acc[:] = 0.0
-            for r in range(n):
-                z = _splitmix64(bases[b] + np.uint64(s0 + r))
-                u = np.float64(z >> np.uint64(11)) * scale
-                p = s0 + np.int64(u * n)
-                for q in range(2 * k):
-                    acc[q] += vw[p, q]
-            for q in range(k):
-                out[b, j, q] = acc[k + q] / acc[q] if acc[q] > 0 else np.nan
+            out[i, b] = _poisson1(_splitmix64(bases[b] + np.uint64(entry_ids[i])))
+    return out
+
+
+@njit(cache=True, nogil=True)
+def bootstrap_group_sums(group_idx, entry_ids, values, n_groups, n_bootstrap, seed):
+    """Per group and replicate, the sums of the replicate weights and of weight * values.
+
+    group_idx: (N,) group of each entry (outside [0, n_groups): left out); entry_ids: (N,) its
+    counter (:func:`replicate_weights`); values: (N, Q). Returns (n_bootstrap, 1 + Q, n_groups):
+    row 0 the sum of the weights P (the replicate's number of entries), rows 1.. sum(P values).
+    The same as ``replicate_weights`` multiplied and summed per group, without the
+    (N, n_bootstrap, Q) product: the entries are sorted by group and each group's replicates
+    accumulated in cache. Chunks of entries give partial sums that add up (flox's combine).
+    """
+    n, q_cols = values.shape
+    start = np.zeros(n_groups + 1, dtype=np.int64)
+    for i in range(n):
+        g = group_idx[i]
+        if g >= 0 and g < n_groups:
+            start[g + 1] += 1
+    for g in range(n_groups):
+        start[g + 1] += start[g]
+    fill = start[:-1].copy()
+    vals = np.empty((start[n_groups], q_cols))
+    ids = np.empty(start[n_groups], dtype=np.uint64)
+    for i in range(n):
+        g = group_idx[i]
+        if g >= 0 and g < n_groups:
+            j = fill[g]
+            fill[g] += 1
+            ids[j] = np.uint64(entry_ids[i])
+            for q in range(q_cols):
+                vals[j, q] = values[i, q]
+    bases = _replicate_bases(n_bootstrap, seed)
+    out = np.zeros((n_bootstrap, q_cols + 1, n_groups))
+    acc = np.empty((n_bootstrap, q_cols + 1))
+    for g in range(n_groups):
+        acc[:] = 0.0
+        for j in range(start[g], start[g + 1]):
+            idj = ids[j]
+            for b in range(n_bootstrap):
+                p = np.float64(_poisson1(_splitmix64(bases[b] + idj)))
+                acc[b, 0] += p
+                for q in range(q_cols):
+                    acc[b, q + 1] += p * vals[j, q]
+        for b in range(n_bootstrap):
+            for q in range(q_cols + 1):
+                out[b, q, g] = acc[b, q]
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# the steps
+# ------------------------------------------------------------------------------------------
+def check_settings(residuals: str, n_bootstrap: int, n_shear_bins: int) -> None:
+    if residuals not in ("calibrated", "observed"):
+        raise ConfigError(f"residuals must be 'calibrated' or 'observed', not {residuals!r}")
+    if n_bootstrap < 2:
+        raise ConfigError(f"n_bootstrap must be at least 2, not {n_bootstrap}")
+    if n_shear_bins < 3:
+        raise ConfigError(f"n_shear_bins must be at least 3, not {n_shear_bins}")
+
+
+def _stable_argsort(x):
+    """``np.argsort(x, kind="stable")``, by the faster (SIMD) unstable sort and then the runs of
+    equal values (NaN included) put back in index order."""
+    o = np.argsort(x, kind="quicksort")
+    xs = x[o]
+    same = (xs[1:] == xs[:-1]) | (np.isnan(xs[1:]) & np.isnan(xs[:-1]))
+    if same.any():
+        run = np.concatenate([[0], np.cumsum(~same)])
+        o = o[np.lexsort((o, run))]
+    return o
+
+
+def shear_bins(cell, g_true, n_cells: int, n_shear_bins: int) -> np.ndarray:
+    """Step 1: (n, 2) shear bin of each entry in its cell (-1 outside the grid).
+
+    Entry (j, alpha) is galaxy j's (g_alpha, e_alpha). In each cell the entries are ranked by
+    true shear (ties in entry order: a stable sort) and rank r of N goes to bin
+    floor(r n_shear_bins / N): equal-count bins fixed by the truth alone. A global sort of the
+    truth (16 bytes an entry), the one step that needs every galaxy of a cell at once.
+    """
+    cell = np.asarray(cell, dtype=np.int64)
+    n = cell.size
+    rows = np.flatnonzero(np.repeat(cell >= 0, 2))
+    g_all = np.asarray(g_true, dtype=float).reshape(-1)[rows]
+    # sort by (cell, g): a stable sort on g, then a stable (radix) sort on the small cell ids
+    o1 = _stable_argsort(g_all)
+    ecell_unsorted = cell[rows >> 1].astype(np.int16 if n_cells < 2**15 else np.int64)
+    order = o1[np.argsort(ecell_unsorted[o1], kind="stable")]
+    ecell = ecell_unsorted[order].astype(np.int64)
+    cell_count = np.bincount(ecell, minlength=n_cells)
+    cell_start = np.concatenate([[0], np.cumsum(cell_count)[:-1]])
+    rank = np.arange(rows.size) - cell_start[ecell]
+    out = np.full(2 * n, -1, dtype=np.int32)
+    out[rows[order]] = rank * int(n_shear_bins) // cell_count[ecell]
+    return out.reshape(n, 2)
+
+
+#: the per-entry terms summed per (cell, shear bin, method), with w the weight (0 for an
+#: unusable galaxy), c the frequency weight, y = e - e_true, g the true shear: n_good (usable
+#: entries), n_drawn (c of usable entries), w, w^2, w g, w y, and for delta_e_direct, with
+#: u = y - g (usable entries only), w^2 u, w^2 u^2, w^2 g, w^2 g u, w^2 g^2.
+TERMS = ("n_good", "n_drawn", "w", "w2", "wg", "wy", "w2u", "w2uu", "w2g", "w2gu", "w2gg")
+
+
+@njit(cache=True, nogil=True)
+def _entry_terms_kernel(g_true, e_true, e, err, good, c, sigma_sn2, out):
+    n, k = err.shape
+    for m in range(k):
+        for i in range(n):
+            ok = good[i, m] and c[i] > 0
+            w = 1.0 / (err[i, m] * err[i, m] + sigma_sn2) * c[i] if ok else 0.0
+            w2 = w * w
+            for a in range(2):
+                g = g_true[i, a]
+                y = e[i, m, a] - e_true[i, a] if ok else 0.0
+                u = y - g if ok else 0.0
+                gu = g if ok else 0.0
+                w2u = w2 * u
+                w2g = w2 * gu
+                out[0, m, i, a] = 1.0 if ok else 0.0
+                out[1, m, i, a] = c[i] if ok else 0.0
+                out[2, m, i, a] = w
+                out[3, m, i, a] = w2
+                out[4, m, i, a] = w * g
+                out[5, m, i, a] = w * y
+                out[6, m, i, a] = w2u
+                out[7, m, i, a] = w2u * u
+                out[8, m, i, a] = w2g
+                out[9, m, i, a] = w2g * u
+                out[10, m, i, a] = w2g * gu
+
+
+def entry_terms(g_true, e_true, e, err, good, counts=None, sigma_sn: float = SIGMA_SN):
+    """Step 2, galaxy by galaxy (any chunk of galaxies alone): the :data:`TERMS` of each entry.
+
+    g_true, e_true: (n, 2); e: (n, k, 2); err, good: (n, k); counts: (n,) frequency weights or
+    None. Returns (len(TERMS), k, n, 2), entries last (as flox sums them, no transposition).
+    """
+    n, k = np.shape(err)
+    c = np.ones(n) if counts is None else np.asarray(counts, dtype=float)
+    out = np.empty((len(TERMS), k, n, 2))
+    _entry_terms_kernel(np.asarray(g_true, dtype=float), np.asarray(e_true, dtype=float),
+                        np.asarray(e, dtype=float), np.asarray(err, dtype=float), np.asarray(good, dtype=bool),
+                        c, float(sigma_sn) ** 2, out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _bootstrap_columns_kernel(e, e_true, err, good, c, galaxy, sigma_sn2, out):
+    n, k = err.shape
+    for i in range(n):
+        for a in range(2):
+            out[0, i, a] = 2 * galaxy[i] + a
+    for m in range(k):
+        for i in range(n):
+            ok = good[i, m] and c[i] > 0
+            w = 1.0 / (err[i, m] * err[i, m] + sigma_sn2) * c[i] if ok else 0.0
+            for a in range(2):
+                out[1 + m, i, a] = w
+                out[1 + k + m, i, a] = w * (e[i, m, a] - e_true[i, a]) if ok else 0.0
+
+
+def bootstrap_columns(e, e_true, err, good, counts=None, galaxy=None, sigma_sn: float = SIGMA_SN):
+    """Step 2': the bootstrap's input of each entry, (1 + 2k, n, 2): the entry's counter
+    2 * galaxy + component - 1 (galaxy: positions in the cube, default 0..n-1), then w of the k
+    methods, then w y (the ``w`` and ``wy`` of :func:`entry_terms`)."""
+    n, k = np.shape(err)
+    c = np.ones(n) if counts is None else np.asarray(counts, dtype=float)
+    pos = np.arange(n) if galaxy is None else np.asarray(galaxy, dtype=np.int64)
+    out = np.empty((1 + 2 * k, n, 2))
+    _bootstrap_columns_kernel(np.asarray(e, dtype=float), np.asarray(e_true, dtype=float),
+                              np.asarray(err, dtype=float), np.asarray(good, dtype=bool), c, pos,
+                              float(sigma_sn) ** 2, out)
+    return out
+
+
+def bin_sums(label, terms, n_bins: int) -> np.ndarray:
+    """Step 3 (numpy; the xarray layer uses groupby): ``terms`` (T, k, n, 2) summed per
+    ``label`` (n, 2) in [0, n_bins) (others left out) -> (n_bins, k, T)."""
+    lab = np.asarray(label).reshape(-1)
+    ok = (lab >= 0) & (lab < n_bins)
+    flat = terms.reshape(terms.shape[0] * terms.shape[1], -1)[:, ok]
+    out = np.stack([np.bincount(lab[ok], weights=row, minlength=n_bins) for row in flat], axis=-1)
+    return out.reshape(n_bins, terms.shape[0], terms.shape[1]).transpose(0, 2, 1)
+
+
+def bootstrap_sums(label, boot, n_bins: int, n_bootstrap: int, seed: int) -> np.ndarray:
+    """Step 3': the bootstrap's sums per ``label`` and replicate, (n_bootstrap, n_bins, 1 + 2k):
+    sum of the replicate weights, then sum(P w) and sum(P w y) of each method."""
+    b = np.asarray(boot, dtype=float).reshape(boot.shape[0], -1)
+    out = bootstrap_group_sums(np.asarray(label, dtype=np.int64).reshape(-1), b[0].astype(np.int64),
+                               b[1:].T, int(n_bins), int(n_bootstrap), int(seed))
+    return out.transpose(0, 2, 1)
+
+
+def shear_bin_means(sums):
+    """Step 4a: per shear bin (sums: (..., k, T)) g_true = sum(w g)/sum(w), g_obs = sum(w y)/sum(w),
+    the effective number (sum w)^2 / sum w^2 and the number of usable entries."""
+    s = {t: sums[..., i] for i, t in enumerate(TERMS)}
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return s["wg"] / s["w"], s["wy"] / s["w"], s["w"] ** 2 / s["w2"], s["n_good"]
+
+
+def bootstrap_sigma(boot, n_good_bin):
+    """Step 4b: sigma_g, the standard deviation (ddof = 1) of the replicates' g_obs, from the
+    bootstrap sums ``boot`` (n_bootstrap, ..., 1 + 2k); NaN where fewer than 2 replicates have
+    weight or the bin fewer than 2 usable entries."""
+    k = (boot.shape[-1] - 1) // 2
+    sw, swy = boot[..., 1:1 + k], boot[..., 1 + k:]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = np.where(sw > 0, swy / sw, np.nan)
+        finite = np.isfinite(means).sum(axis=0)
+        sigma_g = np.nanstd(np.where(finite[None] >= 2, means, 0.0), axis=0, ddof=1)
+    sigma_g[(finite < 2) | (n_good_bin < 2)] = np.nan
+    return sigma_g
+
+
+def fit_cells(gt, go, sigma_g):
+    """Step 4c: the weighted least-squares line g_obs = (1 + m) g_true + c over the shear bins
+    (axis 1 of (n_cells, n_shear_bins, k)); returns slope, c, var(m), var(c), cov, used."""
+    slope, c, var_m, var_c, cov = wls_line(gt, go, sigma_g, axis=1)
+    used = np.isfinite(gt) & np.isfinite(go) & np.isfinite(sigma_g) & (sigma_g > 0)
+    return slope, c, var_m, var_c, cov, used
+
+
+def robust_errors(gt, go, neff_bin, used, slope, c, direct):
+    """Step 4d: delta_e from the shear-bin residuals, delta_e_direct from the per-cell sums
+    ``direct`` (n_cells, k, T) of the direct terms, both in calibrated units (1/|1 + m|).
+
+    delta_e = sqrt(sum_b N_b r_b^2 / (n_bins - 2)), r_b = g_true,b - (g_obs,b - c)/(1 + m);
+    delta_e_direct^2 = sum(w^2 d^2) / sum(w^2) with d = (y - c)/(1 + m) - g: as
+    (1 + m) d = u - m g - c with u = y - g, the sums of w^2 {u, u^2, g, g u, g^2} give it in one
+    pass over the galaxies, without cancellation (m and c are small, u^2 dominates)."""
+    s = {t: direct[..., i] for i, t in enumerate(TERMS)}
+    n_used = used.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = gt - (go - c[:, None, :]) / slope[:, None, :]
+        chi = np.where(used, neff_bin * r * r, 0.0).sum(axis=1)
+        delta_e = np.sqrt(chi / (n_used - 2))
+        m = slope - 1.0
+        num = (s["w2uu"] - 2.0 * m * s["w2gu"] - 2.0 * c * s["w2u"] + m * m * s["w2gg"]
+               + 2.0 * m * c * s["w2g"] + c * c * s["w2"])  # sum w^2 (u - m g - c)^2
+        delta_e_direct = np.sqrt(num / s["w2"]) / np.abs(slope)
+    return delta_e, delta_e_direct
+
+
+def estimate(sums, boot, n_cell_all, n_shear_bins: int, residuals: str = "observed") -> dict:
+    """Step 4, the whole fit from the binned sums: ``sums`` (n_cells, n_shear_bins, k, T) of
+    :data:`TERMS`, ``boot`` (n_bootstrap, n_cells, n_shear_bins, 1 + 2k) and ``n_cell_all``
+    (n_cells,) the galaxies in each cell. Returns the dict of :func:`calibrate_arrays`."""
+    nsb = int(n_shear_bins)
+    gt, go, neff_bin, n_good_bin = shear_bin_means(sums)
+    sigma_g = bootstrap_sigma(boot, n_good_bin)
+    slope, c, var_m, var_c, cov, used = fit_cells(gt, go, sigma_g)
+    m = slope - 1.0
+    cell_sums = sums.sum(axis=1)  # (n_cells, k, T)
+    delta_e, delta_e_direct = robust_errors(gt, go, neff_bin, used, slope, c, cell_sums)
+    if residuals == "observed":  # std(eta) of the model, free of the noise of m_hat
+        delta_e = delta_e * np.abs(slope)
+        delta_e_direct = delta_e_direct * np.abs(slope)
+    # each galaxy has its two entries in its cell: galaxies = entries / 2
+    n_good = (cell_sums[..., TERMS.index("n_drawn")] / 2).astype(np.int64)
+    n_used = used.sum(axis=1)
+    bad = ~np.isfinite(m) | (n_used < 3) | (n_good < nsb)
+    fitted = {"m": m, "m_err": np.sqrt(var_m), "c": c, "c_err": np.sqrt(var_c), "mc_cov": cov,
+              "delta_e": delta_e, "delta_e_direct": delta_e_direct}
+    out = {key: np.where(bad, np.nan, val) for key, val in fitted.items()}
+    out["n_galaxies"] = n_good
+    out["n_excluded"] = n_cell_all[:, None] - n_good
+    out["n_shear_bins_used"] = np.where(bad, 0, n_used)
     return out
 
 
@@ -123,7 +457,7 @@ def calibrate_arrays(
     residuals: str = "observed",
     counts=None,
 ):
-    """The calibration kernel (pure numpy); see the module docstring for the method.
+    """The calibration on numpy arrays, in the named steps of the module docstring.
 
     cell: (n,) int, flat cell index of each galaxy (-1: outside the grid);
     g_true, e_true: (n, 2) applied shear and intrinsic ellipticity;
@@ -135,121 +469,26 @@ def calibrate_arrays(
     would overstate it; c = 0 galaxies keep their place in the shear bins with zero weight.
     Returns a dict of (n_cells, k) arrays: m, m_err, c, c_err, mc_cov, delta_e, delta_e_direct,
     n_galaxies (good galaxies), n_excluded (in the cell but not usable) and
-    n_shear_bins_used.
+    n_shear_bins_used. ``shapecube.calibrate.calibrate`` gives the same numbers from a cube.
     """
-    if residuals not in ("calibrated", "observed"):
-        raise ConfigError(f"residuals must be 'calibrated' or 'observed', not {residuals!r}")
-    if n_bootstrap < 2:
-        raise ConfigError(f"n_bootstrap must be at least 2, not {n_bootstrap}")
-    if n_shear_bins < 3:
-        raise ConfigError(f"n_shear_bins must be at least 3, not {n_shear_bins}")
-    cell = np.asarray(cell, dtype=np.int64)
-    n, k = err.shape
+    check_settings(residuals, n_bootstrap, n_shear_bins)
     nsb = int(n_shear_bins)
+    cell = np.asarray(cell, dtype=np.int64)
+    n, k = np.shape(err)
     good = np.asarray(good, dtype=bool) & (cell >= 0)[:, None]
-    if counts is not None:
-        counts = np.asarray(counts, dtype=float)
-        good = good & (counts > 0)[:, None]
-
-    # counts per cell, before and after exclusions (with frequency weights: galaxies drawn)
-    inside = cell >= 0
-    n_cell_all = np.bincount(cell[inside], minlength=n_cells)
-    n_good = np.stack(
-        [np.bincount(cell[good[:, i]], minlength=n_cells, weights=None if counts is None else counts[good[:, i]])
-         for i in range(k)], axis=1
-    ).astype(np.int64)
-    usable_cell = n_cell_all >= nsb  # >= 2 entries per shear bin
-
-    # entries: (galaxy, component) as row 2*j + alpha; per-entry columns built in natural
-    # order and gathered once into (cell, g) order (one random gather instead of several)
-    with np.errstate(invalid="ignore"):
-        w_gal = np.where(good, 1.0 / (err**2 + sigma_sn**2), 0.0)  # (n, k)
-    if counts is not None:
-        w_gal = w_gal * counts[:, None]
-    y_ent = np.where(np.repeat(good, 2, axis=0),
-                     e.transpose(0, 2, 1).reshape(2 * n, k) - e_true.reshape(-1)[:, None], 0.0)
-    keep = np.repeat(inside & usable_cell[np.where(inside, cell, 0)], 2)
-    rows = np.flatnonzero(keep)
-    g_all = g_true.reshape(-1)[rows]
-    # sort by (cell, g): a stable sort on g, then a stable (radix) sort on the small cell ids
-    o1 = np.argsort(g_all, kind="stable")
-    cell_dtype = np.int16 if n_cells < 2**15 else np.int64
-    ecell_unsorted = cell[rows >> 1].astype(cell_dtype)
-    order = o1[np.argsort(ecell_unsorted[o1], kind="stable")]
-    rows = rows[order]
-    gal2 = rows >> 1
-    ecell = ecell_unsorted[order].astype(np.int64)
-    g = g_all[order]
-    n_ent = rows.size
-
-    # equal-count shear bins by rank inside each cell
-    cell_count = np.bincount(ecell, minlength=n_cells)
-    cell_start = np.concatenate([[0], np.cumsum(cell_count)[:-1]])
-    rank = np.arange(n_ent) - cell_start[ecell]
-    sb = rank * nsb // cell_count[ecell]
-    ebin = ecell * nsb + sb  # global shear-bin id, non-decreasing along the entries
-    first = np.flatnonzero(np.r_[True, ebin[1:] != ebin[:-1]]) if n_ent else np.zeros(0, int)
-    bins_present, bin_start = ebin[first], first
-    bin_count = np.diff(np.append(bin_start, n_ent))
-
-    egood = good[gal2]
-    w = w_gal[gal2]
-    y = y_ent[rows]
-    wy = w * y
-
-    sw = _segment_sum(w, bin_start)
-    sw2 = _segment_sum(w * w, bin_start)
-    n_good_bin = _segment_sum(egood.astype(np.int64), bin_start)
-    swx = _segment_sum(w * g[:, None], bin_start)
-    swy = _segment_sum(wy, bin_start)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        gt = swx / sw
-        go = swy / sw
-        neff_bin = sw**2 / sw2
-
-    # bootstrap: multinomial resampling of each bin's entries (numba kernel, counter-based RNG)
-    vw = np.ascontiguousarray(np.concatenate([w, wy], axis=1))
-    boot = bootstrap_bin_means(vw, bin_start.astype(np.int64), bin_count.astype(np.int64),
-                               int(n_bootstrap), int(seed))
-    with np.errstate(invalid="ignore"):
-        finite = np.isfinite(boot).sum(axis=0)
-        sigma_g = np.nanstd(np.where(finite[None] >= 2, boot, 0.0), axis=0, ddof=1)
-    # a bin needs two usable entries for a meaningful bootstrap error
-    sigma_g[(finite < 2) | (n_good_bin < 2)] = np.nan
-
-    # scatter into (cell, shear bin, method) and fit
-    def dense(a):
-        out = np.full((n_cells * nsb, k), np.nan)
-        out[bins_present] = a
-        return out.reshape(n_cells, nsb, k)
-
-    gt_d, go_d, sg_d, ne_d = dense(gt), dense(go), dense(sigma_g), dense(neff_bin)
-    slope, c, var_m, var_c, cov = wls_line(gt_d, go_d, sg_d, axis=1)
-    m = slope - 1.0
-
-    used = np.isfinite(gt_d) & np.isfinite(go_d) & np.isfinite(sg_d) & (sg_d > 0)
-    n_used = used.sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        r = gt_d - (go_d - c[:, None, :]) / slope[:, None, :]
-        chi = np.where(used, ne_d * r * r, 0.0).sum(axis=1)
-        delta_e = np.sqrt(chi / (n_used - 2))
-        # direct per-entry scatter of the calibrated residuals
-        d = (y - c[ecell]) / slope[ecell] - g[:, None]
-        w2 = w * w
-        num = np.stack(
-            [np.bincount(ecell, weights=np.where(egood[:, i], w2[:, i] * d[:, i] ** 2, 0.0),
-                         minlength=n_cells) for i in range(k)], axis=1)
-        den = np.stack([np.bincount(ecell, weights=w2[:, i], minlength=n_cells)
-                        for i in range(k)], axis=1)
-        delta_e_direct = np.sqrt(num / den)
-    if residuals == "observed":  # std(eta) of the model, free of the noise of m_hat
-        delta_e = delta_e * np.abs(slope)
-        delta_e_direct = delta_e_direct * np.abs(slope)
-    bad = ~np.isfinite(m) | (n_used < 3) | (n_good < nsb)
-    fitted = {"m": m, "m_err": np.sqrt(var_m), "c": c, "c_err": np.sqrt(var_c), "mc_cov": cov,
-              "delta_e": delta_e, "delta_e_direct": delta_e_direct}
-    out = {key: np.where(bad, np.nan, val) for key, val in fitted.items()}
-    out["n_galaxies"] = n_good
-    out["n_excluded"] = n_cell_all[:, None] - n_good
-    out["n_shear_bins_used"] = np.where(bad, 0, n_used)
-    return out
+    sb = shear_bins(cell, g_true, n_cells, nsb)
+    label = np.where(sb >= 0, cell[:, None] * nsb + sb, -1)
+    n_bins = n_cells * nsb
+    sums = np.zeros((n_bins, k, len(TERMS)))
+    boot = np.zeros((int(n_bootstrap), n_bins, 1 + 2 * k))
+    for lo in range(0, n, CHUNK_GALAXIES):  # chunk by chunk, as the xarray layer does with dask
+        s = slice(lo, lo + CHUNK_GALAXIES)
+        c = None if counts is None else np.asarray(counts)[s]
+        terms = entry_terms(g_true[s], e_true[s], e[s], err[s], good[s], c, sigma_sn)
+        sums += bin_sums(label[s], terms, n_bins)
+        bcols = bootstrap_columns(e[s], e_true[s], err[s], good[s], c, np.arange(lo, min(lo + CHUNK_GALAXIES, n)),
+                                  sigma_sn)
+        boot += bootstrap_sums(label[s], bcols, n_bins, n_bootstrap, seed)
+    n_cell_all = np.bincount(cell[cell >= 0], minlength=n_cells)
+    return estimate(sums.reshape(n_cells, nsb, k, -1), boot.reshape(int(n_bootstrap), n_cells, nsb, -1),
+                    n_cell_all, nsb, residuals)

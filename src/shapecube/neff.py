@@ -8,7 +8,8 @@ S/N of the catalogue combination: the paper's rule S/N_catcomb = sqrt(S/N_L^2 + 
 engine stores it as ``s2n`` of ``catcomb``; where that value is missing (NaN) it is filled here by
 the rule from the ``lsst`` and ``euclid`` values (:func:`catcomb_s2n`).
 
-Binning uses xarray's ``groupby`` with a ``BinGrouper`` of explicit edges (flox underneath), so a
+Binning uses xarray's ``groupby`` with the calibration's ``BinGrouper`` of explicit edges
+(``shapecube.calibrate.bin_grouper``: bins [lo, hi), the last one closed; flox underneath), so a
 dask-backed cube stays lazy until the tiny result is computed.
 """
 
@@ -16,8 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 import xarray as xr
-from xarray.groupers import BinGrouper
 
+from .calibrate import bin_grouper
 from .completeness import PARTIAL_ATTR, finished_only
 from .errors import ConfigError, CubeError
 from .schema import SIGMA_SN
@@ -96,11 +97,8 @@ def neff(
         },
         coords={"mag": ds["mag"]},
     )
-    # bins [lo, hi) with the last one closed, as in shapecube.calibrate: the last edge nudged up
-    # by one ulp
-    grouper_edges = edges.copy()
-    grouper_edges[-1] = np.nextafter(edges[-1], np.inf)
-    out = parts.groupby(mag=BinGrouper(bins=grouper_edges, right=False)).sum()
+    # bins [lo, hi) with the last one closed, the calibration's binning (one helper for both)
+    out = parts.groupby(mag=bin_grouper(edges)).sum()
     out = out.rename({"mag_bins": "mag_bin"})
     out = out.assign_coords(
         mag_bin=("mag_bin", 0.5 * (edges[:-1] + edges[1:]), {"units": "mag", "long_name": "true magnitude bin midpoint"}),
