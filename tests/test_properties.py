@@ -6,13 +6,13 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from shapecube.calibrate import _bin_index, cell_index, wls_line
+from shapecube.calibrate import _bin_index, bin_grouper, cell_index, wls_line
 
 finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
 
 
 @st.composite
-def edges_and_values(draw):
+def edges_and_values(draw, finite=finite):
     edges = np.unique(draw(arrays(np.float64, st.integers(2, 8), elements=finite)))
     if edges.size < 2:
         edges = np.array([0.0, 1.0])
@@ -39,6 +39,19 @@ def _brute_bin(x, edges):
 def test_bin_index_matches_brute_force(ev):
     edges, x = ev
     np.testing.assert_array_equal(_bin_index(x, edges), _brute_bin(x, edges))
+
+
+@given(edges_and_values(st.floats(-1e3, 1e3, allow_subnormal=False)))  # pandas' interval labels fail on subnormals
+@settings(max_examples=200, deadline=None)
+def test_bin_grouper_bins_as_bin_index(ev):
+    """The xarray BinGrouper of calibrate and neff and the numpy _bin_index: one convention."""
+    import xarray as xr
+
+    edges, x = ev
+    want = _bin_index(x, edges)
+    assume((want >= 0).any())  # xarray refuses a numpy group with nothing in the bins
+    codes = bin_grouper(edges).factorize(xr.DataArray(x, dims="g", name="x")).codes.values
+    np.testing.assert_array_equal(codes, want)
 
 
 @given(edges_and_values(), edges_and_values())

@@ -187,9 +187,11 @@ def _good_mask(sub: xr.Dataset, err_name: str) -> xr.DataArray:
 
 def bin_grouper(edges) -> BinGrouper:
     """The xarray grouper of the bins of ``edges``: [lo, hi) with the last one closed, the
-    convention of :func:`cell_index` (both bin on ``calibrate_core.closed_edges``); used by the
-    calibration and by ``shapecube.neff``."""
-    return BinGrouper(bins=closed_edges(edges), right=False)
+    convention of :func:`cell_index` (both bin on ``calibrate_core.closed_edges``), labelled by
+    the bins' indices; used by the calibration and by ``shapecube.neff``."""
+    edges = closed_edges(edges)
+    # integer labels (the bin's index): pandas' own interval labels cannot format every edge
+    return BinGrouper(bins=edges, right=False, labels=np.arange(len(edges) - 1))
 
 
 def _flox_bootstrap_chunk(group_idx, array, *, size, n_bootstrap, seed, **_):
