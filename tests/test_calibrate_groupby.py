@@ -2,6 +2,7 @@
 replaced (tests/calibrate_reference.py, the code of shapecube 880e7c0): the same numbers where no
 resampling is involved, statistically the same bootstrap errors, and chunk-by-chunk on dask."""
 
+import calibrate_reference as ref  # tests/ is on sys.path (rootdir conftest)
 import numpy as np
 import pytest
 import xarray as xr
@@ -9,8 +10,6 @@ import xarray as xr
 from shapecube import calibrate as cal_mod
 from shapecube import calibrate_core as core
 from shapecube.testing import raise_if_dask_computes, synthetic_cube
-
-import calibrate_reference as ref  # tests/ is on sys.path (rootdir conftest)
 
 NOISE = {"lsst": 0.30, "euclid": 0.20, "catcomb": 0.15, "jointpix": 0.10}
 KEYS = ("m", "m_err", "c", "c_err", "mc_cov", "delta_e", "delta_e_direct")

@@ -29,9 +29,10 @@ How the calibration is computed (decisions, all visible in the result's ``attrs`
   generator, the Poisson(1) inverse CDF of splitmix64(splitmix64(seed * 1000003 + b) + entry)
   with entry = 2 * galaxy + component - 1 (:func:`calibrate_core.replicate_weights`), so each
   chunk of galaxies draws its own weights and a seed gives the same numbers whatever the
-  chunking of the input. (Until shapecube 0.1.0+880e7c0 each replicate drew, per bin, as many
-  entries as the bin holds, uniformly among them: a multinomial resampling that needs the whole
-  bin at once; the two give statistically the same sigma_g, benchmarks/RESULTS.md#calibration.)
+  chunking of the input. (Before the calibration moved to groupby/flox, each replicate drew,
+  per bin, as many entries as the bin holds, uniformly among them: a multinomial resampling
+  that needs the whole bin at once; the two give statistically the same sigma_g,
+  benchmarks/RESULTS.md#calibration.)
 * Fit. Weighted least squares of g_obs = (1+m) g_true + c over the shear bins with weights
   1/sigma_g^2 (bins with sigma_g = 0 or non-finite are dropped); m_err, c_err are the square
   roots of the diagonal of the inverse normal matrix (not rescaled by the reduced chi^2).
@@ -58,7 +59,10 @@ chunk by chunk (``CHUNK_GALAXIES``): per entry the terms of ``calibrate_core.TER
 ``mag`` and ``size`` (:func:`bin_grouper`) and the shear-bin labels (flox underneath), and the
 bootstrap's per-replicate sums by the same groupers through a flox ``Aggregation`` (a numba kernel
 that draws the replicate weights as it sums). The small per-bin tables then go to
-``calibrate_core.estimate`` (sigma_g, the fit, delta_e). See ``benchmarks/bench_calibrate.py``.
+``calibrate_core.estimate`` (sigma_g, the fit, delta_e). On a dask-backed cube that is two
+computes (the truth, then the reductions); the data are read chunk by chunk. The bootstrap's
+partial sums are n_bootstrap x (1 + 2 methods) x n_bins floats a chunk (26 MB for 50 replicates
+on the precision grid), so memory grows with ``n_bootstrap``. See ``benchmarks/bench_calibrate.py``.
 """
 
 from __future__ import annotations
@@ -104,6 +108,7 @@ __all__ = [
     "grid_shape",
     "SIGMA_SN",
     "bin_grouper",
+    "binned_sums",
     "calibrate",
     "calibrate_arrays",
     "cell_index",
