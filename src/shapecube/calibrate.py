@@ -182,14 +182,6 @@ def _require(ds: xr.Dataset, names):
         )
 
 
-def _good_mask(sub: xr.Dataset, err_name: str) -> xr.DataArray:
-    """(galaxy, method) usable galaxies: finite e and error, ``fit_flags == 0``; lazy."""
-    good = np.isfinite(sub["e"]).all("component") & np.isfinite(sub[err_name])
-    if "fit_flags" in sub:
-        good = good & (sub["fit_flags"] == 0)
-    return good.transpose("galaxy", "method")
-
-
 def bin_grouper(edges) -> BinGrouper:
     """The xarray grouper of the bins of ``edges``: [lo, hi) with the last one closed, the
     convention of :func:`cell_index` (both bin on ``calibrate_core.closed_edges``), labelled by
@@ -197,6 +189,10 @@ def bin_grouper(edges) -> BinGrouper:
     edges = closed_edges(edges)
     # integer labels (the bin's index): pandas' own interval labels cannot format every edge
     return BinGrouper(bins=edges, right=False, labels=np.arange(len(edges) - 1))
+
+
+#: the bootstrap's reduction runs on chunks of this many ``binned_sums`` chunks
+BOOTSTRAP_CHUNKS = 4
 
 
 def _flox_bootstrap_chunk(group_idx, array, *, size, n_bootstrap, seed, **_):
@@ -218,12 +214,18 @@ def _bootstrap_aggregation(n_bootstrap: int, seed: int) -> Aggregation:
                        final_fill_value=0.0, dtypes=np.float64, final_dtype=np.float64)
 
 
-def _terms_block(g_true, e_true, e, err, good, counts=None, *, sigma_sn):
-    return entry_terms(g_true, e_true, e, err, good, counts, sigma_sn)
+def _good_block(e, err, flags):
+    """(n, k) usable galaxies of a chunk: finite e and error, ``fit_flags == 0``."""
+    good = np.isfinite(e).all(axis=-1) & np.isfinite(err)
+    return good if flags is None else good & (flags == 0)
 
 
-def _boot_block(e, e_true, err, good, galaxy, counts=None, *, sigma_sn):
-    return bootstrap_columns(e, e_true, err, good, counts, galaxy, sigma_sn)
+def _terms_block(g_true, e_true, e, err, flags=None, counts=None, *, sigma_sn):
+    return entry_terms(g_true, e_true, e, err, _good_block(e, err, flags), counts, sigma_sn)
+
+
+def _boot_block(e, e_true, err, galaxy, flags=None, counts=None, *, sigma_sn):
+    return bootstrap_columns(e, e_true, err, _good_block(e, err, flags), counts, galaxy, sigma_sn)
 
 
 def binned_sums(sub: xr.Dataset, err_name: str, mag_edges, size_edges, shear_bin, n_shear_bins: int = 20,
@@ -251,21 +253,26 @@ def binned_sums(sub: xr.Dataset, err_name: str, mag_edges, size_edges, shear_bin
         "shear_bin": xr.DataArray(da.from_array(np.asarray(shear_bin), chunks=(gchunks, 2), name=f"sb-{token}"),
                                   dims=("galaxy", "component"), name="shear_bin"),
     }
-    good = _good_mask(sub, err_name).data
     g = sub["g_true"].transpose("galaxy", "component").data
     et = sub["e_true"].transpose("galaxy", "component").data
     e = sub["e"].transpose("galaxy", "method", "component").data
     err = sub[err_name].transpose("galaxy", "method").data
-    extra = [] if counts is None else [da.from_array(np.asarray(counts, dtype=float), chunks=(gchunks,),
-                                                     name=f"counts-{token}"), "g"]
-    meta = np.empty((0, 0, 0), dtype=float)
-    terms = da.blockwise(_terms_block, "tkgc", g, "gc", et, "gc", e, "gkc", err, "gk", good, "gk", *extra,
+    # optional inputs, by keyword: fit_flags (the usable galaxies are found chunk by chunk) and counts
+    if "fit_flags" in sub:
+        flags = (sub["fit_flags"].transpose("galaxy", "method").data, "gk")
+    else:
+        flags = (None, None)
+    if counts is None:
+        cnt = (None, None)
+    else:
+        cnt = (da.from_array(np.asarray(counts, dtype=float), chunks=(gchunks,), name=f"counts-{token}"), "g")
+    terms = da.blockwise(_terms_block, "tkgc", g, "gc", et, "gc", e, "gkc", err, "gk", *flags, *cnt,
                          new_axes={"t": len(TERMS)}, dtype=float, concatenate=True, sigma_sn=float(sigma_sn),
                          meta=np.empty((0, 0, 0, 0), dtype=float))
     pos = da.arange(n, chunks=(gchunks,))
-    bcols = da.blockwise(_boot_block, "qgc", e, "gkc", et, "gc", err, "gk", good, "gk", pos, "g", *extra,
+    bcols = da.blockwise(_boot_block, "qgc", e, "gkc", et, "gc", err, "gk", pos, "g", *flags, *cnt,
                          new_axes={"q": 1 + 2 * k}, dtype=float, concatenate=True, sigma_sn=float(sigma_sn),
-                         meta=meta)
+                         meta=np.empty((0, 0, 0), dtype=float))
     groupers = {"mag": bin_grouper(mag_edges), "size": bin_grouper(size_edges),
                 "shear_bin": UniqueGrouper(labels=np.arange(int(n_shear_bins)))}
     cube = xr.Dataset({"terms": (("term", "method", "galaxy", "component"), terms)},
@@ -273,8 +280,12 @@ def binned_sums(sub: xr.Dataset, err_name: str, mag_edges, size_edges, shear_bin
     sums = cube.groupby(**groupers).sum(skipna=False, min_count=0, fill_value=0.0)
     sums = sums["terms"]
     sums = sums.transpose("mag_bins", "size_bins", "shear_bin", "method", "term")
-    codes = [groupers[name].factorize(groups[name]).codes.rename(name) for name in groupers]
-    rep = xr.DataArray(bcols, dims=("column", "galaxy", "component")).expand_dims(replicate=int(n_bootstrap))
+    # the bootstrap in chunks of BOOTSTRAP_CHUNKS chunks: its partial sums per chunk are large
+    # (n_bootstrap x (1 + 2k) x n_bins), so fewer of them to combine
+    big = {"galaxy": BOOTSTRAP_CHUNKS * int(chunk)}
+    codes = [groupers[name].factorize(groups[name]).codes.rename(name).chunk(big) for name in groupers]
+    rep = xr.DataArray(bcols, dims=("column", "galaxy", "component")).chunk(big)
+    rep = rep.expand_dims(replicate=int(n_bootstrap))
     boot = xarray_reduce(rep, *codes, func=_bootstrap_aggregation(n_bootstrap, seed),
                          expected_groups=tuple(pd.RangeIndex(len(e) - 1) for e in (mag_edges, size_edges))
                          + (pd.RangeIndex(int(n_shear_bins)),),
