@@ -78,7 +78,7 @@ import pandas as pd
 import xarray as xr
 from flox import Aggregation
 from flox.xarray import xarray_reduce
-from xarray.groupers import BinGrouper, UniqueGrouper
+from xarray.groupers import BinGrouper, EncodedGroups, Grouper
 
 from .calibrate_core import (  # noqa: F401
     CHUNK_GALAXIES,
@@ -191,6 +191,22 @@ def bin_grouper(edges) -> BinGrouper:
     return BinGrouper(bins=edges, right=False, labels=np.arange(len(edges) - 1))
 
 
+class _LabelGrouper(Grouper):
+    """An xarray grouper of a variable that holds its group's index already, 0 .. n - 1
+    (-1: in no group): the shear bins (ranks within a cell, not bins of fixed edges). Unlike
+    ``UniqueGrouper(labels=...)`` it does no work per chunk."""
+
+    def __init__(self, n: int):
+        self.n = int(n)
+
+    def factorize(self, group) -> EncodedGroups:
+        return EncodedGroups(codes=group.copy(data=group.data.astype(np.int64)), full_index=pd.RangeIndex(self.n),
+                             unique_coord=xr.Variable(group.name, np.arange(self.n)))
+
+    def reset(self):
+        return _LabelGrouper(self.n)
+
+
 #: the bootstrap's reduction runs on chunks of this many ``binned_sums`` chunks
 BOOTSTRAP_CHUNKS = 4
 
@@ -274,7 +290,7 @@ def binned_sums(sub: xr.Dataset, err_name: str, mag_edges, size_edges, shear_bin
                          new_axes={"q": 1 + 2 * k}, dtype=float, concatenate=True, sigma_sn=float(sigma_sn),
                          meta=np.empty((0, 0, 0), dtype=float))
     groupers = {"mag": bin_grouper(mag_edges), "size": bin_grouper(size_edges),
-                "shear_bin": UniqueGrouper(labels=np.arange(int(n_shear_bins)))}
+                "shear_bin": _LabelGrouper(n_shear_bins)}
     cube = xr.Dataset({"terms": (("term", "method", "galaxy", "component"), terms)},
                       coords={"term": list(TERMS), **groups})
     sums = cube.groupby(**groupers).sum(skipna=False, min_count=0, fill_value=0.0)

@@ -229,41 +229,46 @@ def check_settings(residuals: str, n_bootstrap: int, n_shear_bins: int) -> None:
         raise ConfigError(f"n_shear_bins must be at least 3, not {n_shear_bins}")
 
 
-def _stable_argsort(x):
-    """``np.argsort(x, kind="stable")``, by the faster (SIMD) unstable sort and then the runs of
-    equal values (NaN included) put back in index order."""
-    o = np.argsort(x, kind="quicksort")
-    xs = x[o]
-    same = (xs[1:] == xs[:-1]) | (np.isnan(xs[1:]) & np.isnan(xs[:-1]))
-    if same.any():
-        run = np.concatenate([[0], np.cumsum(~same)])
-        o = o[np.lexsort((o, run))]
-    return o
+@njit(cache=True, nogil=True)
+def _shear_bins_kernel(cell, g, n_cells, n_shear_bins, out):
+    """out[entry] = shear bin of entry 2 j + alpha (g: its true shear, flat); see shear_bins."""
+    start = np.zeros(n_cells + 1, dtype=np.int64)
+    for j in range(cell.size):
+        if cell[j] >= 0:
+            start[cell[j] + 1] += 2
+    for c in range(n_cells):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    entries = np.empty(start[n_cells], dtype=np.int64)  # by cell, in entry order within a cell
+    for j in range(cell.size):
+        c = cell[j]
+        if c >= 0:
+            entries[fill[c]] = 2 * j
+            entries[fill[c] + 1] = 2 * j + 1
+            fill[c] += 2
+    for c in range(n_cells):
+        seg = entries[start[c]:start[c + 1]]
+        m = seg.size
+        # a stable sort by g, NaN last in entry order (as numpy's stable argsort)
+        finite = seg[np.isfinite(g[seg])]
+        order = np.concatenate((finite[np.argsort(g[finite], kind="mergesort")], seg[~np.isfinite(g[seg])]))
+        for r in range(m):
+            out[order[r]] = r * n_shear_bins // m
 
 
 def shear_bins(cell, g_true, n_cells: int, n_shear_bins: int) -> np.ndarray:
     """Step 1: (n, 2) shear bin of each entry in its cell (-1 outside the grid).
 
     Entry (j, alpha) is galaxy j's (g_alpha, e_alpha). In each cell the entries are ranked by
-    true shear (ties in entry order: a stable sort) and rank r of N goes to bin
-    floor(r n_shear_bins / N): equal-count bins fixed by the truth alone. A global sort of the
-    truth (16 bytes an entry), the one step that needs every galaxy of a cell at once.
+    true shear (ties in entry order: a stable sort; non-finite shears last) and rank r of N goes
+    to bin floor(r n_shear_bins / N): equal-count bins fixed by the truth alone. A sort of the
+    truth per cell (16 bytes an entry), the one step that needs every galaxy of a cell at once.
     """
     cell = np.asarray(cell, dtype=np.int64)
-    n = cell.size
-    rows = np.flatnonzero(np.repeat(cell >= 0, 2))
-    g_all = np.asarray(g_true, dtype=float).reshape(-1)[rows]
-    # sort by (cell, g): a stable sort on g, then a stable (radix) sort on the small cell ids
-    o1 = _stable_argsort(g_all)
-    ecell_unsorted = cell[rows >> 1].astype(np.int16 if n_cells < 2**15 else np.int64)
-    order = o1[np.argsort(ecell_unsorted[o1], kind="stable")]
-    ecell = ecell_unsorted[order].astype(np.int64)
-    cell_count = np.bincount(ecell, minlength=n_cells)
-    cell_start = np.concatenate([[0], np.cumsum(cell_count)[:-1]])
-    rank = np.arange(rows.size) - cell_start[ecell]
-    out = np.full(2 * n, -1, dtype=np.int32)
-    out[rows[order]] = rank * int(n_shear_bins) // cell_count[ecell]
-    return out.reshape(n, 2)
+    out = np.full(2 * cell.size, -1, dtype=np.int64)
+    _shear_bins_kernel(cell, np.ascontiguousarray(g_true, dtype=float).reshape(-1), int(n_cells),
+                       int(n_shear_bins), out)
+    return out.reshape(cell.size, 2)
 
 
 #: the per-entry terms summed per (cell, shear bin, method), with w the weight (0 for an
