@@ -303,7 +303,7 @@ def binned_sums(sub: xr.Dataset, err_name: str, mag_edges, size_edges, shear_bin
     rep = xr.DataArray(bcols, dims=("column", "galaxy", "component")).chunk(big)
     rep = rep.expand_dims(replicate=int(n_bootstrap))
     boot = xarray_reduce(rep, *codes, func=_bootstrap_aggregation(n_bootstrap, seed),
-                         expected_groups=tuple(pd.RangeIndex(len(e) - 1) for e in (mag_edges, size_edges))
+                         expected_groups=tuple(pd.RangeIndex(len(x) - 1) for x in (mag_edges, size_edges))
                          + (pd.RangeIndex(int(n_shear_bins)),),
                          isbin=False, dim=("galaxy", "component"))
     boot = boot.transpose("replicate", "mag", "size", "shear_bin", "column")
