@@ -7,8 +7,9 @@ exactly with the new one given the same bootstrap errors."""
 import numpy as np
 from numba import njit, prange
 
-from shapecube.calibrate_core import _splitmix64, wls_line
+from shapecube.calibrate_core import wls_line
 from shapecube.errors import ConfigError
+from shapecube.replicates import _splitmix64
 from shapecube.schema import SIGMA_SN
 
 

@@ -76,16 +76,18 @@ def test_compare_command(tmp_path):
     out = tmp_path / "cmp"
     assert main(["compare", *stores, "--out", str(out), "--bootstrap", "5", "--precision-grid", "2", "2"]) == 0
     text = (out / "compare.md").read_text()
-    assert "| quantity | fit.nsteps=200 | fit.nsteps=100 | paper |" in text
+    # labelled by what differs: the chain length and the synthetic cubes' seeds
+    assert "| quantity | fit.nsteps=200, run.seed=10 | fit.nsteps=100, run.seed=11 | paper |" in text
     assert "5 bootstrap resamplings" in text and " ± " in text and "2.32" in text
     assert "mean shrinkage delta_e^lsst / delta_e^jointpix" in text
     csv = pd.read_csv(out / "compare.csv")
-    assert set(csv.run) == {"fit.nsteps=200", "fit.nsteps=100"} and (csv.error.dropna() > 0).all()
+    assert set(csv.run) == {"fit.nsteps=200, run.seed=10", "fit.nsteps=100, run.seed=11"}
+    assert (csv.error.dropna() > 0).all()
     for name in ("compare_fig6.png", "compare_fig3.png"):
         assert (out / name).stat().st_size > 10_000
     # the lsst shrinkage follows the injected noise in each column
     lsst = csv[csv.quantity == "mean shrinkage delta_e^lsst / delta_e^jointpix"].set_index("run").value
-    assert lsst["fit.nsteps=100"] > lsst["fit.nsteps=200"]
+    assert lsst["fit.nsteps=100, run.seed=11"] > lsst["fit.nsteps=200, run.seed=10"]
 
 
 

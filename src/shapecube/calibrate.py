@@ -27,7 +27,7 @@ How the calibration is computed (decisions, all visible in the result's ``attrs`
   large-sample limit of resampling a bin with replacement), so the replicate's g_obs of a bin
   is sum(P w y)/sum(P w); the same weights serve every method. P comes from a counter-based
   generator, the Poisson(1) inverse CDF of splitmix64(splitmix64(seed * 1000003 + b) + entry)
-  with entry = 2 * galaxy + component - 1 (:func:`calibrate_core.replicate_weights`), so each
+  with entry = 2 * galaxy + component - 1 (:func:`shapecube.replicates.replicate_weights`), so each
   chunk of galaxies draws its own weights and a seed gives the same numbers whatever the
   chunking of the input. (Before the calibration moved to groupby/flox, each replicate drew,
   per bin, as many entries as the bin holds, uniformly among them: a multinomial resampling
@@ -78,7 +78,7 @@ import pandas as pd
 import xarray as xr
 from flox import Aggregation
 from flox.xarray import xarray_reduce
-from xarray.groupers import BinGrouper, EncodedGroups, Grouper
+from xarray.groupers import EncodedGroups, Grouper
 
 from .calibrate_core import (  # noqa: F401
     CHUNK_GALAXIES,
@@ -97,7 +97,17 @@ from .calibrate_core import (  # noqa: F401
 )
 from .completeness import PARTIAL_ATTR, finished_only
 from .errors import ConfigError, CubeError
-from .schema import SIGMA_SN
+from .grids import (  # noqa: F401  (public here too)
+    ACCURACY_MAG_EDGES,
+    ACCURACY_SIZE_EDGES,
+    COARSE_ACCURACY_EDGES,
+    GRIDS,
+    MIN_PER_CELL,
+    bin_grouper,
+    grid_edges,
+    grid_shape,
+)
+from .schema import SIGMA_SN, require
 
 __all__ = [
     "ACCURACY_MAG_EDGES",
@@ -117,80 +127,9 @@ __all__ = [
     "wls_line",
 ]
 
-#: Accuracy grid (paper 2.3): magnitude edges and six log-spaced size bins 0.05"..3".
-ACCURACY_MAG_EDGES = np.array([20.0, 23.0, 24.0, 24.6, 25.2])
-ACCURACY_SIZE_EDGES = np.geomspace(0.05, 3.0, 7)
-GRIDS = ("precision", "accuracy")
-#: galaxies per precision cell below which a coarser grid is chosen (20 shear bins x ~10)
-MIN_PER_CELL = 200
-#: the accuracy grid of a cube too small for the paper's 4 x 6: 2 x 2
-COARSE_ACCURACY_EDGES = (np.array([20.0, 24.0, 25.2]), np.array([0.05, 0.4, 3.0]))
-
-
-def grid_shape(n_galaxies: int, precision_grid=None) -> tuple[int, int]:
-    """(n_mag, n_size) of the precision grid for a cube of ``n_galaxies``: ``precision_grid``
-    when given, the paper's 30 x 12 when every cell can hold >= MIN_PER_CELL galaxies, else
-    the largest coarser grid (aspect ratio kept near 30:12) that can."""
-    if precision_grid is not None:
-        n_mag, n_size = (int(v) for v in precision_grid)
-        if n_mag < 1 or n_size < 1:
-            raise ConfigError(f"precision grid must be two positive integers, got {precision_grid!r}")
-        return n_mag, n_size
-    n = int(n_galaxies)
-    if n >= 360 * MIN_PER_CELL:
-        return 30, 12
-    n_mag = max(1, min(30, int(np.sqrt(n / MIN_PER_CELL * 30 / 12))))
-    return n_mag, max(1, min(12, int(n / MIN_PER_CELL / n_mag)))
-
-
-# ------------------------------------------------------------------------------------------
-# pure numpy layer
-# ------------------------------------------------------------------------------------------
-def grid_edges(grid: str, mag=None, size=None, n_mag: int = 30, n_size: int = 12):
-    """Bin edges ``(mag_edges, size_edges)`` of a calibration grid (size edges in arcsec).
-
-    ``"precision"``: ``n_mag`` equal-percentile bins of ``mag`` and ``n_size`` equal-width bins
-    of log10(``size``) (both need the truth arrays); ``"accuracy"``: the paper's fixed edges.
-    """
-    if grid == "accuracy":
-        return ACCURACY_MAG_EDGES.copy(), ACCURACY_SIZE_EDGES.copy()
-    if grid != "precision":
-        raise ConfigError(f"grid must be one of {GRIDS}, not {grid!r}")
-    mag = np.asarray(mag, dtype=float)
-    size = np.asarray(size, dtype=float)
-    ok = np.isfinite(mag) & np.isfinite(size) & (size > 0)
-    if not ok.any():
-        raise CubeError("no galaxy with finite true 'mag' and positive 'size'")
-    mag_edges = np.quantile(mag[ok], np.linspace(0.0, 1.0, n_mag + 1))
-    lo, hi = size[ok].min(), size[ok].max()
-    size_edges = 10.0 ** np.linspace(np.log10(lo), np.log10(hi), n_size + 1)
-    size_edges[0], size_edges[-1] = lo, hi  # exact, so the extreme galaxies stay inside
-    if np.any(np.diff(mag_edges) <= 0) or np.any(np.diff(size_edges) <= 0):
-        raise CubeError("degenerate precision grid: true 'mag' or 'size' has too few distinct values")
-    return mag_edges, size_edges
-
-
 # ------------------------------------------------------------------------------------------
 # xarray layer
 # ------------------------------------------------------------------------------------------
-def _require(ds: xr.Dataset, names):
-    missing = [v for v in names if v not in ds.variables]
-    if missing:
-        raise CubeError(
-            f"the cube lacks the variable(s) {', '.join(repr(v) for v in missing)} "
-            "needed for calibration"
-        )
-
-
-def bin_grouper(edges) -> BinGrouper:
-    """The xarray grouper of the bins of ``edges``: [lo, hi) with the last one closed, the
-    convention of :func:`cell_index` (both bin on ``calibrate_core.closed_edges``), labelled by
-    the bins' indices; used by the calibration and by ``shapecube.neff``."""
-    edges = closed_edges(edges)
-    # integer labels (the bin's index): pandas' own interval labels cannot format every edge
-    return BinGrouper(bins=edges, right=False, labels=np.arange(len(edges) - 1))
-
-
 class _LabelGrouper(Grouper):
     """An xarray grouper of a variable that holds its group's index already, 0 .. n - 1
     (-1: in no group): the shear bins (ranks within a cell, not bins of fixed edges). Unlike
@@ -375,7 +314,7 @@ def calibrate(
     if weights not in ("fitter", "robust"):
         raise ConfigError(f"weights must be 'fitter' or 'robust', not {weights!r}")
     err_name = "e_err" if weights == "fitter" else "delta_e"
-    _require(ds, ["e", err_name, "mag", "size", "g_true", "e_true"])
+    require(ds, ["e", err_name, "mag", "size", "g_true", "e_true"], "calibrate()")
     ds = finished_only(ds, partial, "calibrate()")
     if methods is None:
         methods = [str(v) for v in ds["method"].values]
@@ -484,7 +423,7 @@ def with_delta_e(ds: xr.Dataset, cal: xr.Dataset) -> xr.Dataset:
     cal: a calibration result (normally the precision grid). Galaxies outside the grid (and
     methods absent from ``cal``) get NaN. Lazy: dask-backed ``mag``/``size`` stay lazy.
     """
-    _require(ds, ["mag", "size"])
+    require(ds, ["mag", "size"], "with_delta_e()")
     if "delta_e" not in cal:
         raise CubeError("the calibration result lacks 'delta_e'")
     mag_edges, size_edges = _edges_of(cal, "mag_bin"), _edges_of(cal, "size_bin")

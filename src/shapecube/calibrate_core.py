@@ -19,12 +19,12 @@ by chunk. :func:`calibrate_arrays` runs them on numpy arrays:
 
 from __future__ import annotations
 
-from math import exp, factorial
-
 import numpy as np
 from numba import njit
 
 from .errors import ConfigError
+from .grids import _bin_index, cell_index, closed_edges  # noqa: F401  (the one binning rule)
+from .replicates import bootstrap_group_sums, replicate_weights  # noqa: F401
 from .schema import SIGMA_SN
 
 __all__ = [
@@ -53,37 +53,6 @@ __all__ = [
 CHUNK_GALAXIES = 65536
 
 
-# ------------------------------------------------------------------------------------------
-# binning: bins [lo, hi), the last one closed
-# ------------------------------------------------------------------------------------------
-def closed_edges(edges) -> np.ndarray:
-    """``edges`` with the last one moved up by one ulp (``np.nextafter``): half-open bins
-    [lo, hi) on these edges are the bins of ``edges`` with the last one closed, since no float
-    lies between the last edge and its successor. The one binning convention of the package:
-    :func:`_bin_index` here and the ``BinGrouper`` of ``shapecube.calibrate.bin_grouper``
-    (calibration and N_eff) both bin on these edges. (An infinite last edge stays open.)"""
-    out = np.array(edges, dtype=float)
-    out[-1] = np.nextafter(out[-1], np.inf)
-    return out
-
-
-def _bin_index(x, edges):
-    """Index of the bin of ``edges`` holding each ``x`` (last bin closed); -1 outside / NaN."""
-    x = np.asarray(x, dtype=float)
-    i = np.searchsorted(closed_edges(edges), x, side="right") - 1
-    i[i >= len(edges) - 1] = -1  # beyond the last edge, or NaN (sorted last)
-    return i
-
-
-def cell_index(mag, size, mag_edges, size_edges):
-    """Flat cell index ``i_mag * n_size + i_size`` of each galaxy; -1 outside the grid."""
-    im = _bin_index(mag, mag_edges)
-    js = _bin_index(size, size_edges)
-    cell = im * (len(size_edges) - 1) + js
-    cell[(im < 0) | (js < 0)] = -1
-    return cell
-
-
 def wls_line(x, y, sigma, axis=-1):
     """Weighted least squares of ``y = slope * x + intercept`` along ``axis``.
 
@@ -105,116 +74,6 @@ def wls_line(x, y, sigma, axis=-1):
         slope = (s * sxy - sx * sy) / det
         intercept = (sxx * sy - sx * sxy) / det
         return slope, intercept, s / det, sxx / det, -sx / det
-
-
-# ------------------------------------------------------------------------------------------
-# counter-based bootstrap replicate weights
-# ------------------------------------------------------------------------------------------
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
-_MIX2 = np.uint64(0x94D049BB133111EB)
-
-
-@njit(cache=True, nogil=True)
-def _splitmix64(x):
-    z = x + _GOLDEN
-    z = (z ^ (z >> np.uint64(30))) * _MIX1
-    z = (z ^ (z >> np.uint64(27))) * _MIX2
-    return z ^ (z >> np.uint64(31))
-
-
-#: Poisson(1) inverse CDF on a 64-bit uniform z: the weight is the number of thresholds
-#: floor(P(X <= j) 2^64), j = 0, 1, ..., that z reaches (P(X > 19) < 2^-64).
-_POISSON_T = np.array([min(int(sum(exp(-1.0) / factorial(i) for i in range(j + 1)) * 2.0**64), 2**64 - 1)
-                       for j in range(20)], dtype=np.uint64)
-# the same by the top 16 bits of z, 255 where a threshold falls inside that 2^48-wide slice
-_lo16 = np.arange(65536, dtype=np.uint64) << np.uint64(48)
-_POISSON_TOP = np.where(np.searchsorted(_POISSON_T, _lo16, side="right")
-                        == np.searchsorted(_POISSON_T, _lo16 | np.uint64(2**48 - 1), side="right"),
-                        np.searchsorted(_POISSON_T, _lo16, side="right"), 255).astype(np.uint8)
-del _lo16
-
-
-@njit(cache=True, nogil=True)
-def _poisson1(z):
-    p = _POISSON_TOP[z >> np.uint64(48)]
-    if p == 255:
-        p = 0
-        while p < 20 and z >= _POISSON_T[p]:
-            p += 1
-    return p
-
-
-@njit(cache=True, nogil=True)
-def _replicate_bases(n_bootstrap, seed):
-    bases = np.empty(n_bootstrap, dtype=np.uint64)
-    for b in range(n_bootstrap):
-        bases[b] = _splitmix64(np.uint64(seed) * np.uint64(1000003) + np.uint64(b))
-    return bases
-
-
-@njit(cache=True, nogil=True)
-def replicate_weights(entry_ids, n_bootstrap, seed):
-    """Poisson(1) bootstrap weight of each entry in each replicate, (n, n_bootstrap) uint8.
-
-    Counter-based: the weight of entry ``i`` (``2 * galaxy + component - 1``) in replicate
-    ``b`` is the Poisson(1) inverse CDF of z = splitmix64(splitmix64(seed * 1000003 + b) + i),
-    a function of (seed, replicate, entry) alone, so any chunk of galaxies draws its own weights
-    independently and the same seed gives the same weights whatever the chunking."""
-    bases = _replicate_bases(n_bootstrap, seed)
-    out = np.empty((entry_ids.size, n_bootstrap), dtype=np.uint8)
-    for i in range(entry_ids.size):
-        for b in range(n_bootstrap):
-            out[i, b] = _poisson1(_splitmix64(bases[b] + np.uint64(entry_ids[i])))
-    return out
-
-
-@njit(cache=True, nogil=True)
-def bootstrap_group_sums(group_idx, entry_ids, values, n_groups, n_bootstrap, seed):
-    """Per group and replicate, the sums of the replicate weights and of weight * values.
-
-    group_idx: (N,) group of each entry (outside [0, n_groups): left out); entry_ids: (N,) its
-    counter (:func:`replicate_weights`); values: (N, Q). Returns (n_bootstrap, 1 + Q, n_groups):
-    row 0 the sum of the weights P (the replicate's number of entries), rows 1.. sum(P values).
-    The same as ``replicate_weights`` multiplied and summed per group, without the
-    (N, n_bootstrap, Q) product: the entries are sorted by group and each group's replicates
-    accumulated in cache. Chunks of entries give partial sums that add up (flox's combine).
-    """
-    n, q_cols = values.shape
-    start = np.zeros(n_groups + 1, dtype=np.int64)
-    for i in range(n):
-        g = group_idx[i]
-        if g >= 0 and g < n_groups:
-            start[g + 1] += 1
-    for g in range(n_groups):
-        start[g + 1] += start[g]
-    fill = start[:-1].copy()
-    vals = np.empty((start[n_groups], q_cols))
-    ids = np.empty(start[n_groups], dtype=np.uint64)
-    for i in range(n):
-        g = group_idx[i]
-        if g >= 0 and g < n_groups:
-            j = fill[g]
-            fill[g] += 1
-            ids[j] = np.uint64(entry_ids[i])
-            for q in range(q_cols):
-                vals[j, q] = values[i, q]
-    bases = _replicate_bases(n_bootstrap, seed)
-    out = np.zeros((n_bootstrap, q_cols + 1, n_groups))
-    acc = np.empty((n_bootstrap, q_cols + 1))
-    for g in range(n_groups):
-        acc[:] = 0.0
-        for j in range(start[g], start[g + 1]):
-            idj = ids[j]
-            for b in range(n_bootstrap):
-                p = np.float64(_poisson1(_splitmix64(bases[b] + idj)))
-                acc[b, 0] += p
-                for q in range(q_cols):
-                    acc[b, q + 1] += p * vals[j, q]
-        for b in range(n_bootstrap):
-            for q in range(q_cols + 1):
-                out[b, q, g] = acc[b, q]
-    return out
 
 
 # ------------------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ engine stores it as ``s2n`` of ``catcomb``; where that value is missing (NaN) it
 the rule from the ``lsst`` and ``euclid`` values (:func:`catcomb_s2n`).
 
 Binning uses xarray's ``groupby`` with the calibration's ``BinGrouper`` of explicit edges
-(``shapecube.calibrate.bin_grouper``: bins [lo, hi), the last one closed; flox underneath), so a
+(``shapecube.grids.bin_grouper``: bins [lo, hi), the last one closed; flox underneath), so a
 dask-backed cube stays lazy until the tiny result is computed.
 """
 
@@ -18,9 +18,9 @@ from __future__ import annotations
 import numpy as np
 import xarray as xr
 
-from .calibrate import bin_grouper
 from .completeness import PARTIAL_ATTR, finished_only
 from .errors import ConfigError, CubeError
+from .grids import bin_grouper
 from .schema import SIGMA_SN
 
 __all__ = ["DEFAULT_MAG_EDGES", "catcomb_s2n", "neff", "neff_terms"]

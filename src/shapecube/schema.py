@@ -72,7 +72,7 @@ def require(ds, names, what: str) -> None:
 
     missing = [n for n in names if n not in ds.variables]
     if missing:
-        raise CubeError(f"{what} needs variable(s) {', '.join(missing)}, missing from the cube")
+        raise CubeError(f"{what} needs variable(s) {', '.join(repr(n) for n in missing)}, missing from the cube")
 
 
 def pixel_centres(n: int, pixel_scale: float):
