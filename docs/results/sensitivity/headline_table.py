@@ -1,5 +1,9 @@
-"""The headline table of sensitivity.md from a compare.csv: one row per run, the shrinkages and
-N_eff gains as value ± error. Usage: python headline_table.py compare.csv"""
+"""The headline table of sensitivity.md from compare.csv files: one row per run, the shrinkages
+and N_eff gains as value ± error.
+
+Usage: python headline_table.py [LABEL=]compare.csv ...
+A LABEL replaces the run names of that file (for the compare.csv of a single store).
+"""
 
 import sys
 
@@ -24,10 +28,13 @@ def fmt(q, v, e):
     return f"{v:.2f} ± {e:.2f}"
 
 
-d = pd.read_csv(sys.argv[1])
 print("| run | " + " | ".join(COLS.values()) + " |")
 print("| --- |" + " --- |" * len(COLS))
-for run, g in d.groupby("run", sort=False):
-    g = g.set_index("quantity")
-    print(f"| `{run}` | " + " | ".join(fmt(q, g.loc[q, "value"], g.loc[q, "error"]) for q in COLS) + " |")
+for arg in sys.argv[1:]:
+    label, _, path = arg.rpartition("=") if "=" in arg and not arg.endswith(".csv=") else ("", "", arg)
+    d = pd.read_csv(path)
+    for run, g in d.groupby("run", sort=False):
+        g = g.set_index("quantity")
+        name = label or f"`{run}`"
+        print(f"| {name} | " + " | ".join(fmt(q, g.loc[q, "value"], g.loc[q, "error"]) for q in COLS) + " |")
 print("| paper | 2.32 | 1.55 | 1.14 | ~+45-50% | ~+45-50% | ~+45-50% | ~+45-55% | ~+5% | ~+20% |")
