@@ -205,14 +205,14 @@ def test_bootstrap_group_sums_are_weighted_sums_and_chunk_independent():
     lab = rng.integers(-1, groups, n)  # -1: left out
     ids = rng.permutation(10 * n)[:n]
     vals = rng.random((n, q))
-    out = bootstrap_group_sums(lab, ids, vals, groups, 6, 9)
+    out = bootstrap_group_sums(lab, ids, np.ones(len(ids), dtype=np.int64), vals, groups, 6, 9)
     p = replicate_weights(ids, 6, 9).astype(float)  # (n, B)
     for g in range(groups):
         sel = lab == g
         np.testing.assert_allclose(out[:, 0, g], p[sel].sum(0), rtol=1e-13)
         np.testing.assert_allclose(out[:, 1:, g], p[sel].T @ vals[sel], rtol=1e-12)
     # any split of the entries into chunks adds up to the same sums
-    parts = sum(bootstrap_group_sums(lab[s], ids[s], vals[s], groups, 6, 9)
+    parts = sum(bootstrap_group_sums(lab[s], ids[s], np.ones(len(ids[s]), dtype=np.int64), vals[s], groups, 6, 9)
                 for s in (slice(0, 123), slice(123, 400), slice(400, None)))
     np.testing.assert_allclose(parts, out, rtol=1e-12)
 
@@ -278,3 +278,24 @@ def test_small_cube_gets_a_grid_it_can_fill_and_says_so():
     assert (acc.sizes["mag_bin"], acc.sizes["size_bin"]) == (2, 2)
     big = cal_mod.calibrate(synthetic_cube(8000, seed=2))  # enough for 30 x 12: unchanged
     assert (big.sizes["mag_bin"], big.sizes["size_bin"]) == (30, 12) and big.attrs["grid"] == "precision"
+
+
+def test_bootstrap_weight_of_a_counted_entry_is_poisson_of_its_count():
+    # an entry counted c times (an outer bootstrap's frequency weight) must resample like c
+    # entries: weight ~ Poisson(c) (mean c, variance c), not c x Poisson(1) (variance c^2)
+    from shapecube.calibrate_core import bootstrap_group_sums
+
+    n, B = 20_000, 8
+    ids = np.arange(n) * 2
+    lab = np.zeros(n, dtype=np.int64)
+    vals = np.ones((n, 1))
+    for c in (0, 1, 3):
+        w = np.stack([bootstrap_group_sums(lab[i:i + 1], ids[i:i + 1], np.array([c]), vals[i:i + 1], 1, B, 5)[:, 0, 0]
+                      for i in range(0, n, 10)])
+        assert w.mean() == pytest.approx(c, abs=0.05 + 0.02 * c)
+        assert w.var() == pytest.approx(c, abs=0.08 + 0.05 * c)
+    # count 1 is exactly the plain replicate weight of the entry
+    one = bootstrap_group_sums(lab, ids, np.ones(n, dtype=np.int64), vals, 1, B, 5)
+    from shapecube.calibrate_core import replicate_weights
+
+    np.testing.assert_array_equal(one[:, 0, 0], replicate_weights(ids, B, 5).astype(float).sum(0))

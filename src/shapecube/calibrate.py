@@ -151,14 +151,16 @@ BOOTSTRAP_CHUNKS = 4
 
 
 def _flox_bootstrap_chunk(group_idx, array, *, size, n_bootstrap, seed, **_):
-    """flox chunk function of the bootstrap sums: ``array`` (n_bootstrap, 1 + 2k, N) is the
+    """flox chunk function of the bootstrap sums: ``array`` (n_bootstrap, 2 + 2k, N) is the
     bootstrap input (:func:`bootstrap_columns`) broadcast along the replicate axis (a view, not a
     copy: the kernel reads its first row, and draws replicate b's weights itself)."""
     if array.shape[0] != n_bootstrap:
         raise ValueError(f"the replicate axis must be one chunk of {n_bootstrap}, got {array.shape[0]}")
     cols = array[0]
-    return bootstrap_group_sums(np.asarray(group_idx, dtype=np.int64), cols[0].astype(np.int64), cols[1:].T,
-                                int(size), int(n_bootstrap), int(seed))
+    out = bootstrap_group_sums(np.asarray(group_idx, dtype=np.int64), cols[0].astype(np.int64),
+                               cols[1].astype(np.int64), cols[2:].T, int(size), int(n_bootstrap), int(seed))
+    # keep the input's column count (flox keeps the axis): a zero row where the counts were
+    return np.concatenate([out[:, :1], np.zeros_like(out[:, :1]), out[:, 1:]], axis=1)
 
 
 def _bootstrap_aggregation(n_bootstrap: int, seed: int) -> Aggregation:
@@ -226,7 +228,7 @@ def binned_sums(sub: xr.Dataset, err_name: str, mag_edges, size_edges, shear_bin
                          meta=np.empty((0, 0, 0, 0), dtype=float))
     pos = da.arange(n, chunks=(gchunks,))
     bcols = da.blockwise(_boot_block, "qgc", e, "gkc", et, "gc", err, "gk", pos, "g", *flags, *cnt,
-                         new_axes={"q": 1 + 2 * k}, dtype=float, concatenate=True, sigma_sn=float(sigma_sn),
+                         new_axes={"q": 2 + 2 * k}, dtype=float, concatenate=True, sigma_sn=float(sigma_sn),
                          meta=np.empty((0, 0, 0), dtype=float))
     groupers = {"mag": bin_grouper(mag_edges), "size": bin_grouper(size_edges),
                 "shear_bin": _LabelGrouper(n_shear_bins)}
@@ -246,6 +248,7 @@ def binned_sums(sub: xr.Dataset, err_name: str, mag_edges, size_edges, shear_bin
                          + (pd.RangeIndex(int(n_shear_bins)),),
                          isbin=False, dim=("galaxy", "component"))
     boot = boot.transpose("replicate", "mag", "size", "shear_bin", "column")
+    boot = boot.isel(column=[0, *range(2, 2 + 2 * k)])  # drop the counts' placeholder row
     return sums, boot
 
 

@@ -186,23 +186,26 @@ def _bootstrap_columns_kernel(e, e_true, err, good, c, galaxy, sigma_sn2, out):
     for i in range(n):
         for a in range(2):
             out[0, i, a] = 2 * galaxy[i] + a
+            out[1, i, a] = c[i]
     for m in range(k):
         for i in range(n):
             ok = good[i, m] and c[i] > 0
-            w = 1.0 / (err[i, m] * err[i, m] + sigma_sn2) * c[i] if ok else 0.0
+            w = 1.0 / (err[i, m] * err[i, m] + sigma_sn2) if ok else 0.0  # per copy: no c here
             for a in range(2):
-                out[1 + m, i, a] = w
-                out[1 + k + m, i, a] = w * (e[i, m, a] - e_true[i, a]) if ok else 0.0
+                out[2 + m, i, a] = w
+                out[2 + k + m, i, a] = w * (e[i, m, a] - e_true[i, a]) if ok else 0.0
 
 
 def bootstrap_columns(e, e_true, err, good, counts=None, galaxy=None, sigma_sn: float = SIGMA_SN):
-    """Step 2': the bootstrap's input of each entry, (1 + 2k, n, 2): the entry's counter
-    2 * galaxy + component - 1 (galaxy: positions in the cube, default 0..n-1), then w of the k
-    methods, then w y (the ``w`` and ``wy`` of :func:`entry_terms`)."""
+    """Step 2': the bootstrap's input of each entry, (2 + 2k, n, 2): the entry's counter
+    2 * galaxy + component - 1 (galaxy: positions in the cube, default 0..n-1), its frequency
+    weight (``counts``, default 1), then w of the k methods, then w y (the ``w`` and ``wy`` of
+    :func:`entry_terms` per copy: the replicate weights carry the counts,
+    :func:`shapecube.replicates.bootstrap_group_sums`)."""
     n, k = np.shape(err)
     c = np.ones(n) if counts is None else np.asarray(counts, dtype=float)
     pos = np.arange(n) if galaxy is None else np.asarray(galaxy, dtype=np.int64)
-    out = np.empty((1 + 2 * k, n, 2))
+    out = np.empty((2 + 2 * k, n, 2))
     _bootstrap_columns_kernel(np.asarray(e, dtype=float), np.asarray(e_true, dtype=float),
                               np.asarray(err, dtype=float), np.asarray(good, dtype=bool), c, pos,
                               float(sigma_sn) ** 2, out)
@@ -224,7 +227,7 @@ def bootstrap_sums(label, boot, n_bins: int, n_bootstrap: int, seed: int) -> np.
     sum of the replicate weights, then sum(P w) and sum(P w y) of each method."""
     b = np.asarray(boot, dtype=float).reshape(boot.shape[0], -1)
     out = bootstrap_group_sums(np.asarray(label, dtype=np.int64).reshape(-1), b[0].astype(np.int64),
-                               b[1:].T, int(n_bins), int(n_bootstrap), int(seed))
+                               b[1].astype(np.int64), b[2:].T, int(n_bins), int(n_bootstrap), int(seed))
     return out.transpose(0, 2, 1)
 
 

@@ -75,34 +75,46 @@ def replicate_weights(entry_ids, n_bootstrap, seed):
     return out
 
 
+#: counter offset between the copies of an entry counted more than once (copy 0 is the entry's
+#: own counter, so frequency weights of 1 give exactly the weights of ``replicate_weights``)
+COPY_STRIDE = np.uint64(1 << 40)
+
+
 @njit(cache=True, nogil=True)
-def bootstrap_group_sums(group_idx, entry_ids, values, n_groups, n_bootstrap, seed):
+def bootstrap_group_sums(group_idx, entry_ids, counts, values, n_groups, n_bootstrap, seed):
     """Per group and replicate, the sums of the replicate weights and of weight * values.
 
     group_idx: (N,) group of each entry (outside [0, n_groups): left out); entry_ids: (N,) its
-    counter (:func:`replicate_weights`); values: (N, Q). Returns (n_bootstrap, 1 + Q, n_groups):
-    row 0 the sum of the weights P (the replicate's number of entries), rows 1.. sum(P values).
-    The same as ``replicate_weights`` multiplied and summed per group, without the
-    (N, n_bootstrap, Q) product: the entries are sorted by group and each group's replicates
-    accumulated in cache. Chunks of entries give partial sums that add up (flox's combine).
+    counter (:func:`replicate_weights`); counts: (N,) its frequency weight c (an entry drawn c
+    times by an outer resampling, 0: left out); values: (N, Q), per copy. An entry of count c
+    gets the weight P = P_0 + ... + P_{c-1} ~ Poisson(c), one Poisson(1) per copy (copy k on
+    counter id + k * COPY_STRIDE): the bootstrap of the c copies as c entries, not c * P_0,
+    whose variance c^2 would inflate a frequency-weighted replicate's spread.
+    Returns (n_bootstrap, 1 + Q, n_groups): row 0 the sum of the weights P (the replicate's
+    number of entries), rows 1.. sum(P values). The same as ``replicate_weights`` multiplied and
+    summed per group (for counts of 1), without the (N, n_bootstrap, Q) product: the entries
+    are sorted by group and each group's replicates accumulated in cache. Chunks of entries give
+    partial sums that add up (flox's combine).
     """
     n, q_cols = values.shape
     start = np.zeros(n_groups + 1, dtype=np.int64)
     for i in range(n):
         g = group_idx[i]
-        if g >= 0 and g < n_groups:
+        if g >= 0 and g < n_groups and counts[i] > 0:
             start[g + 1] += 1
     for g in range(n_groups):
         start[g + 1] += start[g]
     fill = start[:-1].copy()
     vals = np.empty((start[n_groups], q_cols))
     ids = np.empty(start[n_groups], dtype=np.uint64)
+    cnt = np.empty(start[n_groups], dtype=np.int64)
     for i in range(n):
         g = group_idx[i]
-        if g >= 0 and g < n_groups:
+        if g >= 0 and g < n_groups and counts[i] > 0:
             j = fill[g]
             fill[g] += 1
             ids[j] = np.uint64(entry_ids[i])
+            cnt[j] = counts[i]
             for q in range(q_cols):
                 vals[j, q] = values[i, q]
     bases = _replicate_bases(n_bootstrap, seed)
@@ -113,7 +125,9 @@ def bootstrap_group_sums(group_idx, entry_ids, values, n_groups, n_bootstrap, se
         for j in range(start[g], start[g + 1]):
             idj = ids[j]
             for b in range(n_bootstrap):
-                p = np.float64(_poisson1(_splitmix64(bases[b] + idj)))
+                p = 0.0
+                for k in range(cnt[j]):
+                    p += np.float64(_poisson1(_splitmix64(bases[b] + idj + np.uint64(k) * COPY_STRIDE)))
                 acc[b, 0] += p
                 for q in range(q_cols):
                     acc[b, q + 1] += p * vals[j, q]
@@ -121,5 +135,3 @@ def bootstrap_group_sums(group_idx, entry_ids, values, n_groups, n_bootstrap, se
             for q in range(q_cols + 1):
                 out[b, q, g] = acc[b, q]
     return out
-
-
