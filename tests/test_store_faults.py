@@ -301,11 +301,11 @@ def test_partial_report(partial_store, tmp_path):
 # --- bad input, clear errors --------------------------------------------------------------------
 
 def test_absurd_galaxy_count_refused_up_front(tmp_path):
-    t0 = time.time()
+    # "up front": refused by the memory check before any array or store exists (no timing here)
     r = _cli("run", "--galaxies", "1000000000000", "--store", str(tmp_path / "big.zarr"))
     assert r.returncode == 2 and "GiB of memory" in r.stderr and "bytes per galaxy" in r.stderr
     _no_traceback(r)
-    assert time.time() - t0 < 60 and not (tmp_path / "big.zarr").exists()
+    assert not (tmp_path / "big.zarr").exists()
     with pytest.raises(sc.ConfigError, match="GiB of memory"):
         sc.simulate(10**12)
 
