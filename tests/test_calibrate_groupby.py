@@ -64,6 +64,31 @@ def test_same_numbers_as_before_given_the_same_bootstrap_errors(arrays, with_cou
     assert np.isfinite(new["m"]).sum() >= 80  # most of the 24 x 4 cells are fitted
 
 
+def test_a_replicate_with_sparse_cells_fits_what_the_old_code_fitted():
+    """A bootstrap replicate of a small cube on a fine grid: cells with fewer galaxies than shear
+    bins but drawn that many times (copies) are not fitted, as before (the new code once fitted
+    them to 2-4 shear bins, m ~ 6, and one such replicate in 100 tripled a bootstrap error)."""
+    ds = synthetic_cube(4000, seed=3, noise=NOISE, flag_fraction=0.02)
+    e, err = ds.e.values, ds.e_err.values
+    good = np.isfinite(e).all(-1) & np.isfinite(err) & (ds.fit_flags.values == 0)
+    rng = np.random.default_rng(11)
+    n_cells = 40
+    share = np.geomspace(1.0, 0.02, n_cells)  # cells from ~400 down to ~8 galaxies
+    cell = rng.choice(n_cells, size=4000, p=share / share.sum())
+    counts = np.bincount(rng.integers(0, 4000, 4000), minlength=4000)
+    n_all = np.bincount(cell, minlength=n_cells)
+    counts[np.flatnonzero(cell == np.flatnonzero(n_all < 20)[0])] = 3  # at least one such cell
+    drawn = np.bincount(cell, weights=counts, minlength=n_cells)
+    sparse = (n_all < 20) & (drawn >= 20)
+    assert sparse.any()
+    args = (cell, ds.g_true.values, ds.e_true.values, e, err, good, n_cells)
+    new = core.calibrate_arrays(*args, counts=counts)
+    old = ref.calibrate_arrays(*args, counts=counts, sigma_g=_new_sigma_g(*args, counts=counts))
+    _assert_same(new, old)
+    assert np.isnan(new["m"][sparse]).all() and (new["n_shear_bins_used"][sparse] == 0).all()
+    assert np.isfinite(new["m"][n_all >= 100]).all()
+
+
 def test_calibrate_equals_calibrate_arrays(arrays):
     """The xarray layer (groupby/flox, dask chunks) and the numpy steps give the same numbers."""
     ds, args = arrays

@@ -299,7 +299,10 @@ def estimate(sums, boot, n_cell_all, n_shear_bins: int, residuals: str = "observ
     # each galaxy has its two entries in its cell: galaxies = entries / 2
     n_good = (cell_sums[..., TERMS.index("n_drawn")] / 2).astype(np.int64)
     n_used = used.sum(axis=1)
-    bad = ~np.isfinite(m) | (n_used < 3) | (n_good < nsb)
+    # a cell needs n_shear_bins usable galaxies (two entries per shear bin) and, in a bootstrap
+    # replicate (frequency weights), as many distinct galaxies: copies of a few galaxies do not
+    # fill its shear bins (a cell of 12 galaxies drawn 23 times would fit m to 2-4 bins)
+    bad = ~np.isfinite(m) | (n_used < 3) | (n_good < nsb) | (np.asarray(n_cell_all) < nsb)[:, None]
     fitted = {"m": m, "m_err": np.sqrt(var_m), "c": c, "c_err": np.sqrt(var_c), "mc_cov": cov,
               "delta_e": delta_e, "delta_e_direct": delta_e_direct}
     out = {key: np.where(bad, np.nan, val) for key, val in fitted.items()}
