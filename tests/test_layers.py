@@ -73,3 +73,10 @@ def test_plots_compute_nothing_and_analysis_sits_below_report_and_plots():
     assert "shapecube.analysis" not in graph["shapecube.plots"]
     assert "shapecube.report" not in graph["shapecube.analysis"] | graph["shapecube.plots"]
     assert "shapecube" not in graph["shapecube.calibrate"] | graph["shapecube.simulate"]
+
+
+def test_no_module_over_450_lines():
+    """Split by job: no module of the package grows past 450 lines (issue 11's limit)."""
+    long = {str(f.relative_to(ROOT)): n for f in ROOT.rglob("*.py")
+            if (n := len(f.read_text().splitlines())) > 450}
+    assert not long, f"modules over 450 lines: {long}"

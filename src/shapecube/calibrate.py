@@ -48,7 +48,8 @@ How the calibration is computed (decisions, all visible in the result's ``attrs`
   literal "difference between the true and calibrated shear", ``residuals="calibrated"``,
   = std(eta)/|1+m_hat|) the noise of m_hat enters delta_e: with the paper's numbers (~2900
   galaxies per precision cell, shear rms 0.02, delta_e ~ 0.3) m_err ~ 0.2 per cell.
-* Cells holding fewer than ``n_shear_bins`` usable galaxies (2 entries per shear bin) give NaN,
+* Cells holding fewer than ``n_shear_bins`` usable galaxies (2 entries per shear bin), or, in a
+  bootstrap replicate (``counts=``), fewer distinct galaxies than that, give NaN,
   shear bins with fewer than 2 usable entries are dropped from the fit; a cube
   with fewer galaxies in the grid than n_cells x n_shear_bins is refused (CubeError).
 
@@ -89,7 +90,6 @@ from .calibrate_core import (  # noqa: F401
     calibrate_arrays,
     cell_index,
     check_settings,
-    closed_edges,
     entry_terms,
     estimate,
     shear_bins,
@@ -215,14 +215,9 @@ def binned_sums(sub: xr.Dataset, err_name: str, mag_edges, size_edges, shear_bin
     e = sub["e"].transpose("galaxy", "method", "component").data
     err = sub[err_name].transpose("galaxy", "method").data
     # optional inputs, by keyword: fit_flags (the usable galaxies are found chunk by chunk) and counts
-    if "fit_flags" in sub:
-        flags = (sub["fit_flags"].transpose("galaxy", "method").data, "gk")
-    else:
-        flags = (None, None)
-    if counts is None:
-        cnt = (None, None)
-    else:
-        cnt = (da.from_array(np.asarray(counts, dtype=float), chunks=(gchunks,), name=f"counts-{token}"), "g")
+    flags = (sub["fit_flags"].transpose("galaxy", "method").data, "gk") if "fit_flags" in sub else (None, None)
+    cnt = (None, None) if counts is None else \
+        (da.from_array(np.asarray(counts, dtype=float), chunks=(gchunks,), name=f"counts-{token}"), "g")
     terms = da.blockwise(_terms_block, "tkgc", g, "gc", et, "gc", e, "gkc", err, "gk", *flags, *cnt,
                          new_axes={"t": len(TERMS)}, dtype=float, concatenate=True, sigma_sn=float(sigma_sn),
                          meta=np.empty((0, 0, 0, 0), dtype=float))
@@ -234,8 +229,7 @@ def binned_sums(sub: xr.Dataset, err_name: str, mag_edges, size_edges, shear_bin
                 "shear_bin": _LabelGrouper(n_shear_bins)}
     cube = xr.Dataset({"terms": (("term", "method", "galaxy", "component"), terms)},
                       coords={"term": list(TERMS), **groups})
-    sums = cube.groupby(**groupers).sum(skipna=False, min_count=0, fill_value=0.0)
-    sums = sums["terms"]
+    sums = cube.groupby(**groupers).sum(skipna=False, min_count=0, fill_value=0.0)["terms"]
     sums = sums.transpose("mag_bins", "size_bins", "shear_bin", "method", "term")
     # the bootstrap in chunks of BOOTSTRAP_CHUNKS chunks: its partial sums per chunk are large
     # (n_bootstrap x (1 + 2k) x n_bins), so fewer of them to combine
