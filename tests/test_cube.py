@@ -231,6 +231,19 @@ def test_report_command(tmp_path):
     assert all((out / f"fig{n}.png").stat().st_size > 10_000 for n in range(1, 7))
 
 
+def test_report_gelman_rubin_option_refits_with_the_stores_chain_settings(tmp_path, reference_store):
+    """`shapecube report --gelman-rubin G R` reads the run's chain settings from the store and
+    refits (it once failed on a misnamed argument before any refit)."""
+    r = _cli("report", str(reference_store), "--out", str(tmp_path / "rep"), "--gelman-rubin", "2", "2",
+             "--bootstrap", "2")
+    assert "Gelman-Rubin: 2 galaxies x 2 repeats" in r.stdout, r.stderr
+    assert "Traceback" not in r.stderr and "AttributeError" not in r.stderr, r.stderr
+    if r.returncode == 0:  # 24 galaxies may be too few for any calibration grid: then a clear refusal
+        assert "Gelman-Rubin R" in (tmp_path / "rep" / "report.md").read_text()
+    else:
+        assert r.returncode == 2 and "too few" in r.stderr, r.stderr
+
+
 def test_local_scheduler_from_a_script_without_main_guard(tmp_path):
     """`to_store(scheduler="local")` in a plain script (no `if __name__ == "__main__":`): the
     spawned workers must not run the script again."""

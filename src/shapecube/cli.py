@@ -251,7 +251,7 @@ def cmd_report(args) -> int:
         from shapecube.schema import decode_setting
         from shapecube.validate import gelman_rubin
 
-        config = FitConfig.from_dict(decode_setting(cube.attrs, "fit_config", str(args.store)))
+        config = FitConfig.from_dict(decode_setting(cube.attrs, "fit_config", str(args.path)))
         galaxies, repeats = args.gelman_rubin
         print(f"Gelman-Rubin: {galaxies} galaxies x {repeats} repeats ...", flush=True)
         gr = gelman_rubin(cube, galaxies=galaxies, repeats=repeats, config=config)
