@@ -7,7 +7,7 @@
 #
 # Resumable: run it again with the same arguments after an interruption.
 set -euo pipefail
-N=${1:-16384}
+N=${1:-32768}
 STORE=${2:-store/paper-$N.zarr}
 OUT=${3:-docs/results}
 GR=${GR:-"32 8"}   # Gelman-Rubin: galaxies, repeats (paper: 1024 32)
