@@ -4,8 +4,9 @@ Run single-threaded:  NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 python benchmarks/be
 Options: --quick (fewer repetitions), --galaxies N (galaxies in the per-galaxy timing),
 --float32-budget N: the rounding budget single precision would have (see ``float32_budget``);
 --real N: instead, N galaxies of the real COSMOS mix (``shapecube.simulate``), each fitted in
-turn with stock emcee, shapecube's LeanEnsembleSampler and the stretch sampler (interleaved per
-galaxy, CPU time): per-galaxy cost and a check that the two emcee runs are bit-identical.
+turn with stock emcee, shapecube's LeanEnsembleSampler, its numba emcee (the default) and the
+stretch sampler (interleaved per galaxy, CPU time): per-galaxy cost and a check that the three
+emcee runs are bit-identical.
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ def emcee_overhead(cfg):
 
 
 def real_mix(n, seed=20190101, save=None):
-    """Per-galaxy CPU seconds on ``n`` galaxies of the real mix: stock emcee / lean emcee /
+    """Per-galaxy CPU seconds on ``n`` galaxies of the real mix: stock / lean / numba emcee and
     stretch, interleaved per galaxy; the emcee outputs must be bit-identical."""
     import functools
 
@@ -75,10 +76,10 @@ def real_mix(n, seed=20190101, save=None):
     weights = {s: cube[f"weight_{s}"].values.astype(np.float64) for s in SURVEYS}
     e0 = cube["e_lensed"].values.astype(np.float64)
     idx = np.arange(n)
-    lean_run = ens.run_emcee
+    orig = ens.run_emcee_stamps
     cfg = FitConfig()
-    codes = {"emcee (stock EnsembleSampler)": (cfg, True), "emcee (LeanEnsembleSampler)": (cfg, False),
-             "stretch": (cfg.replace(sampler="stretch"), False)}
+    codes = {"emcee (stock EnsembleSampler)": (cfg, "stock"), "emcee (LeanEnsembleSampler)": (cfg, "lean"),
+             "emcee (numba, default)": (cfg, "numba"), "stretch": (cfg.replace(sampler="stretch"), "numba")}
     one = {k: v[:1] for k, v in images.items()}, {k: v[:1] for k, v in weights.items()}
     fit_galaxies(*one, e0[:1], idx[:1], 7, cfg.replace(nburn=2, nsteps=2, thin=1, nwalkers=12))
     fit_galaxies(*one, e0[:1], idx[:1], 7, cfg.replace(nburn=2, nsteps=2, thin=1, nwalkers=12, sampler="stretch"))
@@ -86,28 +87,31 @@ def real_mix(n, seed=20190101, save=None):
     out = {k: [] for k in codes}
     for g in range(n):
         sl = slice(g, g + 1)
-        for code, (c, stock) in codes.items():
-            ens.run_emcee = functools.partial(lean_run, lean=False) if stock else lean_run
+        for code, (c, engine) in codes.items():
+            ens.run_emcee_stamps = functools.partial(orig, engine=engine)
             t0 = time.process_time()
             out[code].append(fit_galaxies({k: v[sl] for k, v in images.items()},
                                           {k: v[sl] for k, v in weights.items()}, e0[sl], idx[sl], 7, c))
             t[code][g] = time.process_time() - t0
-            ens.run_emcee = lean_run
-    a, b = (out[k] for k in list(codes)[:2])
-    same = all(np.array_equal(x[key], y[key], equal_nan=True) for x, y in zip(a, b) for key in x)
+            ens.run_emcee_stamps = orig
+    emc = [out[k] for k in list(codes)[:3]]
+    same = all(np.array_equal(x[key], y[key], equal_nan=True)
+               for other in emc[1:] for x, y in zip(emc[0], other) for key in x)
     print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs; {n} galaxies of the real mix (seed {seed}), "
           f"3 fits + catcomb each, paper settings, CPU time per galaxy")
     print("| sampler | mean s / galaxy | median | min-max |")
     print("| --- | --- | --- | --- |")
     for code, v in t.items():
         print(f"| {code} | {v.mean():.3f} | {np.median(v):.3f} | {v.min():.3f}-{v.max():.3f} |")
-    st, le = t[list(codes)[0]], t[list(codes)[1]]
+    st, le, nb = (t[k] for k in list(codes)[:3])
     print(f"stock / lean emcee: {st.sum() / le.sum():.2f} (per-galaxy ratios {np.min(st / le):.2f}-"
-          f"{np.max(st / le):.2f}); stock emcee / stretch: {st.sum() / t['stretch'].sum():.2f}")
-    print(f"stock and lean emcee outputs bit-identical on all {n} galaxies: {same}")
+          f"{np.max(st / le):.2f}); stock / numba emcee: {st.sum() / nb.sum():.2f} ({np.min(st / nb):.2f}-"
+          f"{np.max(st / nb):.2f}); lean / numba emcee: {le.sum() / nb.sum():.2f}; stock emcee / stretch: "
+          f"{st.sum() / t['stretch'].sum():.2f}")
+    print(f"stock, lean and numba emcee outputs bit-identical on all {n} galaxies: {same}")
     if save:
         np.savez(save, **{f"{code.split()[0]}_{k}": np.concatenate([r[k] for r in out[code]])
-                          for code in list(codes)[1:] for k in out[code][0]})
+                          for code in list(codes)[2:] for k in out[code][0]})
 
 
 def float32_budget(n, seed=20190101, tol=0.5 * MCMC_LOGL_TOL):
@@ -150,7 +154,7 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--galaxies", type=int, default=10)
     ap.add_argument("--real", type=int, default=0)
-    ap.add_argument("--save", default=None, help="with --real: npz of the lean-emcee and stretch outputs")
+    ap.add_argument("--save", default=None, help="with --real: npz of the (numba) emcee and stretch outputs")
     ap.add_argument("--float32-budget", type=int, default=0)
     args = ap.parse_args()
     if args.float32_budget:

@@ -489,17 +489,17 @@ def ngmix_galaxy(ngmix, g, cfg, prior, seed):
     return time.process_time() - t0
 
 
-def shapecube_galaxy(g, cfg, seed, stock_emcee=False):
-    """CPU seconds of shapecube's three fits (``fit_one``: LM + MCMC) of one galaxy;
-    stock_emcee: with stock ``emcee.EnsembleSampler`` in place of ``LeanEnsembleSampler``
-    (the same chains, bit for bit: the before/after of the lean sampler in one run)."""
+def shapecube_galaxy(g, cfg, seed, engine="numba"):
+    """CPU seconds of shapecube's three fits (``fit_one``: LM + MCMC) of one galaxy; with
+    ``sampler="emcee"``, ``engine`` picks how emcee runs (``ensemble.run_emcee_stamps``:
+    "numba", the default, "lean" ``LeanEnsembleSampler`` or "stock" ``emcee.EnsembleSampler``;
+    the same chains, bit for bit: the before/after of each step in one run)."""
     import functools
 
     import shapecube.ensemble as ens
 
-    lean_run = ens.run_emcee
-    if stock_emcee:
-        ens.run_emcee = functools.partial(lean_run, lean=False)
+    orig = ens.run_emcee_stamps
+    ens.run_emcee_stamps = functools.partial(orig, engine=engine)
     try:
         t0 = time.process_time()
         for fit, names in FITS.items():
@@ -507,12 +507,12 @@ def shapecube_galaxy(g, cfg, seed, stock_emcee=False):
                     g["e_lensed"], g["index"], seed, fit, cfg, SURVEYS)
         return time.process_time() - t0
     finally:
-        ens.run_emcee = lean_run
+        ens.run_emcee_stamps = orig
 
 
 def timing_mode(ngmix, gals, cfg, repeats, seed):
-    """Per galaxy, interleaved in one process: ngmix, shapecube (emcee: stock emcee sampler, then
-    the lean one), shapecube (stretch),
+    """Per galaxy, interleaved in one process: ngmix, shapecube (emcee: stock emcee sampler, the
+    lean one, the numba one), shapecube (stretch),
     ``repeats`` times (the first galaxy is fitted once before, at reduced settings, to load
     both codes' numba kernels). Returns {code: (n_gal, repeats) CPU seconds} and the emcee
     overheads {stock, lean: list of seconds}, and the load average at the start."""
@@ -522,15 +522,16 @@ def timing_mode(ngmix, gals, cfg, repeats, seed):
     ngmix_galaxy(ngmix, gals[0], warm, prior, seed)
     for sampler in ("emcee", "stretch"):
         shapecube_galaxy(gals[0], warm.replace(sampler=sampler), seed)
-    codes = {"ngmix": None, "emcee (stock EnsembleSampler)": cfg, "emcee": cfg,
-             "stretch": cfg.replace(sampler="stretch")}
+    codes = {"ngmix": None, "emcee (stock EnsembleSampler)": (cfg, "stock"),
+             "emcee (LeanEnsembleSampler)": (cfg, "lean"), "emcee (numba, default)": (cfg, "numba"),
+             "stretch": (cfg.replace(sampler="stretch"), "numba")}
     t = {k: np.zeros((len(gals), repeats)) for k in codes}
     ov = {"stock": [], "lean": []}
     for r in range(repeats):
         for gi, g in enumerate(gals):
             for code, c in codes.items():
                 t[code][gi, r] = (ngmix_galaxy(ngmix, g, cfg, prior, seed + r) if c is None
-                                  else shapecube_galaxy(g, c.replace(repeat=r), seed, "stock" in code))
+                                  else shapecube_galaxy(g, c[0].replace(repeat=r), seed, c[1]))
             print(f"  timing repeat {r} galaxy {gi}: " + ", ".join(f"{k} {v[gi, r]:.3f} s" for k, v in t.items()),
                   file=sys.stderr, flush=True)
         for lean, key in ((False, "stock"), (True, "lean")):
@@ -552,7 +553,7 @@ def print_timing(t, ov, load0, cfg):
                      f"{t['ngmix'].sum() / v.sum():.1f}", f"{ratio.min():.1f}-{ratio.max():.1f}"))
     print(md_table(["code", "mean s / galaxy", "range over galaxies x repeats", "ratio ngmix / code (totals)",
                     "per galaxy-repeat ratio range"], rows))
-    print(f"\n({n} galaxies x {R} repeats, interleaved: ngmix, shapecube emcee, shapecube stretch per galaxy.)")
+    print(f"\n({n} galaxies x {R} repeats, interleaved per galaxy in the order of the table.)")
     st, le = np.array(ov["stock"]), np.array(ov["lean"])
     print(f"\nemcee's own Python per run (trivial vectorised log-prob, same settings): stock emcee "
           f"{st.mean():.3f} s ({st.min():.3f}-{st.max():.3f}), shapecube's LeanEnsembleSampler {le.mean():.3f} s "

@@ -26,7 +26,17 @@ only the parts of each step that cost Python time without changing any number ar
 
 Hence for the same seed, starting walkers and log-prob function the chains, log-probs and
 acceptance counts are bit-identical to stock emcee's (tested: ``tests/test_ensemble.py``).
-Only the vectorised, blob-free case used by ``fit.run_mcmc`` is supported.
+Only the vectorised, blob-free case is supported.
+
+``run_emcee_stamps`` (what ``fit.run_mcmc`` runs for ``sampler="emcee"``) goes one step
+further: an emcee run's random numbers do not depend on its chain, so all of them are drawn
+up front from the run's Mersenne-Twister stream, decoded exactly as numpy's legacy
+``RandomState`` methods decode it (``legacy_step_draws``: ``random_sample`` for the move
+choice, ``shuffle`` of the split labels, ``rand`` and ``randint`` per half; NEP 19 freezes
+these legacy streams), z, the log factors and log u are computed with emcee's numpy
+expressions on the whole run at once, and the steps themselves run in numba
+(``gmix.redblue.redblue_run``) with no Python per step: again stock emcee's chains bit for
+bit (tested against ``emcee.EnsembleSampler``).
 """
 
 from __future__ import annotations
@@ -37,7 +47,8 @@ import emcee
 import numpy as np
 from numba import njit
 
-__all__ = ["LeanEnsembleSampler", "VectorStretchMove", "run_emcee"]
+__all__ = ["LeanEnsembleSampler", "VectorStretchMove", "legacy_step_draws", "run_emcee",
+           "run_emcee_stamps"]
 
 
 class VectorStretchMove(emcee.moves.StretchMove):
@@ -205,3 +216,155 @@ def run_emcee(log_prob_fn, p0, nburn: int, nsteps: int, a: float, seed, lean: bo
     acc0 = sampler.backend.accepted.copy()
     sampler.run_mcmc(state, nsteps, store=True, skip_initial_state_check=True)
     return sampler.get_chain(), sampler.backend.accepted - acc0
+
+
+@njit(cache=True, nogil=True)
+def _mask(v):
+    """Smallest all-ones bit mask >= v (numpy's ``gen_mask`` / ``random_interval``)."""
+    m = v
+    m |= m >> 1
+    m |= m >> 2
+    m |= m >> 4
+    m |= m >> 8
+    m |= m >> 16
+    return m
+
+
+@njit(cache=True, nogil=True)
+def _decode_steps(raw, nsteps, nw, inds, r, jr, u):
+    """Decode the raw 32-bit Mersenne-Twister outputs ``raw`` into the draws of ``nsteps``
+    emcee steps (``legacy_step_draws``). Returns the number of words used, or -1 if ``raw``
+    is too short. numpy's legacy decoding: a double from two words (a >> 5, b >> 6) as
+    (a 2^26 + b) / 2^53; an integer in [0, m] by masked rejection (word & mask, redrawn while
+    > m; no word when m = 0); ``shuffle`` as Fisher-Yates from the end, swapping item i with
+    item ``random_interval(i)``."""
+    n0 = (nw + 1) // 2
+    n1 = nw // 2
+    lab = np.empty(nw, np.int64)
+    pos = 0
+    n = raw.size
+    for step in range(nsteps):
+        # the sampler's choice of the (single) move: one double
+        if pos + 2 > n:
+            return -1
+        pos += 2
+        # RedBlueMove: inds = arange(nw) % 2, shuffled
+        for i in range(nw):
+            lab[i] = i % 2
+        for i in range(nw - 1, 0, -1):
+            m = _mask(np.uint32(i))
+            while True:
+                if pos >= n:
+                    return -1
+                v = raw[pos] & m
+                pos += 1
+                if v <= i:
+                    break
+            t = lab[i]
+            lab[i] = lab[v]
+            lab[v] = t
+        for i in range(nw):
+            inds[step, i] = lab[i]
+        # per half: rand(ns) (z), randint(nc, size=ns) (partners), rand(ns) (acceptance)
+        for half in range(2):
+            off = 0 if half == 0 else n0
+            ns = n0 if half == 0 else n1
+            nc = n1 if half == 0 else n0
+            if pos + 4 * ns + 2 * ns > n:  # worst case is longer: checked again below
+                return -1
+            for i in range(ns):
+                a = raw[pos] >> 5
+                b = raw[pos + 1] >> 6
+                pos += 2
+                r[step, off + i] = (a * 67108864.0 + b) / 9007199254740992.0
+            hi = nc - 1
+            m = _mask(np.uint32(hi))
+            for i in range(ns):
+                if hi == 0:
+                    jr[step, off + i] = 0
+                    continue
+                while True:
+                    if pos >= n:
+                        return -1
+                    v = raw[pos] & m
+                    pos += 1
+                    if v <= hi:
+                        break
+                jr[step, off + i] = v
+            if pos + 2 * ns > n:
+                return -1
+            for i in range(ns):
+                a = raw[pos] >> 5
+                b = raw[pos + 1] >> 6
+                pos += 2
+                u[step, off + i] = (a * 67108864.0 + b) / 9007199254740992.0
+    return pos
+
+
+def legacy_step_draws(random_state: np.random.RandomState, nsteps: int, nwalkers: int):
+    """The random numbers of ``nsteps`` steps of ``emcee.EnsembleSampler`` (one
+    ``StretchMove``, two splits) drawn from ``random_state`` exactly as emcee draws them, which
+    advances ``random_state`` past them. Returns (inds, r, jr, u), each (nsteps, nwalkers):
+    the shuffled split labels; the uniforms of z, the partner indices and the acceptance
+    uniforms (entries [0, n0) for the first half, n0 = ceil(nwalkers / 2), then the second)."""
+    st = random_state.get_state(legacy=False)
+    inds = np.empty((nsteps, nwalkers), np.int64)
+    r = np.empty((nsteps, nwalkers))
+    jr = np.empty((nsteps, nwalkers), np.int64)
+    u = np.empty((nsteps, nwalkers))
+    words = nsteps * (6 * nwalkers + 16)
+    while True:
+        bg = np.random.MT19937()
+        bg.state = {"bit_generator": "MT19937", "state": st["state"]}
+        raw = bg.random_raw(words).astype(np.uint32)
+        used = _decode_steps(raw, nsteps, nwalkers, inds, r, jr, u)
+        if used >= 0:
+            break
+        words *= 2
+    bg = np.random.MT19937()
+    bg.state = {"bit_generator": "MT19937", "state": st["state"]}
+    bg.random_raw(used)
+    new = bg.state["state"]
+    random_state.set_state(("MT19937", new["key"], new["pos"], st["has_gauss"], st["gauss"]))
+    return inds, r, jr, u
+
+
+ENGINES = ("numba", "lean", "stock")
+
+
+def run_emcee_stamps(ss, p0, nburn: int, nsteps: int, a: float, seed, tol: float,
+                     engine: str = "numba"):
+    """``run_emcee(ss.log_prob_fn(tol), p0, nburn, nsteps, a, seed)`` with the whole run in
+    numba (``gmix.redblue.redblue_run``): the same chains and acceptance counts, bit for bit
+    (module docstring). ``ss``: a ``gmix.StampSet``. Raises ValueError where emcee would (a
+    non-finite walker or proposal coordinate, a NaN initial log-prob). ``engine``: "numba"
+    (this), "lean" (``LeanEnsembleSampler``) or "stock" (``emcee.EnsembleSampler``), the
+    references it is tested and benchmarked against."""
+    if engine != "numba":
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+        return run_emcee(ss.log_prob_fn(tol), p0, nburn, nsteps, a, seed, lean=engine == "lean")
+    from .gmix.likelihood import logpost_batch
+    from .gmix.redblue import redblue_run
+
+    x = np.array(p0, dtype=np.float64, order="C")
+    nwalkers, ndim = x.shape
+    if not _all_finite(x):
+        raise ValueError("A parameter value was infinite or NaN")
+    lp = np.empty(nwalkers)
+    logpost_batch(x, ss.data, ss.wts, ss.geoms, ss.pk, ss.fk, ss.prior_arr, float(tol), lp)
+    if np.any(np.isnan(lp)):
+        raise ValueError("The initial log_prob was NaN")
+    ntot = nburn + nsteps
+    inds, r, jr, u = legacy_step_draws(np.random.RandomState(seed), ntot, nwalkers)
+    a = float(a)
+    zz = ((a - 1.0) * r + 1) ** 2.0 / a  # StretchMove.get_proposal, elementwise
+    factors = (ndim - 1.0) * np.log(zz)
+    logu = np.log(u)
+    chain = np.empty((nsteps, nwalkers, ndim))
+    nacc = np.zeros(nwalkers, dtype=np.int64)
+    bad = redblue_run(x, lp, nburn, nsteps, inds, jr, zz, factors, logu, ss.data, ss.wts,
+                      ss.geoms, ss.pk, ss.fk, ss.prior_arr, float(tol), chain, nacc)
+    if bad >= 0:
+        raise ValueError(f"A parameter value was infinite or NaN (step {bad})")
+    return chain, nacc

@@ -1,5 +1,6 @@
-"""The MCMC stage of a fit: walkers around the LM point, emcee (through
-``shapecube.ensemble.LeanEnsembleSampler``) or the numba stretch sampler (docs/decisions.md#mcmc)."""
+"""The MCMC stage of a fit: walkers around the LM point, emcee (stock emcee's chains bit for bit,
+run in numba by ``shapecube.ensemble.run_emcee_stamps``) or the numba stretch sampler
+(docs/decisions.md#mcmc)."""
 
 from __future__ import annotations
 
@@ -46,8 +47,9 @@ def _initial_walkers(ss: StampSet, centre, cov, nwalkers, rng):
 
 
 def run_mcmc(ss: StampSet, centre, cov, rng: np.random.Generator, config: FitConfig):
-    """emcee sampling of one StampSet. Returns (chain (nsteps, nwalkers, 6), acceptance per walker
-    during the sampling phase)."""
+    """MCMC of one StampSet: emcee (``ensemble.run_emcee_stamps``: stock emcee's chains, bit for
+    bit, with no Python per step) or the numba stretch sampler. Returns (chain (nsteps,
+    nwalkers, 6), acceptance per walker during the sampling phase)."""
     p0 = _initial_walkers(ss, centre, cov, config.nwalkers, rng)
     if config.sampler == "stretch":
         from .gmix.stretch import stretch_run
@@ -59,11 +61,11 @@ def run_mcmc(ss: StampSet, centre, cov, rng: np.random.Generator, config: FitCon
         stretch_run(p0, config.nburn, config.nsteps, config.stretch_a, uz, uj, ua, ss.data,
                     ss.wts, ss.geoms, ss.pk, ss.fk, ss.prior_arr, MCMC_LOGL_TOL, chain, nacc)
         return chain, nacc / config.nsteps
-    from .ensemble import run_emcee
+    from .ensemble import run_emcee_stamps
 
     seed = rng.integers(0, 2**32, size=8, dtype=np.uint64).astype(np.uint32)
-    chain, nacc = run_emcee(ss.log_prob_fn(MCMC_LOGL_TOL), p0, config.nburn, config.nsteps,
-                            config.stretch_a, seed)
+    chain, nacc = run_emcee_stamps(ss, p0, config.nburn, config.nsteps, config.stretch_a, seed,
+                                   MCMC_LOGL_TOL)
     acc = nacc / config.nsteps
     return chain, acc
 
