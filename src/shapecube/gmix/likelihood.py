@@ -45,13 +45,13 @@ import math
 import numpy as np
 from numba import njit
 
-from .mixture import _JIT, CHI2_CUT, _accumulate_row, _prepass, _setup, _workspace, vexp
+from .mixture import _JIT, _JIT_NORC, CHI2_CUT, _accumulate_row, _prepass, _setup, _workspace, vexp
 from .prior import log_prior_nb
 
 __all__ = ["NARROW_MAX", "RHO_MAX", "logpost_batch"]
 
 
-@njit(**_JIT)
+@njit(**_JIT_NORC)
 def _stamp_cross(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q, buf,
                  jlo, jhi, ex, bits, cut):
     """sum over the stamp of w m (m - 2 d) (chi^2 minus sum w d^2)."""
@@ -84,7 +84,7 @@ NARROW_MAX = 50.0
 NEX_COL = 8
 
 
-@njit(**_JIT)
+@njit(**_JIT_NORC)
 def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q,
                 mbuf, v, w, S, Si, ex, bits, box, cut):
     """Same quantity as ``_stamp_cross`` (sum over the stamp of w m (m - 2 d)), computed with
@@ -105,7 +105,7 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
     the component's correlation coefficient, so with |rho| <= RHO_MAX every box value is
     >= exp(-CHI2_CUT / (1 - RHO_MAX)) ~ 1e-214 of the peak (no underflow to 0 or denormals);
     the per-row/per-column factors are bounded by exp(sqrt(NARROW_MAX CHI2_CUT / (1 - rho^2)))
-    < 1e51 (no overflow). Rounding: <= ~2 multiplies per row step (<= ny steps): relative error
+    < 1e51, the centre row's factors over two columns by their square (no overflow). Rounding: <= ~2 multiplies per row step (<= ny steps): relative error
     ~ 4 ny eps of the value (tested against the exact model and the row kernel)."""
     h2 = h * h
     uilo = ny
@@ -173,23 +173,48 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
         t = NEX_COL * k
         c2i = (c2 - y0) / h + 0.5
         ic = int(min(max(np.floor(c2i), ilo * 1.0), ihi * 1.0))
-        # centre row: plain two-multiply recurrence along the row; column factors
-        val = norm[k] * ex[t]
-        r = ex[t + 1]
+        # centre row: two-multiply recurrence along the row, and the column factors S_j, 1/S_j,
+        # as two interleaved chains (even and odd columns: half the multiply latency);
+        # from column j to j + 2 the value is multiplied by r_j r_{j+1} = r_j^2 q, which
+        # itself is multiplied by q^4
         qk = q[k]
-        sv = ex[t + 2]
+        va = norm[k] * ex[t]
+        vb = va * ex[t + 1]
+        ra = ex[t + 1] * ex[t + 1] * qk
+        rb = ra * qk * qk
+        q4 = qk * qk
+        q4 = q4 * q4
+        sa = ex[t + 2]
         sr = ex[t + 3]
-        siv = 1.0 / sv
-        sir = 1.0 / sr
-        for j in range(nb):  # independent multiply chains (latency-bound, run in parallel)
-            v[j] = val
-            w[j] = val
-            S[j] = sv
-            Si[j] = siv
-            val *= r
-            r *= qk
-            sv *= sr
-            siv *= sir
+        sb = sa * sr
+        sr2 = sr * sr
+        sia = 1.0 / sa
+        sib = 1.0 / sb
+        sir2 = 1.0 / sr2
+        j = 0
+        while j + 1 < nb:
+            v[j] = va
+            w[j] = va
+            S[j] = sa
+            Si[j] = sia
+            v[j + 1] = vb
+            w[j + 1] = vb
+            S[j + 1] = sb
+            Si[j + 1] = sib
+            va *= ra
+            vb *= rb
+            ra *= q4
+            rb *= q4
+            sa *= sr2
+            sb *= sr2
+            sia *= sir2
+            sib *= sir2
+            j += 2
+        if j < nb:
+            v[j] = va
+            w[j] = va
+            S[j] = sa
+            Si[j] = sia
         row = mbuf[ic * nx + jlo: ic * nx + jlo + nb]
         for j in range(nb):
             row[j] += v[j]
@@ -237,21 +262,22 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
                 x = w[j] * (Si[j] * U)
                 w[j] = x
                 row[j] += x
+    # the reduction over whole rows uilo..uihi: one long contiguous loop (the pixels outside
+    # the union box's columns hold m = 0 and add exactly 0)
     acc = 0.0
-    n = ujhi - ujlo + 1
-    for i in range(uilo, uihi + 1):
-        b = i * nx + ujlo
-        mrow = mbuf[b: b + n]
-        drow = data[off + b: off + b + n]
-        wrow = wts[off + b: off + b + n]
-        for j in range(n):
-            m = mrow[j]
-            acc += wrow[j] * m * (m - 2.0 * drow[j])
-            mrow[j] = 0.0
+    b = uilo * nx
+    n = (uihi - uilo + 1) * nx
+    mrow = mbuf[b: b + n]
+    drow = data[off + b: off + b + n]
+    wrow = wts[off + b: off + b + n]
+    for j in range(n):
+        m = mrow[j]
+        acc += wrow[j] * m * (m - 2.0 * drow[j])
+        mrow[j] = 0.0
     return acc
 
 
-@njit(**_JIT)
+@njit(**_JIT_NORC)
 def _cuts(tol, sum_w_absd, sum_w, ncomp, norm, cut):
     """Per-component chi^2 cuts such that truncating the stamp's model changes its
     log-likelihood by at most ``tol`` (proof: module docstring, "Truncation"):

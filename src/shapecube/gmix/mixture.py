@@ -25,7 +25,9 @@ kernel's pieces ``_prepass`` and ``_accumulate_row``, and ``_workspace`` (its sc
   sum of the component peaks, i.e. at the float64 rounding level of the model itself.
 * Single-threaded (``nogil``): parallelism is over galaxies.
 * ``_JIT`` (the kernels' numba options): fastmath omits 'nnan'/'ninf', so the NaN checks
-  (``not (det > 0)``, the column kernel's NaN return) stay valid; ``cache=True``. numba checks
+  (``not (det > 0)``, the column kernel's NaN return) stay valid; ``cache=True``. ``_JIT_NORC``
+  adds "no reference counting" for the per-stamp kernels that allocate nothing
+  (``_no_refcount``). numba checks
   only the source file of a cached function itself, not those of the functions it calls, so
   ``gmix/__init__`` drops the whole folder's cached kernels whenever any of its sources changed
   (``gmix/_cache.py``).
@@ -47,6 +49,20 @@ NGEOM = 10
 
 _FM = {"nsz", "arcp", "contract", "afn", "reassoc"}
 _JIT = {"fastmath": _FM, "cache": True, "nogil": True}
+
+
+def _no_refcount() -> dict:
+    """numba options that compile a kernel without reference counting ("_nrt": False, where
+    this numba has that option; else none). For kernels that allocate nothing: numba otherwise
+    increments and decrements (atomically) the reference count of every array argument and
+    every slice, ~0.3 us per call of the column kernel here (benchmarks/RESULTS.md)."""
+    from numba.core import cpu
+
+    return {"_nrt": False} if hasattr(cpu.CPUTargetOptions, "_nrt") else {}
+
+
+#: ``_JIT`` for kernels that allocate nothing and are called per parameter vector and stamp
+_JIT_NORC = {**_JIT, **_no_refcount()}
 _TWO_PI = 2.0 * math.pi
 
 
