@@ -214,12 +214,13 @@ def test_residuals_and_s2n():
     assert s2n == pytest.approx(np.sum(d * m * w) / np.sqrt(np.sum(m * m * w)), rel=1e-12)
 
 
-def test_vexp_accuracy():
-    from shapecube.gmix.mixture import vexp
+@pytest.mark.parametrize("name", ["vexp", "vexp_fma"])
+def test_vexp_accuracy(name):
+    import shapecube.gmix.mixture as mx
 
     x = np.concatenate([np.linspace(-745, 710, 20001), np.random.default_rng(0).uniform(-50, 50, 5000)])
     y = x.copy()
-    vexp(y, np.empty(x.size, np.int64), x.size)
+    getattr(mx, name)(y, np.empty(x.size, np.int64), x.size)
     ref = np.exp(np.clip(x, -700, 700))
     assert np.all(np.abs(y / ref - 1) < 5e-16 * 4)
 

@@ -17,8 +17,10 @@ Per galaxy and fit (``fit_one``):
    covariance is (J^T J)^-1 with J the central-difference Jacobian of all residuals (prior
    rows included) at the best point.
 3. MCMC: emcee.EnsembleSampler(nwalkers, 6, log_prob, vectorize=True) with its StretchMove
-   (run as ``ensemble.LeanEnsembleSampler``: emcee's sampler with its per-step Python overhead
-   cut, bit-identical chains, see ``shapecube.ensemble``) — one numba call per half-step for all walkers (``StampSet.log_prob_fn``: the log-posterior with the model
+   (run by ``ensemble.run_emcee_stamps``: the run's random stream drawn up front as emcee
+   draws it, the steps in numba, stock emcee's chains bit for bit, see ``shapecube.ensemble``)
+   on the batched log-posterior of all walkers of a half-step (``gmix.logpost_batch``, as
+   ``StampSet.log_prob_fn`` hands it to emcee itself: the log-posterior with the model
    truncated at a noise-scaled level that provably changes the log-likelihood by at most
    MCMC_LOGL_TOL = 1e-3, see ``gmix.likelihood``; LM, s2n and ``log_posterior`` use the exact
    model); walkers drawn from Normal(LM point, LM covariance) with the

@@ -87,11 +87,10 @@ class FitConfig:
     "gauss". repeat: mixed into the MCMC seed stream (Gelman-Rubin repeats). lm_max_nfev,
     lm_ftol, lm_xtol: least_squares settings. min_acceptance: FLAG_LOW_ACCEPTANCE threshold.
     stretch_a: the stretch-move scale a. sampler: "emcee" (emcee.EnsembleSampler, vectorised:
-    the paper's/ngmix's sampler, default; run through ``ensemble.LeanEnsembleSampler``, which
-    gives stock emcee's chains bit for bit) or "stretch" (our numba implementation of the same
-    Goodman & Weare stretch move, ``gmix.stretch.stretch_run``: the same algorithm without
-    emcee's Python per step, ~0.05 s per run even when lean; different random streams, hence
-    other chains).
+    the paper's/ngmix's sampler, default; run by ``ensemble.run_emcee_stamps``, which gives
+    stock emcee's chains bit for bit with no Python per step) or "stretch" (our numba
+    implementation of the same Goodman & Weare stretch move, ``gmix.stretch.stretch_run``:
+    the same algorithm, different random streams, hence other chains; now as fast).
 
     Limits (a ConfigError names the field otherwise): nwalkers an even integer >= 12 (twice the
     6 parameters, as emcee's stretch move needs, and even for its red-blue half-steps); nburn

@@ -45,7 +45,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .mixture import _JIT, _JIT_NORC, CHI2_CUT, _accumulate_row, _prepass, _setup, _workspace, vexp
+from .mixture import _JIT, _JIT_NORC, CHI2_CUT, _accumulate_row, _prepass, _setup, _workspace, vexp_fma
 from .prior import log_prior_nb
 
 __all__ = ["NARROW_MAX", "RHO_MAX", "logpost_batch"]
@@ -161,7 +161,7 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
         ex[t + 7] = 0.0
     if uihi < 0:
         return 0.0
-    vexp(ex, bits, NEX_COL * ncomp)
+    vexp_fma(ex, bits, NEX_COL * ncomp)
     for k in range(ncomp):
         ilo = box[4 * k]
         ihi = box[4 * k + 1]
@@ -191,16 +191,19 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
         sia = 1.0 / sa
         sib = 1.0 / sb
         sir2 = 1.0 / sr2
+        row = mbuf[ic * nx + jlo: ic * nx + jlo + nb]  # the centre row is added on the way
         j = 0
         while j + 1 < nb:
             v[j] = va
             w[j] = va
             S[j] = sa
             Si[j] = sia
+            row[j] += va
             v[j + 1] = vb
             w[j + 1] = vb
             S[j + 1] = sb
             Si[j + 1] = sib
+            row[j + 1] += vb
             va *= ra
             vb *= rb
             ra *= q4
@@ -215,9 +218,7 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
             w[j] = va
             S[j] = sa
             Si[j] = sia
-        row = mbuf[ic * nx + jlo: ic * nx + jlo + nb]
-        for j in range(nb):
-            row[j] += v[j]
+            row[j] += va
         T = ex[t + 4]
         qc = ex[t + 5]
         # two rows per sweep over the columns (fewer loads/stores of v and S per pixel)

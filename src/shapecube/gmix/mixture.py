@@ -40,7 +40,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["CHI2_CUT", "NGEOM", "vexp"]
+__all__ = ["CHI2_CUT", "NGEOM", "vexp", "vexp_fma"]
 
 #: components are evaluated where chi^2 < CHI2_CUT, i.e. value > exp(-CHI2_CUT/2) ~ 1e-16 peak
 CHI2_CUT = 73.7
@@ -103,14 +103,9 @@ _C = (1.0, 1.0, 1 / 2, 1 / 6, 1 / 24, 1 / 120, 1 / 720, 1 / 5040, 1 / 40320, 1 /
       1 / 3628800, 1 / 39916800, 1 / 479001600)
 
 
-@njit(fastmath={"contract"}, cache=True, nogil=True)
-def vexp(x, bits, n):
-    """x[:n] = exp(x[:n]) in place, as a loop LLVM can vectorise (numba's math.exp is a scalar
-    libm call, ~14 ns here): Cody-Waite range reduction x = k ln2 + r, degree-12 Taylor
-    polynomial for exp(r), 2^k built from its IEEE bits (``bits``: int64 scratch of size >= n).
-    Arguments are clamped to [-700, 700]; accuracy ~2 ulp (tested against math.exp). Only
-    fused multiply-adds are allowed (no reassociation, which would undo the Cody-Waite split):
-    the Horner steps become one FMA each, 1.5x faster at the same accuracy."""
+@njit(inline="always")
+def _vexp_body(x, bits, n):
+    """The loop of ``vexp`` and ``vexp_fma`` (inlined: compiled with their options)."""
     for t in range(n):
         v = x[t]
         v = min(max(v, -700.0), 700.0)
@@ -134,6 +129,24 @@ def vexp(x, bits, n):
     scale = bits.view(np.float64)
     for t in range(n):
         x[t] *= scale[t]
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def vexp(x, bits, n):
+    """x[:n] = exp(x[:n]) in place, as a loop LLVM can vectorise (numba's math.exp is a scalar
+    libm call, ~14 ns here): Cody-Waite range reduction x = k ln2 + r, degree-12 Taylor
+    polynomial for exp(r), 2^k built from its IEEE bits (``bits``: int64 scratch of size >= n).
+    Arguments are clamped to [-700, 700]; accuracy ~2 ulp (tested against math.exp). No
+    fastmath (reassociation would undo the Cody-Waite split)."""
+    _vexp_body(x, bits, n)
+
+
+@njit(fastmath={"contract"}, cache=True, nogil=True)
+def vexp_fma(x, bits, n):
+    """``vexp`` with fused multiply-adds (each Horner step one FMA; contraction only): 1.5x
+    faster at the same accuracy (tested), other last bits. Used by the MCMC's column kernel;
+    ``vexp`` keeps the exact model's bits (LM, S/N, model images) as they were."""
+    _vexp_body(x, bits, n)
 
 
 @njit(**_JIT)
