@@ -150,24 +150,30 @@ def stampset_of(stamps):
     return StampSet(*(list(col) for col in zip(*stamps)))
 
 
-def random_stamps(rng, surveys, truth):
+def random_stamps(rng, surveys, truth, one_weight=False):
+    """Noisy stamps of ``truth``; weights vary per pixel with some masked (0), or, with
+    ``one_weight``, are the stamp's one inverse noise variance (the simulation's default)."""
     stamps = []
     for s in surveys:
         n = s.stamp_size
         m = model_image_reference(truth, (n, n), s.pixel_scale, s.psf_sigma**2)
         sig = m.max() / 10
         d = m + rng.normal(0, sig, m.shape)
-        w = rng.uniform(0.5, 1.5, m.shape) / sig**2
-        w[rng.random(m.shape) < 0.05] = 0.0  # some masked pixels
+        if one_weight:
+            w = np.full(m.shape, sig**-2.0)
+        else:
+            w = rng.uniform(0.5, 1.5, m.shape) / sig**2
+            w[rng.random(m.shape) < 0.05] = 0.0  # some masked pixels
         stamps.append((d, w, s.pixel_scale, s.psf_sigma))
     return stamps
 
 
 @pytest.mark.parametrize("surveys", [[LSST], [EUCLID], [LSST, EUCLID]], ids=["lsst", "euclid", "joint"])
-def test_batched_logpost_equals_brute_force(surveys):
+@pytest.mark.parametrize("one_weight", [False, True], ids=["pixel-weights", "one-weight"])
+def test_batched_logpost_equals_brute_force(surveys, one_weight):
     rng = np.random.default_rng(3)
     truth = np.array([0.03, -0.02, 0.2, 0.1, 0.25, 3.0])
-    stamps = random_stamps(rng, surveys, truth)
+    stamps = random_stamps(rng, surveys, truth, one_weight)
     ss = stampset_of(stamps)
     nw = 50
     pars = truth + rng.normal(0, 1, (nw, 6)) * np.array([0.1, 0.1, 0.2, 0.2, 0.1, 0.5])
@@ -227,14 +233,15 @@ def test_vexp_accuracy(name):
 
 @pytest.mark.parametrize("surveys", [[LSST], [EUCLID], [LSST, EUCLID]], ids=["lsst", "euclid", "joint"])
 @pytest.mark.parametrize("tol", [1e-6, 1e-3, 1e-1])
-def test_truncated_loglike_within_bound(surveys, tol):
+@pytest.mark.parametrize("one_weight", [False, True], ids=["pixel-weights", "one-weight"])
+def test_truncated_loglike_within_bound(surveys, tol, one_weight):
     """log_posterior(tol) differs from the exact one by <= tol (the proven bound of the
     noise-scaled truncation, gmix.likelihood docstring), for random parameters (incl. very elongated,
-    narrow, off-centre and faint ones) on noisy stamps with masked pixels; and it does
-    truncate (not identical for all)."""
+    narrow, off-centre and faint ones) on noisy stamps with masked pixels or of one weight; and
+    it does truncate (not identical for all)."""
     rng = np.random.default_rng(11)
     truth = np.array([0.03, -0.02, 0.2, 0.1, 0.25, 3.0])
-    stamps = random_stamps(rng, surveys, truth)
+    stamps = random_stamps(rng, surveys, truth, one_weight)
     ss = stampset_of(stamps)
     nw = 400
     pars = np.column_stack([
@@ -256,16 +263,22 @@ def test_truncated_loglike_within_bound(surveys, tol):
     assert np.array_equal(ss.log_prob_fn(tol)(pars[fin]), trunc[fin])
 
 
-def test_column_kernel_equals_row_kernel():
-    """The column-recurrence kernel (default) and the row kernel (fallback) agree to rounding."""
+@pytest.mark.parametrize("one_weight", [False, True], ids=["pixel-weights", "one-weight"])
+def test_column_kernel_equals_row_kernel(one_weight):
+    """The column-recurrence kernel (default) and the row kernel (fallback) agree to rounding,
+    with per-pixel weights and with one weight per stamp (the column kernel's weight-free
+    reduction), and the per-pixel path agrees on a one-weight stamp too."""
     from shapecube.gmix.likelihood import _stamp_cols, _stamp_cross
     from shapecube.gmix.mixture import CHI2_CUT, _setup, _workspace
 
     rng = np.random.default_rng(2)
     truth = np.array([0.0, 0.0, 0.3, -0.2, 0.4, 5.0])
     d, w, h, ps = random_stamps(rng, [EUCLID], truth)[0]
+    if one_weight:
+        w = np.full_like(w, w.max())
     ss = StampSet([d], [w], [h], [ps])
     g = ss.geoms[0]
+    assert (g[10] == w.max()) if one_weight else (g[10] == 0.0 and np.ptp(w) > 0)
     ny, nx = int(g[0]), int(g[1])
     nc = ss.pk.size
     A, B, C, Syy, norm, q = (np.empty(nc) for _ in range(6))
@@ -277,9 +290,9 @@ def test_column_kernel_equals_row_kernel():
     for par in truth + rng.normal(0, 1, (30, 6)) * np.array([0.3, 0.3, 0.2, 0.2, 0.2, 1.0]):
         par[4] = abs(par[4])
         assert _setup(par[2], par[3], par[4], par[5], g[6], h, ss.pk, ss.fk, A, B, C, Syy, norm, q)
-        a = _stamp_cols(par[0], par[1], ss.data, ss.wts, 0, ny, nx, g[3], g[4], h, nc, A, B, C,
-                        Syy, norm, q, mb, *vv, np.empty(8 * nc), np.empty(8 * nc, np.int64),
-                        np.empty(4 * nc, np.int64), cut)
+        a, a0 = (_stamp_cols(par[0], par[1], ss.data, ss.wts, 0, ny, nx, g[3], g[4], h, nc, A, B,
+                             C, Syy, norm, q, mb, *vv, np.empty(8 * nc), np.empty(8 * nc, np.int64),
+                             np.empty(4 * nc, np.int64), cut, wc) for wc in (g[10], 0.0))
         b = _stamp_cross(par[0], par[1], ss.data, ss.wts, 0, ny, nx, g[3], g[4], h, nc, A, B, C,
                          Syy, norm, q, buf, jlo, jhi, ex, bits, cut)
         assert not mb.any()  # the model buffer is left zeroed
@@ -287,4 +300,5 @@ def test_column_kernel_equals_row_kernel():
             nfall += 1
             continue
         assert a == pytest.approx(b, rel=1e-12, abs=1e-9)
+        assert a0 == pytest.approx(b, rel=1e-12, abs=1e-9)
     assert nfall < 10

@@ -86,7 +86,7 @@ NEX_COL = 8
 
 @njit(**_JIT_NORC)
 def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q,
-                mbuf, v, w, S, Si, ex, bits, box, cut):
+                mbuf, v, w, S, Si, ex, bits, box, cut, wconst):
     """Same quantity as ``_stamp_cross`` (sum over the stamp of w m (m - 2 d)), computed with
     SIMD-friendly column recurrences; returns NaN (and touches nothing) where not applicable.
 
@@ -264,12 +264,19 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
                 w[j] = x
                 row[j] += x
     # the reduction over whole rows uilo..uihi: one long contiguous loop (the pixels outside
-    # the union box's columns hold m = 0 and add exactly 0)
+    # the union box's columns hold m = 0 and add exactly 0); a stamp of one weight (wconst >
+    # 0) reads no weights (two streams instead of three: ~2x faster where they exceed L1)
     acc = 0.0
     b = uilo * nx
     n = (uihi - uilo + 1) * nx
     mrow = mbuf[b: b + n]
     drow = data[off + b: off + b + n]
+    if wconst > 0.0:
+        for j in range(n):
+            m = mrow[j]
+            acc += m * (m - 2.0 * drow[j])
+            mrow[j] = 0.0
+        return wconst * acc
     wrow = wts[off + b: off + b + n]
     for j in range(n):
         m = mrow[j]
@@ -353,7 +360,7 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
                 _cuts(tol_s, geoms[s, 8], geoms[s, 9], ncomp, norm, cut)
             cr = _stamp_cols(c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,
                              ncomp, A, B, C, Syy, norm, q, mbuf, cv, cw, cS, cSi, cex, cbits, box,
-                             cut)
+                             cut, geoms[s, 10])
             if cr != cr:  # column kernel not applicable (very elongated / narrow component)
                 cr = _stamp_cross(
                     c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,

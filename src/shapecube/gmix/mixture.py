@@ -4,11 +4,12 @@
 Stamps are passed packed: all pixels of all stamps of one fit in one flat float64 array
 (``data``, ``wts``), and one row of ``geoms`` per stamp (``NGEOM`` columns):
 
-    geoms[s] = (ny, nx, offset, x0, y0, h, psf_var, sum_w_d2, sum_w_absd, sum_w)
+    geoms[s] = (ny, nx, offset, x0, y0, h, psf_var, sum_w_d2, sum_w_absd, sum_w, w_const)
 
 (x0, y0) the sky position (arcsec) of pixel (0, 0), h the pixel scale, psf_var the per-axis PSF
 variance added to each component, sum_w_d2 = sum(w d^2), sum_w_absd = sum(w |d|), sum_w =
-sum(w) of the stamp (precomputed once, ``stamps.StampSet``).
+sum(w) of the stamp (precomputed once, ``stamps.StampSet``), w_const the weight where all of
+the stamp's pixels have one weight (> 0; sky-limited stamps, the simulation's default), else 0.
 
 Here: ``_setup`` (each component's inverse covariance, marginal y variance, normalisation and
 row ratio from (e1, e2, T, F) and the PSF); ``vexp`` (exp as a vectorisable loop); the row
@@ -45,7 +46,7 @@ __all__ = ["CHI2_CUT", "NGEOM", "vexp", "vexp_fma"]
 #: components are evaluated where chi^2 < CHI2_CUT, i.e. value > exp(-CHI2_CUT/2) ~ 1e-16 peak
 CHI2_CUT = 73.7
 #: columns of ``geoms`` (module docstring)
-NGEOM = 10
+NGEOM = 11
 
 _FM = {"nsz", "arcp", "contract", "afn", "reassoc"}
 _JIT = {"fastmath": _FM, "cache": True, "nogil": True}

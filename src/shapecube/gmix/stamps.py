@@ -46,6 +46,7 @@ class StampSet:
                 ny, nx, offs[s], pixel_coords(nx, h)[0], pixel_coords(ny, h)[0], h,
                 psf_variance(ps, h, pixel_response), float(np.sum(w * d * d)),
                 float(np.sum(w * np.abs(d))), float(np.sum(w)),
+                float(w[0]) if w.size and w[0] > 0 and np.all(w == w[0]) else 0.0,
             )
         self.sqrtw = np.sqrt(self.wts)
         self.pixel_scales = [float(h) for h in pixel_scales]
