@@ -1,0 +1,118 @@
+"""A/B of the MCMC log-posterior kernel, two versions in one process (not a test).
+
+    NUMBA_NUM_THREADS=1 python benchmarks/bench_kernel_ab.py --ref-src DIR [--galaxies 12]
+
+DIR: the ``src`` folder of another shapecube version (``git archive <commit> src | tar -x -C
+/tmp/ref``, then ``--ref-src /tmp/ref/src``). Its ``gmix/{mixture,prior,likelihood}.py`` are
+copied into a temporary package and imported beside this tree's, so both kernels run in one
+process, interleaved. Per galaxy of the real COSMOS mix (seed 20190101) and fit (LSST, Euclid,
+joint): a batch of 25 walkers drawn from Normal(LM point, LM covariance), as the sampler calls
+it, ``logpost_batch(..., tol=MCMC_LOGL_TOL)`` called 40 times from numba (no dispatch
+overhead), best of 7 rounds, microseconds per evaluation. Also checks that both versions stay
+within the truncation bound of the exact (tol = 0) log-posterior of this tree.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import numpy as np
+from machine import cpu_model  # benchmarks/machine.py
+from numba import njit
+
+from shapecube.fit import MCMC_LOGL_TOL, FitConfig, _lm_on_stampset, make_stampset, start_point
+from shapecube.gmix.likelihood import logpost_batch
+from shapecube.survey import EUCLID, LSST
+
+SURVEYS = {"lsst": LSST, "euclid": EUCLID}
+FITS = {"lsst": ["lsst"], "euclid": ["euclid"], "joint": ["lsst", "euclid"]}
+
+
+def reference_kernel(src: str):
+    """logpost_batch of the version in ``src`` (its gmix kernels as a temporary package) and
+    the number of geoms columns it expects."""
+    tmp = Path(tempfile.mkdtemp(prefix="shapecube-ref-"))
+    pkg = tmp / "ref_gmix"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    for name in ("mixture", "prior", "likelihood"):
+        shutil.copy(Path(src) / "shapecube" / "gmix" / f"{name}.py", pkg / f"{name}.py")
+    sys.path.insert(0, str(tmp))
+    from ref_gmix.likelihood import logpost_batch as ref
+    from ref_gmix.mixture import NGEOM
+
+    return ref, NGEOM
+
+
+def looped(f):
+    @njit
+    def loop(reps, x, data, wts, geoms, pk, fk, prior, tol, out):
+        for _ in range(reps):
+            f(x, data, wts, geoms, pk, fk, prior, tol, out)
+
+    return loop
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--ref-src", required=True)
+    ap.add_argument("--galaxies", type=int, default=12)
+    args = ap.parse_args()
+    import shapecube as sc
+
+    ref, ref_ngeom = reference_kernel(args.ref_src)
+    kernels = {"reference": looped(ref), "this tree": looped(logpost_batch)}
+    n = args.galaxies
+    cube = sc.simulate(n, seed=20190101, chunk=n).compute()
+    ims = {s: cube[f"image_{s}"].values.astype(np.float64) for s in SURVEYS}
+    wts = {s: cube[f"weight_{s}"].values.astype(np.float64) for s in SURVEYS}
+    e0 = cube["e_lensed"].values
+    cfg = FitConfig()
+    rows = []
+    for fit, names in FITS.items():
+        t = {k: [] for k in kernels}
+        worst = {k: 0.0 for k in kernels}
+        for g in range(n):
+            ss = make_stampset({s: ims[s][g] for s in names}, {s: wts[s][g] for s in names}, SURVEYS, cfg)
+            p, c, _ = _lm_on_stampset(ss, start_point(ss, e0[g]), cfg)
+            try:
+                x = p + np.random.default_rng(g).standard_normal((25, 6)) @ np.linalg.cholesky(c).T
+            except (np.linalg.LinAlgError, ValueError):
+                continue
+            exact = ss.log_posterior(x)
+            geoms = {"reference": np.ascontiguousarray(ss.geoms[:, :ref_ngeom]), "this tree": ss.geoms}
+            out = np.empty(25)
+            best = {k: np.inf for k in kernels}
+            for k, f in kernels.items():
+                f(1, x, ss.data, ss.wts, geoms[k], ss.pk, ss.fk, ss.prior_arr, MCMC_LOGL_TOL, out)
+                fin = np.isfinite(exact)
+                worst[k] = max(worst[k], float(np.max(np.abs(out[fin] - exact[fin]), initial=0.0)))
+            for _ in range(7):
+                for k, f in kernels.items():
+                    t0 = time.perf_counter()
+                    f(40, x, ss.data, ss.wts, geoms[k], ss.pk, ss.fk, ss.prior_arr, MCMC_LOGL_TOL, out)
+                    best[k] = min(best[k], time.perf_counter() - t0)
+            for k in kernels:
+                t[k].append(best[k] / 40 / 25 * 1e6)
+        a, b = np.array(t["reference"]), np.array(t["this tree"])
+        rows.append((fit, len(a), a.mean(), b.mean(), (a / b).mean(), (a / b).min(), (a / b).max(),
+                     worst["reference"], worst["this tree"]))
+    print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs; {n} galaxies of the real mix, batches of 25 "
+          f"walkers about the LM point, tol = {MCMC_LOGL_TOL:g}, best of 7 interleaved rounds\n")
+    print("| fit | galaxies | reference µs / eval | this tree µs / eval | speed-up (mean, min-max per galaxy) "
+          "| max abs(trunc - exact): reference / this tree |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for fit, ng, a, b, r, rmin, rmax, wa, wb in rows:
+        print(f"| {fit} | {ng} | {a:.2f} | {b:.2f} | {r:.2f} ({rmin:.2f}-{rmax:.2f}) | {wa:.1e} / {wb:.1e} |")
+
+
+if __name__ == "__main__":
+    main()
