@@ -37,9 +37,7 @@ def test_lean_emcee_bit_identical_toy(nwalkers, a):
     assert np.all(chain[..., 2] <= 1.0)
 
 
-@pytest.mark.parametrize("names", [("lsst",), ("lsst", "euclid")])
-def test_lean_emcee_bit_identical_real_stamp(names):
-    """The MCMC log-prob of fit.run_mcmc on a noisy stamp (single and joint)."""
+def _real_stampset(names, noise=0.1):
     surveys = {"lsst": LSST, "euclid": EUCLID}
     rng = np.random.default_rng(3)
     truth = np.array([0.01, -0.02, 0.25, -0.15, 0.35, 2.0])
@@ -47,9 +45,15 @@ def test_lean_emcee_bit_identical_real_stamp(names):
     for n in names:
         s = surveys[n]
         m = model_image(truth, (s.stamp_size,) * 2, s.pixel_scale, s.psf_sigma)
-        ims[n] = m + rng.normal(0.0, 0.1 * m.max(), m.shape)
-        wts[n] = np.full(m.shape, (0.1 * m.max()) ** -2)
-    ss = make_stampset(ims, wts, surveys, FitConfig())
+        ims[n] = m + rng.normal(0.0, noise * m.max(), m.shape)
+        wts[n] = np.full(m.shape, (noise * m.max()) ** -2)
+    return make_stampset(ims, wts, surveys, FitConfig()), truth, rng
+
+
+@pytest.mark.parametrize("names", [("lsst",), ("lsst", "euclid")])
+def test_lean_emcee_bit_identical_real_stamp(names):
+    """The MCMC log-prob of fit.run_mcmc on a noisy stamp (single and joint)."""
+    ss, truth, rng = _real_stampset(names)
     p0 = truth + rng.standard_normal((16, 6)) * [0.01, 0.01, 0.02, 0.02, 0.02, 0.05]
     seed = np.arange(8, dtype=np.uint32) + 11
     chain, nacc = _same(ss.log_prob_fn(MCMC_LOGL_TOL), p0, 10, 8, 2.0, seed)
@@ -81,22 +85,9 @@ def test_legacy_step_draws_are_randomstates_own_draws():
 def test_legacy_step_draws_grows_a_short_buffer():
     from shapecube.ensemble import _decode_steps
 
-    raw = np.random.default_rng(0).integers(0, 2**32, size=100, dtype=np.uint64).astype(np.uint32)
+    raw = np.random.default_rng(0).integers(0, 2**32, size=100, dtype=np.uint64)
     out = [np.empty((3, 12), np.int64), np.empty((3, 12)), np.empty((3, 12), np.int64), np.empty((3, 12))]
     assert _decode_steps(raw, 3, 12, *out) == -1  # 3 steps need > 100 words: caller redraws
-
-
-def _real_stampset(names, noise=0.1):
-    surveys = {"lsst": LSST, "euclid": EUCLID}
-    rng = np.random.default_rng(3)
-    truth = np.array([0.01, -0.02, 0.25, -0.15, 0.35, 2.0])
-    ims, wts = {}, {}
-    for n in names:
-        s = surveys[n]
-        m = model_image(truth, (s.stamp_size,) * 2, s.pixel_scale, s.psf_sigma)
-        ims[n] = m + rng.normal(0.0, noise * m.max(), m.shape)
-        wts[n] = np.full(m.shape, (noise * m.max()) ** -2)
-    return make_stampset(ims, wts, surveys, FitConfig()), truth, rng
 
 
 @pytest.mark.parametrize("names,nw", [(("lsst",), 50), (("lsst", "euclid"), 16), (("euclid",), 12)])

@@ -231,80 +231,80 @@ def _mask(v):
 
 
 @njit(cache=True, nogil=True)
+def _bounded(raw, pos, hi):
+    """numpy's legacy integer in [0, hi] from the words raw[pos:]: masked rejection (word &
+    mask, redrawn while > hi; no word at all when hi = 0). Returns (value, next position), the
+    position -1 when ``raw`` ran out."""
+    if hi == 0:
+        return 0, pos
+    m = _mask(np.int64(hi))
+    while pos < raw.size:
+        v = np.int64(raw[pos]) & m
+        pos += 1
+        if v <= hi:
+            return v, pos
+    return 0, -1
+
+
+@njit(cache=True, nogil=True)
+def _doubles(raw, pos, out):
+    """numpy's legacy doubles in [0, 1) into ``out``, each from two words (a >> 5, b >> 6) as
+    (a 2^26 + b) / 2^53. Returns the next position, -1 when ``raw`` is too short."""
+    if pos < 0 or pos + 2 * out.size > raw.size:
+        return -1
+    for i in range(out.size):
+        a = raw[pos] >> 5
+        b = raw[pos + 1] >> 6
+        pos += 2
+        out[i] = (a * 67108864.0 + b) / 9007199254740992.0
+    return pos
+
+
+@njit(cache=True, nogil=True)
 def _decode_steps(raw, nsteps, nw, inds, r, jr, u):
-    """Decode the raw 32-bit Mersenne-Twister outputs ``raw`` into the draws of ``nsteps``
-    emcee steps (``legacy_step_draws``). Returns the number of words used, or -1 if ``raw``
-    is too short. numpy's legacy decoding: a double from two words (a >> 5, b >> 6) as
-    (a 2^26 + b) / 2^53; an integer in [0, m] by masked rejection (word & mask, redrawn while
-    > m; no word when m = 0); ``shuffle`` as Fisher-Yates from the end, swapping item i with
-    item ``random_interval(i)``."""
+    """Decode the raw 32-bit Mersenne-Twister outputs ``raw`` (uint64) into the draws of ``nsteps``
+    emcee steps (``legacy_step_draws``) as numpy's legacy ``RandomState`` decodes them
+    (``_doubles``, ``_bounded``; ``shuffle`` is Fisher-Yates from the end, item i swapped with
+    item ``_bounded(i)``). Returns the number of words used, or -1 if ``raw`` is too short."""
     n0 = (nw + 1) // 2
     n1 = nw // 2
     lab = np.empty(nw, np.int64)
+    one = np.empty(1)
     pos = 0
-    n = raw.size
     for step in range(nsteps):
-        # the sampler's choice of the (single) move: one double
-        if pos + 2 > n:
-            return -1
-        pos += 2
+        pos = _doubles(raw, pos, one)  # the sampler's choice of the (single) move
         # RedBlueMove: inds = arange(nw) % 2, shuffled
         for i in range(nw):
             lab[i] = i % 2
         for i in range(nw - 1, 0, -1):
-            m = _mask(np.uint32(i))
-            while True:
-                if pos >= n:
-                    return -1
-                v = raw[pos] & m
-                pos += 1
-                if v <= i:
-                    break
+            if pos < 0:
+                return -1
+            v, pos = _bounded(raw, pos, i)
             t = lab[i]
             lab[i] = lab[v]
             lab[v] = t
-        for i in range(nw):
-            inds[step, i] = lab[i]
+        inds[step, :] = lab
         # per half: rand(ns) (z), randint(nc, size=ns) (partners), rand(ns) (acceptance)
         for half in range(2):
-            off = 0 if half == 0 else n0
-            ns = n0 if half == 0 else n1
+            lo = 0 if half == 0 else n0
+            hi = n0 if half == 0 else nw
             nc = n1 if half == 0 else n0
-            if pos + 4 * ns + 2 * ns > n:  # worst case is longer: checked again below
-                return -1
-            for i in range(ns):
-                a = raw[pos] >> 5
-                b = raw[pos + 1] >> 6
-                pos += 2
-                r[step, off + i] = (a * 67108864.0 + b) / 9007199254740992.0
-            hi = nc - 1
-            m = _mask(np.uint32(hi))
-            for i in range(ns):
-                if hi == 0:
-                    jr[step, off + i] = 0
-                    continue
-                while True:
-                    if pos >= n:
-                        return -1
-                    v = raw[pos] & m
-                    pos += 1
-                    if v <= hi:
-                        break
-                jr[step, off + i] = v
-            if pos + 2 * ns > n:
-                return -1
-            for i in range(ns):
-                a = raw[pos] >> 5
-                b = raw[pos + 1] >> 6
-                pos += 2
-                u[step, off + i] = (a * 67108864.0 + b) / 9007199254740992.0
+            pos = _doubles(raw, pos, r[step, lo:hi])
+            for i in range(lo, hi):
+                if pos < 0:
+                    return -1
+                jr[step, i], pos = _bounded(raw, pos, nc - 1)
+            pos = _doubles(raw, pos, u[step, lo:hi])
+        if pos < 0:
+            return -1
     return pos
 
 
-def legacy_step_draws(random_state: np.random.RandomState, nsteps: int, nwalkers: int):
+def legacy_step_draws(random_state: np.random.RandomState, nsteps: int, nwalkers: int,
+                      advance: bool = True):
     """The random numbers of ``nsteps`` steps of ``emcee.EnsembleSampler`` (one
     ``StretchMove``, two splits) drawn from ``random_state`` exactly as emcee draws them, which
-    advances ``random_state`` past them. Returns (inds, r, jr, u), each (nsteps, nwalkers):
+    (``advance``) moves ``random_state`` past them. Returns (inds, r, jr, u), each (nsteps, nwalkers):
     the shuffled split labels; the uniforms of z, the partner indices and the acceptance
     uniforms (entries [0, n0) for the first half, n0 = ceil(nwalkers / 2), then the second)."""
     st = random_state.get_state(legacy=False)
@@ -312,15 +312,18 @@ def legacy_step_draws(random_state: np.random.RandomState, nsteps: int, nwalkers
     r = np.empty((nsteps, nwalkers))
     jr = np.empty((nsteps, nwalkers), np.int64)
     u = np.empty((nsteps, nwalkers))
-    words = nsteps * (6 * nwalkers + 16)
+    # a step uses ~6.7 words per walker (doubles: 2 words; bounded integers: ~1.3 each)
+    words = nsteps * (8 * nwalkers + 32)
     while True:
         bg = np.random.MT19937()
         bg.state = {"bit_generator": "MT19937", "state": st["state"]}
-        raw = bg.random_raw(words).astype(np.uint32)
+        raw = bg.random_raw(words)  # uint64 holding the 32-bit outputs
         used = _decode_steps(raw, nsteps, nwalkers, inds, r, jr, u)
         if used >= 0:
             break
         words *= 2
+    if not advance:
+        return inds, r, jr, u
     bg = np.random.MT19937()
     bg.state = {"bit_generator": "MT19937", "state": st["state"]}
     bg.random_raw(used)
@@ -356,7 +359,7 @@ def run_emcee_stamps(ss, p0, nburn: int, nsteps: int, a: float, seed, tol: float
     if np.any(np.isnan(lp)):
         raise ValueError("The initial log_prob was NaN")
     ntot = nburn + nsteps
-    inds, r, jr, u = legacy_step_draws(np.random.RandomState(seed), ntot, nwalkers)
+    inds, r, jr, u = legacy_step_draws(np.random.RandomState(seed), ntot, nwalkers, advance=False)
     a = float(a)
     zz = ((a - 1.0) * r + 1) ** 2.0 / a  # StretchMove.get_proposal, elementwise
     factors = (ndim - 1.0) * np.log(zz)
