@@ -285,7 +285,7 @@ def test_column_kernel_equals_row_kernel(one_weight):
     buf, jlo, jhi, ex, bits = _workspace(ss.geoms, nc)
     cut = np.full(nc, CHI2_CUT)
     mb = np.zeros(nx * ny)
-    vv = [np.empty(nx) for _ in range(4)]
+    vv = [np.empty(nx) for _ in range(2)]
     nfall = 0
     for par in truth + rng.normal(0, 1, (30, 6)) * np.array([0.3, 0.3, 0.2, 0.2, 0.2, 1.0]):
         par[4] = abs(par[4])

@@ -10,8 +10,8 @@ Speed (see benchmarks/RESULTS.md):
   component's ellipse, row i+1 of the component is row i times S_j T_i, with S_j =
   exp(-B h dx_j) per column and T_{i+1} = T_i exp(-C h^2): one vectorisable loop per box row,
   v[:] *= S[:] T_i; model_row[:] += v[:] (two multiplies and an add per pixel and component,
-  4 pixels per AVX2 instruction); it starts on the centre row (row recurrence along it) and runs
-  down, then up. Components with |correlation| > RHO_MAX or A h^2, C h^2 > NARROW_MAX (range
+  4 pixels per AVX2 instruction); it starts on the box's first row (row recurrence along it)
+  and runs down. Components with |correlation| > RHO_MAX or A h^2, C h^2 > NARROW_MAX (range
   safety, see ``_stamp_cols``) send their stamp to the row kernel (``_stamp_cross``, on the
   row recurrence of ``mixture``);
 * exact mode (tol = 0): each component is evaluated where its value exceeds
@@ -86,7 +86,7 @@ NEX_COL = 8
 
 @njit(**_JIT_NORC)
 def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q,
-                mbuf, v, w, S, Si, ex, bits, box, cut, wconst):
+                mbuf, v, S, ex, bits, box, cut, wconst):
     """Same quantity as ``_stamp_cross`` (sum over the stamp of w m (m - 2 d)), computed with
     SIMD-friendly column recurrences; returns NaN (and touches nothing) where not applicable.
 
@@ -98,15 +98,17 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
     multiplied by S_j T_i with S_j = exp(-B h dx_j) (fixed per column) and T_i
     (T_{i+1} = T_i exp(-C h^2)), so a whole box row is v[:] *= S[:] * T_i; mbuf_row[:] += v[:]
     (independent across j: vectorised by LLVM; two rows per sweep). The recurrence starts on
-    the box row nearest the centre (values from the row recurrence along it; the same row for
-    all components) and runs down, then up (factors 1/S_j, 1/T_{i-1}).
+    the box's first row (values from the row recurrence along it) and runs down to its last:
+    one sweep, two arrays (v, S).
 
     Range safety (cut[k] <= CHI2_CUT): in the box chi^2 <= 2 cut / (1 - |rho|) (corners), rho
     the component's correlation coefficient, so with |rho| <= RHO_MAX every box value is
     >= exp(-CHI2_CUT / (1 - RHO_MAX)) ~ 1e-214 of the peak (no underflow to 0 or denormals);
     the per-row/per-column factors are bounded by exp(sqrt(NARROW_MAX CHI2_CUT / (1 - rho^2)))
-    < 1e51, the centre row's factors over two columns by their square (no overflow). Rounding: <= ~2 multiplies per row step (<= ny steps): relative error
-    ~ 4 ny eps of the value (tested against the exact model and the row kernel)."""
+    < 1e51, the first row's factors over two columns by their square (no overflow); every value
+    computed on the way is a box value. Rounding: <= ~2 multiplies per row step (<= ny steps):
+    relative error ~ 4 ny eps of the value (tested against the exact model and the row
+    kernel)."""
     h2 = h * h
     uilo = ny
     uihi = -1
@@ -131,7 +133,6 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
         fjhi = max(min(np.floor((c1 + hx - x0) / h), nx - 1.0), -1.0)
         film = min(max(np.ceil((c2 - hy - y0) / h), 0.0), ny * 1.0)
         fihi = max(min(np.floor((c2 + hy - y0) / h), ny - 1.0), -1.0)
-        fic = min(max(np.floor((c2 - y0) / h + 0.5), film), max(fihi, film))
         jlo = int(fjlo)
         jhi = int(fjhi)
         ilo = int(film)
@@ -148,7 +149,7 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
         uihi = max(uihi, ihi)
         ujlo = min(ujlo, jlo)
         ujhi = max(ujhi, jhi)
-        dy = y0 + fic * h - c2
+        dy = y0 + film * h - c2  # the box's first row: one sweep down from it
         dx = x0 + fjlo * h - c1
         t = NEX_COL * k
         ex[t] = -0.5 * (Ak * dx * dx + 2.0 * Bk * dx * dy + Ck * dy * dy)
@@ -171,12 +172,10 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
         jhi = box[4 * k + 3]
         nb = jhi - jlo + 1
         t = NEX_COL * k
-        c2i = (c2 - y0) / h + 0.5
-        ic = int(min(max(np.floor(c2i), ilo * 1.0), ihi * 1.0))
-        # centre row: two-multiply recurrence along the row, and the column factors S_j, 1/S_j,
-        # as two interleaved chains (even and odd columns: half the multiply latency);
-        # from column j to j + 2 the value is multiplied by r_j r_{j+1} = r_j^2 q, which
-        # itself is multiplied by q^4
+        ic = ilo
+        # first row: two-multiply recurrence along the row and the column factors S_j, as two
+        # interleaved chains (even and odd columns); from column j to j + 2 the value is
+        # multiplied by r_j r_{j+1} = r_j^2 q, which itself is multiplied by q^4
         qk = q[k]
         va = norm[k] * ex[t]
         vb = va * ex[t + 1]
@@ -188,21 +187,14 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
         sr = ex[t + 3]
         sb = sa * sr
         sr2 = sr * sr
-        sia = 1.0 / sa
-        sib = 1.0 / sb
-        sir2 = 1.0 / sr2
-        row = mbuf[ic * nx + jlo: ic * nx + jlo + nb]  # the centre row is added on the way
+        row = mbuf[ic * nx + jlo: ic * nx + jlo + nb]
         j = 0
         while j + 1 < nb:
             v[j] = va
-            w[j] = va
             S[j] = sa
-            Si[j] = sia
             row[j] += va
             v[j + 1] = vb
-            w[j + 1] = vb
             S[j + 1] = sb
-            Si[j + 1] = sib
             row[j + 1] += vb
             va *= ra
             vb *= rb
@@ -210,14 +202,10 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
             rb *= q4
             sa *= sr2
             sb *= sr2
-            sia *= sir2
-            sib *= sir2
             j += 2
         if j < nb:
             v[j] = va
-            w[j] = va
             S[j] = sa
-            Si[j] = sia
             row[j] += va
         T = ex[t + 4]
         qc = ex[t + 5]
@@ -241,27 +229,6 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
             for j in range(nb):
                 x = v[j] * (S[j] * T)
                 v[j] = x
-                row[j] += x
-        U = ex[t + 6]
-        i = ic - 1
-        while i - 1 >= ilo:
-            U2 = U * qc
-            row = mbuf[i * nx + jlo: i * nx + jlo + nb]
-            row2 = mbuf[(i - 1) * nx + jlo: (i - 1) * nx + jlo + nb]
-            for j in range(nb):
-                sj = Si[j]
-                x = w[j] * (sj * U)
-                y = x * (sj * U2)
-                w[j] = y
-                row[j] += x
-                row2[j] += y
-            U = U2 * qc
-            i -= 2
-        if i >= ilo:
-            row = mbuf[i * nx + jlo: i * nx + jlo + nb]
-            for j in range(nb):
-                x = w[j] * (Si[j] * U)
-                w[j] = x
                 row[j] += x
     # the reduction over whole rows uilo..uihi: one long contiguous loop (the pixels outside
     # the union box's columns hold m = 0 and add exactly 0); a stamp of one weight (wconst >
@@ -327,9 +294,7 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
         maxpix = max(maxpix, int(geoms[s, 0]) * int(geoms[s, 1]))
     mbuf = np.zeros(maxpix)
     cv = np.empty(maxnx)
-    cw = np.empty(maxnx)
     cS = np.empty(maxnx)
-    cSi = np.empty(maxnx)
     cex = np.empty(NEX_COL * ncomp)
     cbits = np.empty(NEX_COL * ncomp, np.int64)
     box = np.empty(4 * ncomp, np.int64)
@@ -359,8 +324,8 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
             if tol_s > 0.0:
                 _cuts(tol_s, geoms[s, 8], geoms[s, 9], ncomp, norm, cut)
             cr = _stamp_cols(c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,
-                             ncomp, A, B, C, Syy, norm, q, mbuf, cv, cw, cS, cSi, cex, cbits, box,
-                             cut, geoms[s, 10])
+                             ncomp, A, B, C, Syy, norm, q, mbuf, cv, cS, cex, cbits, box, cut,
+                             geoms[s, 10])
             if cr != cr:  # column kernel not applicable (very elongated / narrow component)
                 cr = _stamp_cross(
                     c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,
