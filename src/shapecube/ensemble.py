@@ -41,11 +41,11 @@ bit (tested against ``emcee.EnsembleSampler``).
 
 from __future__ import annotations
 
-import math
-
 import emcee
 import numpy as np
 from numba import njit
+
+from .gmix.redblue import all_finite
 
 __all__ = ["LeanEnsembleSampler", "VectorStretchMove", "legacy_step_draws", "run_emcee",
            "run_emcee_stamps"]
@@ -111,14 +111,6 @@ def _halves(inds):
             idx0[a] = i
             a += 1
     return idx0, idx1
-
-
-@njit(cache=True, nogil=True)
-def _all_finite(x):
-    for v in x.ravel():
-        if not math.isfinite(v):
-            return False
-    return True
 
 
 @njit(cache=True, nogil=True)
@@ -193,7 +185,7 @@ class LeanEnsembleSampler(emcee.EnsembleSampler):
         return self._random.get_state()
 
     def compute_log_prob(self, coords):
-        if not _all_finite(np.ascontiguousarray(coords)):
+        if not all_finite(np.ascontiguousarray(coords)):
             raise ValueError("A parameter value was infinite or NaN")
         return np.asarray(self.log_prob_fn(coords), dtype=np.float64), None
 
@@ -352,7 +344,7 @@ def run_emcee_stamps(ss, p0, nburn: int, nsteps: int, a: float, seed, tol: float
 
     x = np.array(p0, dtype=np.float64, order="C")
     nwalkers, ndim = x.shape
-    if not _all_finite(x):
+    if not all_finite(x):
         raise ValueError("A parameter value was infinite or NaN")
     lp = np.empty(nwalkers)
     logpost_batch(x, ss.data, ss.wts, ss.geoms, ss.pk, ss.fk, ss.prior_arr, float(tol), lp)

@@ -81,7 +81,7 @@ def _stamp_cross(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy,
 #: and A h^2, C h^2 <= NARROW_MAX; otherwise the stamp goes through the row kernel.
 RHO_MAX = 0.85
 NARROW_MAX = 50.0
-NEX_COL = 8
+NEX_COL = 6
 
 
 @njit(**_JIT_NORC)
@@ -158,8 +158,6 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
         ex[t + 3] = -Bk * h2
         ex[t + 4] = -0.5 * Ck * (2.0 * dy * h + h2)
         ex[t + 5] = -Ck * h2
-        ex[t + 6] = 0.5 * Ck * (2.0 * dy * h - h2)
-        ex[t + 7] = 0.0
     if uihi < 0:
         return 0.0
     vexp_fma(ex, bits, NEX_COL * ncomp)

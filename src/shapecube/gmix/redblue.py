@@ -29,11 +29,12 @@ from numba import njit
 
 from .likelihood import logpost_batch
 
-__all__ = ["redblue_run"]
+__all__ = ["all_finite", "redblue_run"]
 
 
 @njit(cache=True, nogil=True)
-def _finite(q):
+def all_finite(q):
+    """True when every entry of the 2-D array ``q`` is finite (emcee's check of its walkers)."""
     for i in range(q.shape[0]):
         for d in range(q.shape[1]):
             if not math.isfinite(q[i, d]):
@@ -86,7 +87,7 @@ def redblue_run(x, lp, nburn, nsteps, inds, jr, zz, factors, logu, data, wts, ge
                 for d in range(nd):
                     c = x[j, d]
                     q[i, d] = c - (c - x[k, d]) * z
-            if not _finite(q):
+            if not all_finite(q):
                 return step
             logpost_batch(q, data, wts, geoms, pk, fk, prior, tol, new)
             for i in range(n):
@@ -98,7 +99,5 @@ def redblue_run(x, lp, nburn, nsteps, inds, jr, zz, factors, logu, data, wts, ge
                     if step >= nburn:
                         nacc[k] += 1
         if step >= nburn:
-            for k in range(nw):
-                for d in range(nd):
-                    chain[step - nburn, k, d] = x[k, d]
+            chain[step - nburn] = x
     return -1

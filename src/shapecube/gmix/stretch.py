@@ -61,6 +61,4 @@ def stretch_run(p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prio
                     if step >= nburn:
                         nacc[k] += 1
         if step >= nburn:
-            for k in range(nw):
-                for d in range(nd):
-                    chain[step - nburn, k, d] = x[k, d]
+            chain[step - nburn] = x
