@@ -79,10 +79,12 @@ def real_mix(n, seed=20190101, save=None):
     orig = ens.run_emcee_stamps
     cfg = FitConfig()
     codes = {"emcee (stock EnsembleSampler)": (cfg, "stock"), "emcee (LeanEnsembleSampler)": (cfg, "lean"),
-             "emcee (numba, default)": (cfg, "numba"), "stretch": (cfg.replace(sampler="stretch"), "numba")}
+             "emcee (numba, default)": (cfg, "numba"), "stretch": (cfg.replace(sampler="stretch"), "numba"),
+             "stretch-da": (cfg.replace(sampler="stretch-da"), "numba")}
     one = {k: v[:1] for k, v in images.items()}, {k: v[:1] for k, v in weights.items()}
     fit_galaxies(*one, e0[:1], idx[:1], 7, cfg.replace(nburn=2, nsteps=2, thin=1, nwalkers=12))
-    fit_galaxies(*one, e0[:1], idx[:1], 7, cfg.replace(nburn=2, nsteps=2, thin=1, nwalkers=12, sampler="stretch"))
+    for smp in ("stretch", "stretch-da"):
+        fit_galaxies(*one, e0[:1], idx[:1], 7, cfg.replace(nburn=2, nsteps=2, thin=1, nwalkers=12, sampler=smp))
     t = {k: np.zeros(n) for k in codes}
     out = {k: [] for k in codes}
     for g in range(n):
@@ -107,11 +109,85 @@ def real_mix(n, seed=20190101, save=None):
     print(f"stock / lean emcee: {st.sum() / le.sum():.2f} (per-galaxy ratios {np.min(st / le):.2f}-"
           f"{np.max(st / le):.2f}); stock / numba emcee: {st.sum() / nb.sum():.2f} ({np.min(st / nb):.2f}-"
           f"{np.max(st / nb):.2f}); lean / numba emcee: {le.sum() / nb.sum():.2f}; stock emcee / stretch: "
-          f"{st.sum() / t['stretch'].sum():.2f}")
+          f"{st.sum() / t['stretch'].sum():.2f}; stretch / stretch-da: {t['stretch'].sum() / t['stretch-da'].sum():.2f} "
+          f"({np.min(t['stretch'] / t['stretch-da']):.2f}-{np.max(t['stretch'] / t['stretch-da']):.2f})")
     print(f"stock, lean and numba emcee outputs bit-identical on all {n} galaxies: {same}")
     if save:
         np.savez(save, **{f"{code.split()[0]}_{k}": np.concatenate([r[k] for r in out[code]])
                           for code in list(codes)[2:] for k in out[code][0]})
+
+
+def da_check(n, repeats, seed=20190101):
+    """Delayed acceptance (``sampler="stretch-da"``) against the stretch sampler on ``n`` galaxies
+    of the real mix, three fits each: ``repeats`` independent MCMC runs per sampler (streams
+    ``FitConfig(repeat=r)``) from the same LM point, interleaved. Per quantity q (posterior mean
+    of e1, e2, T, F; posterior sd of e1, e2; Delta_e = e_err) and fit, z = (mean_da - mean_st) /
+    (pooled run-to-run std x sqrt(2 / R)), Student-t with 2R - 2 dof if both sample the same
+    posterior equally well (as ``compare_ngmix.py`` (c)); the run-to-run std ratio (da / stretch)
+    measures the Monte Carlo error per run, the CPU ratio the cost."""
+    import shapecube as sc
+
+    cube = sc.simulate(n, seed=seed, chunk=n).compute()
+    e0 = cube["e_lensed"].values.astype(np.float64)
+    cfg = FitConfig()
+    fits = {"lsst": ["lsst"], "euclid": ["euclid"], "jointpix": ["lsst", "euclid"]}
+    quants = ("e1", "e2", "T", "F", "sd_e1", "sd_e2", "e_err")
+    samplers = ("stretch", "stretch-da")
+    for smp in samplers:  # compile / load the cache
+        fit_one({"lsst": cube["image_lsst"].values[0].astype(np.float64)},
+                {"lsst": cube["weight_lsst"].values[0].astype(np.float64)}, e0[0], 0, 7, "lsst",
+                cfg.replace(nburn=2, nsteps=2, thin=1, nwalkers=12, sampler=smp), SURVEYS)
+    vals = {(f, smp): [] for f in fits for smp in samplers}  # per galaxy: (R, len(quants))
+    cpu = {smp: 0.0 for smp in samplers}
+    acc = {(f, smp): [] for f in fits for smp in samplers}
+    for g in range(n):
+        for f, names in fits.items():
+            ims = {s: cube[f"image_{s}"].values[g].astype(np.float64) for s in names}
+            wts = {s: cube[f"weight_{s}"].values[g].astype(np.float64) for s in names}
+            rows = {smp: [] for smp in samplers}
+            for r in range(repeats):
+                for smp in samplers:
+                    t0 = time.process_time()
+                    o = fit_one(ims, wts, e0[g], g, 7, f, cfg.replace(sampler=smp, repeat=r + 1), SURVEYS,
+                                return_chain=True)
+                    cpu[smp] += time.process_time() - t0
+                    ch = o["chain"].reshape(-1, 6)
+                    rows[smp].append([o["e"][0], o["e"][1], o["T"], o["F"], ch[:, 2].std(), ch[:, 3].std(),
+                                      o["e_err"]])
+                    acc[(f, smp)].append(o["acceptance"])
+            for smp in samplers:
+                vals[(f, smp)].append(np.array(rows[smp]))
+    print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs; {n} galaxies of the real mix (seed {seed}), "
+          f"3 fits each, {repeats} runs per sampler (LM + MCMC, paper settings), interleaved")
+    print(f"CPU per galaxy (3 fits, LM included): stretch {cpu['stretch'] / n / repeats:.3f} s, stretch-da "
+          f"{cpu['stretch-da'] / n / repeats:.3f} s: {cpu['stretch'] / cpu['stretch-da']:.2f}x\n")
+    print("| fit | acceptance stretch / da | " + " | ".join(f"{q}: rms z, std ratio" for q in quants) + " |")
+    print("|" + " --- |" * (2 + len(quants)))
+    allz = []
+    worst_rows = []
+    for f in fits:
+        a = np.array(vals[(f, "stretch-da")])  # (n, R, q)
+        b = np.array(vals[(f, "stretch")])
+        ok = np.all(np.isfinite(a), axis=(1, 2)) & np.all(np.isfinite(b), axis=(1, 2))
+        a, b = a[ok], b[ok]
+        sa, sb = a.std(axis=1, ddof=1), b.std(axis=1, ddof=1)
+        pooled = np.sqrt(0.5 * (sa**2 + sb**2))
+        z = (a.mean(axis=1) - b.mean(axis=1)) / (pooled * np.sqrt(2.0 / repeats))
+        allz.append(z.ravel())
+        cells = [f"{np.sqrt(np.mean(z[:, i] ** 2)):.2f}, {np.median(sa[:, i] / sb[:, i]):.2f}"
+                 for i in range(len(quants))]
+        worst = np.unravel_index(np.argmax(np.abs(z)), z.shape)
+        worst_rows.append(f"{f}: galaxy {np.flatnonzero(ok)[worst[0]]} {quants[worst[1]]} z = {z[worst]:+.2f}; "
+                          f"da {np.round(a[worst[0], :, worst[1]], 5)} stretch {np.round(b[worst[0], :, worst[1]], 5)}")
+        print(f"| {f} ({ok.sum()}) | {np.mean(acc[(f, 'stretch')]):.3f} / {np.mean(acc[(f, 'stretch-da')]):.3f} | "
+              + " | ".join(cells) + " |")
+    allz = np.concatenate(allz)
+    dof = 2 * repeats - 2
+    print(f"\nall {allz.size} z: mean {allz.mean():+.3f}, rms {np.sqrt(np.mean(allz**2)):.3f} (Student-t with {dof} "
+          f"dof: {np.sqrt(dof / (dof - 2)) if dof > 2 else float('inf'):.2f}), max |z| {np.max(np.abs(allz)):.2f}; "
+          f"std ratio: median over galaxies of the run-to-run std, da / stretch (1: the same Monte Carlo error "
+          f"per run; the std of {repeats} runs scatters by ~{1 / np.sqrt(2 * (repeats - 1)):.0%})")
+    print("largest |z| per fit: " + "; ".join(worst_rows))
 
 
 def float32_budget(n, seed=20190101, tol=0.5 * MCMC_LOGL_TOL):
@@ -154,7 +230,10 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--galaxies", type=int, default=10)
     ap.add_argument("--real", type=int, default=0)
-    ap.add_argument("--save", default=None, help="with --real: npz of the (numba) emcee and stretch outputs")
+    ap.add_argument("--save", default=None, help="with --real: npz of the (numba) emcee, stretch, stretch-da outputs")
+    ap.add_argument("--da-check", type=int, default=0, metavar="N",
+                    help="stretch-da against stretch on N real-mix galaxies, --repeats runs each: z-scores")
+    ap.add_argument("--repeats", type=int, default=4)
     ap.add_argument("--float32-budget", type=int, default=0)
     args = ap.parse_args()
     if args.float32_budget:
@@ -162,6 +241,9 @@ def main():
         return
     if args.real:
         real_mix(args.real, save=args.save)
+        return
+    if args.da_check:
+        da_check(args.da_check, args.repeats)
         return
     rng = np.random.default_rng(0)
     truth = np.array([0.02, -0.03, 0.2, -0.1, 0.3, 2.0])

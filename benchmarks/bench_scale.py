@@ -17,7 +17,8 @@ Usage: python benchmarks/bench_scale.py [--galaxies 64] [--walkers 50 --burn 300
          N-galaxy run minus that of a 2-galaxy run (imports, numba cache loads), / (N - 2);
          with --ref-src (a ``src`` directory of another shapecube version, e.g. from
          ``git archive <commit> src``) the same runs of that version are interleaved (A/B in
-         one session), and the 2^20-galaxy cost in core-hours is printed for each.
+         one session), and the 2^20-galaxy cost in core-hours is printed for each;
+         --samplers (default emcee,stretch,stretch-da).
 """
 
 import argparse
@@ -72,21 +73,28 @@ def cpu_of(args_list, store, src=None):
     return (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
-def cpu_per_galaxy(n, ref_src, chain, repeats=2):
+def _has_sampler(src, sampler):
+    """Whether the shapecube in ``src`` (None: this tree) knows ``sampler``."""
+    return src is None or f'"{sampler}"' in (Path(src) / "shapecube" / "fitconfig.py").read_text()
+
+
+def cpu_per_galaxy(n, ref_src, chain, repeats=2, samplers=("emcee", "stretch", "stretch-da")):
     sys.path.insert(0, str(Path(__file__).parent))
     from machine import cpu_model
 
     tmp = Path(tempfile.mkdtemp(prefix="shapecube-cpu-"))
     versions = {"this tree": None} if not ref_src else {"reference": ref_src, "this tree": None}
     for label, src in versions.items():  # warm numba's on-disk caches of each version
-        for sampler in ("emcee", "stretch"):
+        for sampler in [x for x in samplers if _has_sampler(src, x)]:
             cpu_of(["--galaxies", "2", "--chunk", "2", "--walkers", "12", "--burn", "2", "--steps", "2",
                     "--sampler", sampler], tmp / f"warm-{label[0]}-{sampler}.zarr", src)
     res = {}
     k = 0
     for _ in range(repeats):
-        for sampler in ("emcee", "stretch"):
+        for sampler in samplers:
             for label, src in versions.items():
+                if not _has_sampler(src, sampler):
+                    continue
                 base = ["--chunk", str(n), *chain, "--sampler", sampler]
                 small = cpu_of(["--galaxies", "2", *base], tmp / f"s{k}.zarr", src)
                 big = cpu_of(["--galaxies", str(n), *base], tmp / f"b{k}.zarr", src)
@@ -112,11 +120,13 @@ def main():
     ap.add_argument("--memory-chunk", type=int, default=128)
     ap.add_argument("--cpu-per-galaxy", type=int, default=0)
     ap.add_argument("--ref-src", default=None)
+    ap.add_argument("--samplers", default="emcee,stretch,stretch-da",
+                    help="with --cpu-per-galaxy: comma-separated samplers (those a --ref-src lacks are skipped there)")
     args = ap.parse_args()
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
     chain = ["--walkers", str(args.walkers), "--burn", str(args.burn), "--steps", str(args.steps)]
     if args.cpu_per_galaxy:
-        cpu_per_galaxy(args.cpu_per_galaxy, args.ref_src, chain)
+        cpu_per_galaxy(args.cpu_per_galaxy, args.ref_src, chain, samplers=tuple(args.samplers.split(",")))
         return
     tmp = Path(tempfile.mkdtemp(prefix="shapecube-bench-"))
     print(f"# shapecube end-to-end scale benchmark, {platform.node()} ({os.cpu_count()} cores)\n")

@@ -45,7 +45,9 @@ ZDisk2D(1), FlatPrior(0, 1e5), FlatPrior(0, 1e7)).
 
 (e) ``--timing``: only the whole-galaxy cost, the issue-12 measurement: per galaxy, ngmix's
     three fits (LM + emcee on ``calc_lnprob``), shapecube's with ``sampler="emcee"`` (once with
-    stock emcee, once with ``LeanEnsembleSampler``: same chains) and with ``sampler="stretch"``, interleaved in one process on one core, ``--repeats`` times; prints
+    stock emcee, once with ``LeanEnsembleSampler``, once in numba: same chains), with
+    ``sampler="stretch"`` and with ``sampler="stretch-da"`` (delayed acceptance), interleaved in
+    one process on one core, ``--repeats`` times; prints
     the CPU model, the per-galaxy CPU seconds, the ratios, and emcee's own Python per run
     (trivial log-prob) for stock emcee and shapecube's ``LeanEnsembleSampler``.
 
@@ -512,7 +514,7 @@ def shapecube_galaxy(g, cfg, seed, engine="numba"):
 
 def timing_mode(ngmix, gals, cfg, repeats, seed):
     """Per galaxy, interleaved in one process: ngmix, shapecube (emcee: stock emcee sampler, the
-    lean one, the numba one), shapecube (stretch),
+    lean one, the numba one), shapecube (stretch, stretch-da),
     ``repeats`` times (the first galaxy is fitted once before, at reduced settings, to load
     both codes' numba kernels). Returns {code: (n_gal, repeats) CPU seconds} and the emcee
     overheads {stock, lean: list of seconds}, and the load average at the start."""
@@ -520,11 +522,12 @@ def timing_mode(ngmix, gals, cfg, repeats, seed):
     prior = ngmix_prior(ngmix)
     warm = cfg.replace(nwalkers=12, nburn=2, nsteps=2, thin=1)
     ngmix_galaxy(ngmix, gals[0], warm, prior, seed)
-    for sampler in ("emcee", "stretch"):
+    for sampler in ("emcee", "stretch", "stretch-da"):
         shapecube_galaxy(gals[0], warm.replace(sampler=sampler), seed)
     codes = {"ngmix": None, "emcee (stock EnsembleSampler)": (cfg, "stock"),
              "emcee (LeanEnsembleSampler)": (cfg, "lean"), "emcee (numba, default)": (cfg, "numba"),
-             "stretch": (cfg.replace(sampler="stretch"), "numba")}
+             "stretch": (cfg.replace(sampler="stretch"), "numba"),
+             "stretch-da (delayed acceptance)": (cfg.replace(sampler="stretch-da"), "numba")}
     t = {k: np.zeros((len(gals), repeats)) for k in codes}
     ov = {"stock": [], "lean": []}
     for r in range(repeats):
@@ -576,7 +579,7 @@ def main(argv=None):
     ap.add_argument("--skip-mcmc", action="store_true")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--timing", action="store_true",
-                    help="only (e): whole-galaxy CPU time of ngmix vs shapecube (emcee, stretch), same run")
+                    help="only (e): whole-galaxy CPU time of ngmix vs shapecube (emcee, stretch, stretch-da), same run")
     args = ap.parse_args(argv)
     if args.quick:
         args.n, args.repeats = 3, 2

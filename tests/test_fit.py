@@ -226,7 +226,7 @@ def _scatter_experiment(nreal, config, seed):
     return np.std(np.hypot(es[:, 0], es[:, 1]), ddof=1), np.std(es[:, 0], ddof=1), np.mean(errs)
 
 
-@pytest.mark.parametrize("sampler", ["emcee", "stretch"])
+@pytest.mark.parametrize("sampler", ["emcee", "stretch", "stretch-da"])
 def test_e_err_matches_noise_scatter_quick(sampler):
     """Delta_e vs the scatter of e over 80 noise realisations (reduced sampler). The sample std
     of 80 values has a relative error 1/sqrt(2*79) = 8%, the chain estimates of 20x20 thinned
@@ -245,24 +245,26 @@ def test_e_err_matches_noise_scatter_paper_settings():
     assert mean_err == pytest.approx(scat_abs, rel=0.10)
 
 
-def test_stretch_sampler_matches_emcee():
-    """Our numba stretch move samples the same posterior as emcee (paper settings)."""
+@pytest.mark.parametrize("sampler", ["stretch", "stretch-da"])
+def test_stretch_sampler_matches_emcee(sampler):
+    """Our numba stretch move, plain and with delayed acceptance, samples the same posterior as
+    emcee (paper settings)."""
     rng = np.random.default_rng(21)
     truth = np.array([0.01, -0.02, 0.25, -0.15, 0.35, 2.0])
     ims, wts = noisy(truth, rng, {"lsst": 0.25}, surveys=("lsst",))
     r = {s: fit_one(ims, wts, truth[2:4], 3, 8, "lsst", FitConfig(sampler=s), SURVEYS,
-                    return_chain=True) for s in ("emcee", "stretch")}
-    a, b = r["emcee"], r["stretch"]
+                    return_chain=True) for s in ("emcee", sampler)}
+    a, b = r["emcee"], r[sampler]
     assert a["fit_flags"] == b["fit_flags"] == 0
     assert np.all(np.abs(a["e"] - b["e"]) < 0.3 * a["e_err"])
     assert b["e_err"] == pytest.approx(a["e_err"], rel=0.2)
     assert b["T"] == pytest.approx(a["T"], abs=0.3 * a["T_err"])
-    assert b["acceptance"] == pytest.approx(a["acceptance"], abs=0.05)
+    assert b["acceptance"] == pytest.approx(a["acceptance"], abs=0.05 if sampler == "stretch" else 0.1)
     assert not np.array_equal(a["chain"], b["chain"])
     ch = b["chain"]
     assert np.all(np.hypot(ch[..., 2], ch[..., 3]) < 1)
     # reproducible
-    b2 = fit_one(ims, wts, truth[2:4], 3, 8, "lsst", FitConfig(sampler="stretch"), SURVEYS,
+    b2 = fit_one(ims, wts, truth[2:4], 3, 8, "lsst", FitConfig(sampler=sampler), SURVEYS,
                  return_chain=True)
     assert np.array_equal(b2["chain"], ch)
 

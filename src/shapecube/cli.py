@@ -65,9 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--walkers", type=_positive_int, help="emcee walkers (paper: 50)")
     run.add_argument("--burn", type=_nonneg_int, help="burn-in steps (paper: 300)")
     run.add_argument("--steps", type=_positive_int, help="sampling steps (paper: 200)")
-    run.add_argument("--sampler", choices=["emcee", "stretch"],
-                     help="MCMC sampler: emcee's EnsembleSampler (the paper's; default) or shapecube's numba "
-                     "implementation of the same stretch move (faster; statistically equivalent, not bit-equal)")
+    run.add_argument("--sampler", choices=["emcee", "stretch", "stretch-da"],
+                     help="MCMC sampler: emcee's EnsembleSampler (the paper's; default), shapecube's numba "
+                     "implementation of the same stretch move (statistically equivalent, not bit-equal), or that "
+                     "move with delayed acceptance (same posterior, ~half the likelihood evaluations)")
     run.add_argument("--config", type=Path, metavar="FILE.toml",
                      help="settings from a TOML file with tables [lsst] [euclid] [sim] [fit] (keys as for --set)")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",

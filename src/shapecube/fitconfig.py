@@ -58,7 +58,7 @@ E_MAX_START = 0.99
 T_START_FLOOR_PIXELS = 2.0
 T_START_MAX = 100.0
 
-SAMPLERS = ("emcee", "stretch")
+SAMPLERS = ("emcee", "stretch", "stretch-da")
 
 #: bound on |log-likelihood - exact log-likelihood| of the model truncation used by the MCMC
 #: (``StampSet.log_posterior(tol)``, proof in ``gmix.likelihood``): a change of at most
@@ -90,7 +90,10 @@ class FitConfig:
     the paper's/ngmix's sampler, default; run by ``ensemble.run_emcee_stamps``, which gives
     stock emcee's chains bit for bit with no Python per step) or "stretch" (our numba
     implementation of the same Goodman & Weare stretch move, ``gmix.stretch.stretch_run``:
-    the same algorithm, different random streams, hence other chains; now as fast).
+    the same algorithm, different random streams, hence other chains; now as fast) or
+    "stretch-da" (that move with delayed acceptance, ``gmix.stretch.stretch_da_run``: a cheap
+    surrogate screens the proposals, the same posterior with ~55-60% of the likelihood
+    evaluations; docs/decisions.md#mcmc).
 
     Limits (a ConfigError names the field otherwise): nwalkers an even integer >= 12 (twice the
     6 parameters, as emcee's stretch move needs, and even for its red-blue half-steps); nburn

@@ -1,6 +1,6 @@
 """The MCMC stage of a fit: walkers around the LM point, emcee (stock emcee's chains bit for bit,
-run in numba by ``shapecube.ensemble.run_emcee_stamps``) or the numba stretch sampler
-(docs/decisions.md#mcmc)."""
+run in numba by ``shapecube.ensemble.run_emcee_stamps``), the numba stretch sampler, or its
+delayed-acceptance form (docs/decisions.md#mcmc)."""
 
 from __future__ import annotations
 
@@ -48,18 +48,23 @@ def _initial_walkers(ss: StampSet, centre, cov, nwalkers, rng):
 
 def run_mcmc(ss: StampSet, centre, cov, rng: np.random.Generator, config: FitConfig):
     """MCMC of one StampSet: emcee (``ensemble.run_emcee_stamps``: stock emcee's chains, bit for
-    bit, with no Python per step) or the numba stretch sampler. Returns (chain (nsteps,
+    bit, with no Python per step), the numba stretch sampler (``gmix.stretch.stretch_run``) or
+    its delayed-acceptance form (``stretch_da_run``). Returns (chain (nsteps,
     nwalkers, 6), acceptance per walker during the sampling phase)."""
     p0 = _initial_walkers(ss, centre, cov, config.nwalkers, rng)
-    if config.sampler == "stretch":
-        from .gmix.stretch import stretch_run
+    if config.sampler in ("stretch", "stretch-da"):
+        from .gmix.stretch import stretch_da_run, stretch_run
 
         ntot = config.nburn + config.nsteps
         uz, uj, ua = (rng.random((ntot, config.nwalkers)) for _ in range(3))
         chain = np.empty((config.nsteps, config.nwalkers, 6))
         nacc = np.zeros(config.nwalkers, dtype=np.int64)
-        stretch_run(p0, config.nburn, config.nsteps, config.stretch_a, uz, uj, ua, ss.data,
-                    ss.wts, ss.geoms, ss.pk, ss.fk, ss.prior_arr, MCMC_LOGL_TOL, chain, nacc)
+        args = (ss.data, ss.wts, ss.geoms, ss.pk, ss.fk, ss.prior_arr, MCMC_LOGL_TOL, chain, nacc)
+        if config.sampler == "stretch":
+            stretch_run(p0, config.nburn, config.nsteps, config.stretch_a, uz, uj, ua, *args)
+        else:
+            ub = rng.random((ntot, config.nwalkers))
+            stretch_da_run(p0, config.nburn, config.nsteps, config.stretch_a, uz, uj, ua, ub, *args)
         return chain, nacc / config.nsteps
     from .ensemble import run_emcee_stamps
 

@@ -1,6 +1,7 @@
-"""numba kernels, part 4: ``stretch_run``, the affine-invariant ensemble sampler (Goodman & Weare
-stretch move) run entirely in numba on ``likelihood.logpost_batch`` (``FitConfig(sampler=
-"stretch")``, docs/decisions.md#mcmc)."""
+"""numba kernels, part 4: the affine-invariant ensemble sampler (Goodman & Weare stretch move)
+run entirely in numba on ``likelihood.logpost_batch``: ``stretch_run`` (``FitConfig(sampler=
+"stretch")``) and its delayed-acceptance form ``stretch_da_run`` (``sampler="stretch-da"``);
+docs/decisions.md#mcmc."""
 
 from __future__ import annotations
 
@@ -11,8 +12,23 @@ from numba import njit
 
 from .likelihood import logpost_batch
 from .mixture import _JIT
+from .prior import log_prior_nb
 
-__all__ = ["stretch_run"]
+__all__ = ["DA_INFLATE", "DA_NU", "DA_REFIT", "stretch_da_run", "stretch_run"]
+
+#: delayed acceptance's surrogate (``stretch_da_run``): a Student-t density with DA_NU degrees
+#: of freedom and DA_INFLATE times the ensemble's covariance, refitted to the walkers of the
+#: last DA_REFIT burn-in steps (measured choices, benchmarks/RESULTS.md)
+DA_NU = 5.0
+DA_INFLATE = 1.3
+DA_REFIT = 50
+
+
+@njit(**_JIT, inline="always")
+def _propose(x, k, j, z, prop, m):
+    """prop[m] = x_j + z (x_k - x_j): the stretch move's proposal for walker k, partner j."""
+    for d in range(x.shape[1]):
+        prop[m, d] = x[j, d] + z * (x[k, d] - x[j, d])
 
 
 @njit(**_JIT)
@@ -48,8 +64,7 @@ def stretch_run(p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prio
                 u = uz[step, k]
                 z = ((a - 1.0) * u + 1.0) ** 2 / a
                 zs[m] = z
-                for d in range(nd):
-                    prop[m, d] = x[j, d] + z * (x[k, d] - x[j, d])
+                _propose(x, k, j, z, prop, m)
             logpost_batch(prop, data, wts, geoms, pk, fk, prior, tol, lpp)
             for m in range(half):
                 k = first + m
@@ -62,3 +77,153 @@ def stretch_run(p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prio
                         nacc[k] += 1
         if step >= nburn:
             chain[step - nburn] = x
+
+
+@njit(**_JIT)
+def _accumulate(x, ref, s1, s2):
+    """s1 += sum_k (x_k - ref), s2 += sum_k (x_k - ref)(x_k - ref)^T over the walkers x."""
+    nw, nd = x.shape
+    for k in range(nw):
+        for a in range(nd):
+            da = x[k, a] - ref[a]
+            s1[a] += da
+            for b in range(a + 1):
+                s2[a, b] += da * (x[k, b] - ref[b])
+
+
+@njit(**_JIT)
+def _surrogate_fit(ref, s1, s2, n, mu, L):
+    """mu: the mean of the n accumulated points (sums about ref); L: the Cholesky factor of
+    DA_INFLATE times their covariance. False (L unusable) where that is not positive definite."""
+    nd = mu.size
+    for a in range(nd):
+        mu[a] = ref[a] + s1[a] / n
+    for a in range(nd):
+        for b in range(a + 1):
+            v = DA_INFLATE * (s2[a, b] / n - (s1[a] / n) * (s1[b] / n))
+            for c in range(b):
+                v -= L[a, c] * L[b, c]
+            if a == b:
+                if not (v > 0.0):
+                    return False
+                L[a, a] = math.sqrt(v)
+            else:
+                L[a, b] = v / L[b, b]
+    return True
+
+
+@njit(**_JIT)
+def _surrogate(x, mu, L, ok, prior, r):
+    """log of the surrogate density at x (up to a constant): -inf outside the prior's support;
+    inside, the Student-t log density -(nu + d)/2 log(1 + Q/nu), Q = |L^-1 (x - mu)|^2 (0 where
+    the fit was unusable: the surrogate is then flat on the support). r: scratch (d,)."""
+    if log_prior_nb(x[0], x[1], x[2], x[3], x[4], x[5], prior) == -np.inf:
+        return -np.inf
+    if not ok:
+        return 0.0
+    nd = mu.size
+    q = 0.0
+    for a in range(nd):
+        v = x[a] - mu[a]
+        for c in range(a):
+            v -= L[a, c] * r[c]
+        r[a] = v / L[a, a]
+        q += r[a] * r[a]
+    return -0.5 * (DA_NU + nd) * math.log1p(q / DA_NU)
+
+
+@njit(**_JIT)
+def stretch_da_run(p0, nburn, nsteps, a, uz, uj, ua, ub, data, wts, geoms, pk, fk, prior, tol,
+                   chain, nacc):
+    """``stretch_run`` with delayed acceptance (Christen & Fox 2005, J. Comput. Graph. Stat.
+    14, 795): the same proposals, screened first by a cheap surrogate density s so that the
+    log-posterior p is computed only for proposals that pass. Walker k's proposal y (from x_k)
+    passes stage 1 when log U1 < (ndim - 1) log z + log s(y) - log s(x_k), and is accepted when
+    log U2 < [log p(y) - log s(y)] - [log p(x_k) - log s(x_k)]. The product of the two
+    acceptance probabilities satisfies detailed balance with respect to p for any fixed s > 0
+    on p's support, so the chain's stationary distribution is the posterior's (tested on a
+    target with known moments). Every accepted move still needs p(y): at the stretch move's
+    ~50% acceptance at most half of the evaluations can go.
+
+    s: a Student-t density (DA_NU degrees of freedom) with the ensemble's mean and DA_INFLATE
+    times its covariance, fitted to the starting walkers and refitted every DA_REFIT burn-in
+    steps to the walkers of those steps (and at the end of the burn-in); fixed during the
+    sampling steps, so those are a fixed Markov kernel. Flat on the prior's support where a
+    fit is unusable (covariance not positive definite).
+
+    uz, uj, ua as for ``stretch_run``, ub: (nburn + nsteps, nw) uniforms for stage 2; ua is
+    stage 1's. Returns the number of log-posterior evaluations (nw for the start included)."""
+    nw, nd = p0.shape
+    half = nw // 2
+    x = p0.copy()
+    lp = np.empty(nw)
+    logpost_batch(x, data, wts, geoms, pk, fk, prior, tol, lp)
+    nevals = nw
+    mu = np.empty(nd)
+    L = np.zeros((nd, nd))
+    r = np.empty(nd)
+    ref = x[0].copy()
+    s1 = np.zeros(nd)
+    s2 = np.zeros((nd, nd))
+    _accumulate(x, ref, s1, s2)
+    ok = _surrogate_fit(ref, s1, s2, nw, mu, L)
+    ls = np.empty(nw)
+    for k in range(nw):
+        ls[k] = _surrogate(x[k], mu, L, ok, prior, r)
+    npts = 0
+    s1[:] = 0.0
+    s2[:, :] = 0.0
+    prop = np.empty((half, nd))
+    lpp = np.empty(half)
+    lsp = np.empty(half)
+    idx = np.empty(half, np.int64)
+    nacc[:] = 0
+    for step in range(nburn + nsteps):
+        for s in range(2):
+            first = s * half
+            other = (1 - s) * half
+            n2 = 0
+            for m in range(half):
+                k = first + m
+                j = other + min(int(uj[step, k] * half), half - 1)
+                u = uz[step, k]
+                z = ((a - 1.0) * u + 1.0) ** 2 / a
+                _propose(x, k, j, z, prop, n2)
+                sy = _surrogate(prop[n2], mu, L, ok, prior, r)
+                if sy == -np.inf:
+                    continue
+                d1 = (nd - 1.0) * math.log(z) + sy - ls[k]
+                if math.log(max(ua[step, k], 1e-300)) < d1:
+                    lsp[n2] = sy
+                    idx[n2] = k
+                    n2 += 1
+            if n2 == 0:
+                continue
+            logpost_batch(prop[:n2], data, wts, geoms, pk, fk, prior, tol, lpp[:n2])
+            nevals += n2
+            for m in range(n2):
+                k = idx[m]
+                cur = lp[k] - ls[k] if ls[k] > -np.inf else -np.inf  # a start outside s
+                d2 = (lpp[m] - lsp[m]) - cur
+                if lpp[m] > -np.inf and math.log(max(ub[step, k], 1e-300)) < d2:
+                    for d in range(nd):
+                        x[k, d] = prop[m, d]
+                    lp[k] = lpp[m]
+                    ls[k] = lsp[m]
+                    if step >= nburn:
+                        nacc[k] += 1
+        if step < nburn:
+            if npts == 0:
+                ref[:] = x[0]
+            _accumulate(x, ref, s1, s2)
+            npts += nw
+            if (step + 1) % DA_REFIT == 0 or step == nburn - 1:
+                ok = _surrogate_fit(ref, s1, s2, npts, mu, L)
+                for k in range(nw):
+                    ls[k] = _surrogate(x[k], mu, L, ok, prior, r)
+                npts = 0
+                s1[:] = 0.0
+                s2[:, :] = 0.0
+        else:
+            chain[step - nburn] = x
+    return nevals

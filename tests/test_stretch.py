@@ -1,0 +1,88 @@
+"""The numba stretch samplers (``gmix.stretch``) sample the right distribution: both compiled,
+from their own source, against a cheap target with known moments in place of the stamps'
+log-posterior (a "banana": a non-Gaussian target on which a Gaussian-like surrogate is wrong,
+so delayed acceptance is correct only if its second stage is)."""
+
+from __future__ import annotations
+
+import types
+
+import numpy as np
+import pytest
+from numba import njit
+
+from shapecube.gmix import stretch
+from shapecube.gmix.mixture import _JIT
+from shapecube.gmix.prior import Prior, log_prior_nb
+
+S1, S2, B, M2 = 0.15, 0.05, 3.0, 0.05  # e1 ~ N(0, S1^2); e2 = M2 + B (e1^2 - S1^2) + N(0, S2^2)
+TRUTH = {"mean_e1": 0.0, "mean_e2": M2, "var_e1": S1**2, "var_e2": S2**2 + 2 * B**2 * S1**4,
+         "cov_e1sq_e2": 2 * B * S1**4, "mean_T": 0.5, "var_F": 25.0}
+
+
+@njit
+def _banana_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
+    """Drop-in for ``logpost_batch``: -inf outside the prior's support, else the banana in
+    (e1, e2) times Gaussians in c1, c2 (sd 0.02), T (0.5 +- 0.05) and F (100 +- 5)."""
+    for i in range(pars.shape[0]):
+        c1, c2, e1, e2, T, F = pars[i]
+        if log_prior_nb(c1, c2, e1, e2, T, F, prior) == -np.inf:
+            out[i] = -np.inf
+            continue
+        u = (e2 - M2 - B * (e1 * e1 - S1 * S1)) / S2
+        out[i] = -0.5 * ((c1 / 0.02) ** 2 + (c2 / 0.02) ** 2 + (e1 / S1) ** 2 + u * u
+                         + ((T - 0.5) / 0.05) ** 2 + ((F - 100.0) / 5.0) ** 2)
+
+
+def _on_banana(kernel):
+    """``kernel`` compiled from its own source with the banana in place of logpost_batch."""
+    py = kernel.py_func
+    g = dict(py.__globals__, logpost_batch=_banana_batch)
+    fn = types.FunctionType(py.__code__, g, py.__name__, py.__defaults__, py.__closure__)
+    return njit(**{**_JIT, "cache": False})(fn)
+
+
+def _stats(chain):
+    f = chain.reshape(-1, 6)
+    e1, e2 = f[:, 2], f[:, 3]
+    return {"mean_e1": e1.mean(), "mean_e2": e2.mean(), "var_e1": e1.var(), "var_e2": e2.var(),
+            "cov_e1sq_e2": np.cov(e1 * e1, e2)[0, 1], "mean_T": f[:, 4].mean(), "var_F": f[:, 5].var()}
+
+
+def _run(name, seed, nw=50, nburn=1000, nsteps=6000):
+    rng = np.random.default_rng(seed)
+    p0 = np.column_stack([rng.normal(0, 0.02, nw), rng.normal(0, 0.02, nw), rng.normal(0, 0.05, nw),
+                          rng.normal(M2, 0.05, nw), rng.normal(0.5, 0.05, nw), rng.normal(100, 5, nw)])
+    u = [rng.random((nburn + nsteps, nw)) for _ in range(4)]
+    chain = np.empty((nsteps, nw, 6))
+    nacc = np.zeros(nw, np.int64)
+    tail = (np.zeros(1), np.zeros(1), np.zeros((1, 11)), np.ones(1), np.ones(1),
+            Prior(sigma_c=3.2).packed(), 0.0, chain, nacc)
+    kern = _on_banana(getattr(stretch, name))
+    if name == "stretch_run":
+        kern(p0, nburn, nsteps, 2.0, u[0], u[1], u[2], *tail)
+        nevals = nw * (nburn + nsteps + 1)
+    else:
+        nevals = kern(p0, nburn, nsteps, 2.0, u[0], u[1], u[2], u[3], *tail)
+    return chain, nacc / nsteps, nevals / (nw * (nburn + nsteps))
+
+
+@pytest.mark.parametrize("name", ["stretch_run", "stretch_da_run"])
+def test_sampler_moments_on_a_banana(name):
+    """Mean of 4 independent runs of 50 walkers x (1,000 + 6,000) steps against the target's
+    moments. Tolerances ~4.5 standard errors of that mean (measured from the scatter of 8
+    runs: 0.0026 / 0.0015 / 0.0004 / 0.0004 / 0.00014 / 0.0005 / 0.2 for the seven statistics, the
+    larger of the two samplers). A delayed-acceptance sampler without its second stage samples
+    the surrogate instead: 5-10x the variances and cov(e1^2, e2) < 0 (measured), instead of
+    3.0e-3."""
+    runs = [_run(name, seed) for seed in (1, 2, 3, 4)]
+    got = {k: np.mean([_stats(c)[k] for c, _, _ in runs]) for k in TRUTH}
+    tol = {"mean_e1": 0.012, "mean_e2": 0.0065, "var_e1": 0.0018, "var_e2": 0.0019,
+           "cov_e1sq_e2": 0.0006, "mean_T": 0.0025, "var_F": 1.0}
+    for k in TRUTH:
+        assert abs(got[k] - TRUTH[k]) < tol[k], (k, got[k], TRUTH[k])
+    acc = np.mean([a.mean() for _, a, _ in runs])
+    frac = np.mean([f for _, _, f in runs])
+    assert 0.2 < acc < 0.7
+    if name == "stretch_da_run":  # the screen removes evaluations, but no fewer than the accepted moves
+        assert acc <= frac < 0.9
