@@ -117,7 +117,7 @@ def real_mix(n, seed=20190101, save=None):
                           for code in list(codes)[2:] for k in out[code][0]})
 
 
-def da_check(n, repeats, seed=20190101):
+def da_check(n, repeats, seed=20190101, samplers=("stretch", "stretch-da")):
     """Delayed acceptance (``sampler="stretch-da"``) against the stretch sampler on ``n`` galaxies
     of the real mix, three fits each: ``repeats`` independent MCMC runs per sampler (streams
     ``FitConfig(repeat=r)``) from the same LM point, interleaved. Per quantity q (posterior mean
@@ -132,7 +132,6 @@ def da_check(n, repeats, seed=20190101):
     cfg = FitConfig()
     fits = {"lsst": ["lsst"], "euclid": ["euclid"], "jointpix": ["lsst", "euclid"]}
     quants = ("e1", "e2", "T", "F", "sd_e1", "sd_e2", "e_err")
-    samplers = ("stretch", "stretch-da")
     for smp in samplers:  # compile / load the cache
         fit_one({"lsst": cube["image_lsst"].values[0].astype(np.float64)},
                 {"lsst": cube["weight_lsst"].values[0].astype(np.float64)}, e0[0], 0, 7, "lsst",
@@ -159,15 +158,16 @@ def da_check(n, repeats, seed=20190101):
                 vals[(f, smp)].append(np.array(rows[smp]))
     print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs; {n} galaxies of the real mix (seed {seed}), "
           f"3 fits each, {repeats} runs per sampler (LM + MCMC, paper settings), interleaved")
-    print(f"CPU per galaxy (3 fits, LM included): stretch {cpu['stretch'] / n / repeats:.3f} s, stretch-da "
-          f"{cpu['stretch-da'] / n / repeats:.3f} s: {cpu['stretch'] / cpu['stretch-da']:.2f}x\n")
-    print("| fit | acceptance stretch / da | " + " | ".join(f"{q}: rms z, std ratio" for q in quants) + " |")
+    s0, s1 = samplers
+    print(f"CPU per galaxy (3 fits, LM included): {s0} {cpu[s0] / n / repeats:.3f} s, {s1} "
+          f"{cpu[s1] / n / repeats:.3f} s: {cpu[s0] / cpu[s1]:.2f}x; z and std ratio: {s1} against {s0}\n")
+    print(f"| fit | acceptance {s0} / {s1} | " + " | ".join(f"{q}: rms z, std ratio" for q in quants) + " |")
     print("|" + " --- |" * (2 + len(quants)))
     allz = []
     worst_rows = []
     for f in fits:
-        a = np.array(vals[(f, "stretch-da")])  # (n, R, q)
-        b = np.array(vals[(f, "stretch")])
+        a = np.array(vals[(f, samplers[1])])  # (n, R, q)
+        b = np.array(vals[(f, samplers[0])])
         ok = np.all(np.isfinite(a), axis=(1, 2)) & np.all(np.isfinite(b), axis=(1, 2))
         a, b = a[ok], b[ok]
         sa, sb = a.std(axis=1, ddof=1), b.std(axis=1, ddof=1)
@@ -178,16 +178,72 @@ def da_check(n, repeats, seed=20190101):
                  for i in range(len(quants))]
         worst = np.unravel_index(np.argmax(np.abs(z)), z.shape)
         worst_rows.append(f"{f}: galaxy {np.flatnonzero(ok)[worst[0]]} {quants[worst[1]]} z = {z[worst]:+.2f}; "
-                          f"da {np.round(a[worst[0], :, worst[1]], 5)} stretch {np.round(b[worst[0], :, worst[1]], 5)}")
-        print(f"| {f} ({ok.sum()}) | {np.mean(acc[(f, 'stretch')]):.3f} / {np.mean(acc[(f, 'stretch-da')]):.3f} | "
+                          f"{s1} {np.round(a[worst[0], :, worst[1]], 5)} {s0} {np.round(b[worst[0], :, worst[1]], 5)}")
+        print(f"| {f} ({ok.sum()}) | {np.mean(acc[(f, samplers[0])]):.3f} / {np.mean(acc[(f, samplers[1])]):.3f} | "
               + " | ".join(cells) + " |")
     allz = np.concatenate(allz)
     dof = 2 * repeats - 2
     print(f"\nall {allz.size} z: mean {allz.mean():+.3f}, rms {np.sqrt(np.mean(allz**2)):.3f} (Student-t with {dof} "
           f"dof: {np.sqrt(dof / (dof - 2)) if dof > 2 else float('inf'):.2f}), max |z| {np.max(np.abs(allz)):.2f}; "
-          f"std ratio: median over galaxies of the run-to-run std, da / stretch (1: the same Monte Carlo error "
+          f"std ratio: median over galaxies of the run-to-run std, {s1} / {s0} (1: the same Monte Carlo error "
           f"per run; the std of {repeats} runs scatters by ~{1 / np.sqrt(2 * (repeats - 1)):.0%})")
     print("largest |z| per fit: " + "; ".join(worst_rows))
+
+
+def accuracy(n, repeats, samplers, seed=20190101, long=(3000, 2000)):
+    """Error against a long chain, per sampler: on ``n`` real-mix galaxies and the three fits, one
+    emcee run of ``long`` = (burn-in, sampling) steps is the reference; each sampler runs
+    ``repeats`` times at the paper's settings (LM + 50 walkers x (300 + 200)), interleaved. Error
+    of a run: (x - x_ref) / sd_ref for the posterior means of e1, e2, T, F (sd_ref the
+    reference chain's posterior sd), x / x_ref - 1 for the posterior sds of e1, e2 and
+    Delta_e. Printed: the rms over galaxies and runs (bias and chain noise together, what a
+    user's single run carries) and the CPU per galaxy: a sampler that is cheaper at the same
+    rms error is better; one whose runs only scatter more is not."""
+    import shapecube as sc
+
+    cube = sc.simulate(n, seed=seed, chunk=n).compute()
+    e0 = cube["e_lensed"].values.astype(np.float64)
+    cfg = FitConfig()
+    fits = {"lsst": ["lsst"], "euclid": ["euclid"], "jointpix": ["lsst", "euclid"]}
+    names = ("e1", "e2", "T", "F", "sd_e1", "sd_e2", "e_err")
+    for smp in samplers:
+        fit_one({"lsst": cube["image_lsst"].values[0].astype(np.float64)},
+                {"lsst": cube["weight_lsst"].values[0].astype(np.float64)}, e0[0], 0, 7, "lsst",
+                cfg.replace(nburn=2, nsteps=2, thin=1, nwalkers=12, sampler=smp), SURVEYS)
+
+    def stats(o):
+        ch = o["chain"].reshape(-1, 6)
+        return np.array([o["e"][0], o["e"][1], o["T"], o["F"], ch[:, 2].std(), ch[:, 3].std(), o["e_err"]]), \
+            np.array([ch[:, 2].std(), ch[:, 3].std(), ch[:, 4].std(), ch[:, 5].std()])
+
+    err = {(f, smp): [] for f in fits for smp in samplers}
+    cpu = dict.fromkeys(samplers, 0.0)
+    for g in range(n):
+        for f, nm in fits.items():
+            ims = {s: cube[f"image_{s}"].values[g].astype(np.float64) for s in nm}
+            wts = {s: cube[f"weight_{s}"].values[g].astype(np.float64) for s in nm}
+            ref, sd = stats(fit_one(ims, wts, e0[g], g, 7, f, cfg.replace(nburn=long[0], nsteps=long[1], repeat=99),
+                                    SURVEYS, return_chain=True))
+            for r in range(repeats):
+                for smp in samplers:
+                    t0 = time.process_time()
+                    o = fit_one(ims, wts, e0[g], g, 7, f, cfg.replace(sampler=smp, repeat=r + 1), SURVEYS,
+                                return_chain=True)
+                    cpu[smp] += time.process_time() - t0
+                    x, _ = stats(o)
+                    err[(f, smp)].append(np.concatenate([(x[:4] - ref[:4]) / sd, x[4:] / ref[4:] - 1]))
+    print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs; {n} galaxies of the real mix (seed {seed}), "
+          f"3 fits each; reference: one emcee run of {long[0]} + {long[1]} steps; {repeats} runs per sampler at "
+          f"the paper's settings, interleaved")
+    print("CPU per galaxy (3 fits, LM included): " + ", ".join(f"{smp} {cpu[smp] / n / repeats:.3f} s" for smp in samplers))
+    print("\n| fit | sampler | " + " | ".join(f"rms err {q}" for q in names) + " |")
+    print("|" + " --- |" * (2 + len(names)))
+    for f in fits:
+        for smp in samplers:
+            e = np.array(err[(f, smp)])
+            e = e[np.all(np.isfinite(e), axis=1)]
+            print(f"| {f} | {smp} | " + " | ".join(f"{v:.3f}" for v in np.sqrt(np.mean(e**2, axis=0))) + " |")
+    print("\n(e1, e2, T, F: in units of the reference's posterior sd; sd_e1, sd_e2, e_err: relative.)")
 
 
 def float32_budget(n, seed=20190101, tol=0.5 * MCMC_LOGL_TOL):
@@ -234,6 +290,9 @@ def main():
     ap.add_argument("--da-check", type=int, default=0, metavar="N",
                     help="stretch-da against stretch on N real-mix galaxies, --repeats runs each: z-scores")
     ap.add_argument("--repeats", type=int, default=4)
+    ap.add_argument("--accuracy", type=int, default=0, metavar="N",
+                    help="error of each of --samplers against a long emcee chain, N real-mix galaxies")
+    ap.add_argument("--samplers", default="stretch,stretch-da", help="with --da-check: the two samplers compared")
     ap.add_argument("--float32-budget", type=int, default=0)
     args = ap.parse_args()
     if args.float32_budget:
@@ -242,8 +301,11 @@ def main():
     if args.real:
         real_mix(args.real, save=args.save)
         return
+    if args.accuracy:
+        accuracy(args.accuracy, args.repeats, tuple(args.samplers.split(",")))
+        return
     if args.da_check:
-        da_check(args.da_check, args.repeats)
+        da_check(args.da_check, args.repeats, samplers=tuple(args.samplers.split(",")))
         return
     rng = np.random.default_rng(0)
     truth = np.array([0.02, -0.03, 0.2, -0.1, 0.3, 2.0])
