@@ -86,3 +86,41 @@ def test_sampler_moments_on_a_banana(name):
     assert 0.2 < acc < 0.7
     if name == "stretch_da_run":  # the screen removes evaluations, but no fewer than the accepted moves
         assert acc <= frac < 0.9
+
+
+@njit
+def _sur(X, i, mu, W, ok, prior):
+    return stretch._surrogate(X, i, mu, W, ok, prior, np.empty(6))
+
+
+def test_surrogate_fit_and_its_flat_fallback():
+    """The surrogate's mean and whitening matrix W (the inverse Cholesky factor) are those of the
+    accumulated points (numpy's mean and covariance, times DA_INFLATE); a degenerate set (one parameter constant) is
+    reported unusable, and the surrogate is then flat on the prior's support and -inf outside."""
+    rng = np.random.default_rng(4)
+    pts = np.column_stack([rng.normal(0, 0.02, 200), rng.normal(0, 0.02, 200), rng.normal(0.1, 0.1, 200),
+                           rng.normal(0, 0.1, 200), rng.normal(0.5, 0.05, 200), rng.normal(100, 5, 200)])
+    ref = pts[7].copy()
+    s1, s2 = np.zeros(6), np.zeros((6, 6))
+    stretch._accumulate(pts[:120], ref, s1, s2)
+    stretch._accumulate(pts[120:], ref, s1, s2)
+    mu, W = np.empty(6), np.zeros((6, 6))
+    assert stretch._surrogate_fit(ref, s1, s2, 200, mu, W)
+    np.testing.assert_allclose(mu, pts.mean(axis=0), rtol=1e-12, atol=1e-14)
+    cov = stretch.DA_INFLATE * np.cov(pts.T, bias=True)
+    assert np.array_equal(W, np.tril(W))
+    np.testing.assert_allclose(np.linalg.inv(W.T @ W), cov, rtol=1e-9)
+    prior = Prior(sigma_c=3.2).packed()
+    x = pts[3]
+    q = (x - mu) @ np.linalg.solve(cov, x - mu)
+    want = -0.5 * (stretch.DA_NU + 6) * np.log1p(q / stretch.DA_NU)
+    assert _sur(pts, 3, mu, W, True, prior) == pytest.approx(want, rel=1e-12)
+    flat = pts.copy()
+    flat[:, 4] = 0.5  # T constant: covariance singular
+    s1[:], s2[:] = 0.0, 0.0
+    stretch._accumulate(flat, ref, s1, s2)
+    assert not stretch._surrogate_fit(ref, s1, s2, 200, mu, W)
+    assert _sur(flat, 0, mu, W, False, prior) == 0.0
+    outside = flat[0].copy()
+    outside[2:4] = 0.8  # |e| > 1
+    assert _sur(outside[None], 0, mu, W, False, prior) == -np.inf

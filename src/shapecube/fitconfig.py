@@ -88,11 +88,11 @@ class FitConfig:
     lm_ftol, lm_xtol: least_squares settings. min_acceptance: FLAG_LOW_ACCEPTANCE threshold.
     stretch_a: the stretch-move scale a. sampler: "emcee" (emcee.EnsembleSampler, vectorised:
     the paper's/ngmix's sampler, default; run by ``ensemble.run_emcee_stamps``, which gives
-    stock emcee's chains bit for bit with no Python per step) or "stretch" (our numba
+    stock emcee's chains bit for bit with no Python per step), "stretch" (our numba
     implementation of the same Goodman & Weare stretch move, ``gmix.stretch.stretch_run``:
     the same algorithm, different random streams, hence other chains; now as fast) or
     "stretch-da" (that move with delayed acceptance, ``gmix.stretch.stretch_da_run``: a cheap
-    surrogate screens the proposals, the same posterior with ~55-60% of the likelihood
+    surrogate screens the proposals, the same posterior with ~60% of the likelihood
     evaluations; docs/decisions.md#mcmc).
 
     Limits (a ConfigError names the field otherwise): nwalkers an even integer >= 12 (twice the

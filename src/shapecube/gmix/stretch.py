@@ -92,43 +92,55 @@ def _accumulate(x, ref, s1, s2):
 
 
 @njit(**_JIT)
-def _surrogate_fit(ref, s1, s2, n, mu, L):
-    """mu: the mean of the n accumulated points (sums about ref); L: the Cholesky factor of
-    DA_INFLATE times their covariance. False (L unusable) where that is not positive definite."""
+def _surrogate_fit(ref, s1, s2, n, mu, W):
+    """mu: the mean of the n accumulated points (sums about ref); W: the inverse of the Cholesky
+    factor L of DA_INFLATE times their covariance (lower triangular; W (x - mu) has unit
+    covariance). False (W unusable) where the covariance is not positive definite beyond
+    rounding (a pivot <= 1e-10 of its parameter's mean square about ref)."""
     nd = mu.size
     for a in range(nd):
         mu[a] = ref[a] + s1[a] / n
+    L = np.zeros((nd, nd))
     for a in range(nd):
         for b in range(a + 1):
             v = DA_INFLATE * (s2[a, b] / n - (s1[a] / n) * (s1[b] / n))
             for c in range(b):
                 v -= L[a, c] * L[b, c]
-            if a == b:
-                if not (v > 0.0):
+            if a == b:  # a Schur complement at the rounding level of the variance: degenerate
+                if not (v > 1e-10 * DA_INFLATE * s2[a, a] / n):
                     return False
                 L[a, a] = math.sqrt(v)
             else:
                 L[a, b] = v / L[b, b]
+    W[:, :] = 0.0
+    for b in range(nd):  # W = L^-1, column by column (forward substitution of L w = e_b)
+        W[b, b] = 1.0 / L[b, b]
+        for a in range(b + 1, nd):
+            v = 0.0
+            for c in range(b, a):
+                v -= L[a, c] * W[c, b]
+            W[a, b] = v / L[a, a]
     return True
 
 
-@njit(**_JIT)
-def _surrogate(x, mu, L, ok, prior, r):
-    """log of the surrogate density at x (up to a constant): -inf outside the prior's support;
-    inside, the Student-t log density -(nu + d)/2 log(1 + Q/nu), Q = |L^-1 (x - mu)|^2 (0 where
+@njit(**_JIT, inline="always")
+def _surrogate(X, i, mu, W, ok, prior, r):
+    """log of the surrogate density at x = X[i] (up to a constant): -inf outside the prior's support;
+    inside, the Student-t log density -(nu + d)/2 log(1 + Q/nu), Q = |W (x - mu)|^2 (0 where
     the fit was unusable: the surrogate is then flat on the support). r: scratch (d,)."""
-    if log_prior_nb(x[0], x[1], x[2], x[3], x[4], x[5], prior) == -np.inf:
+    if log_prior_nb(X[i, 0], X[i, 1], X[i, 2], X[i, 3], X[i, 4], X[i, 5], prior) == -np.inf:
         return -np.inf
     if not ok:
         return 0.0
     nd = mu.size
-    q = 0.0
     for a in range(nd):
-        v = x[a] - mu[a]
-        for c in range(a):
-            v -= L[a, c] * r[c]
-        r[a] = v / L[a, a]
-        q += r[a] * r[a]
+        r[a] = X[i, a] - mu[a]
+    q = 0.0
+    for a in range(nd):  # independent rows: no division, no chain through r
+        v = 0.0
+        for c in range(a + 1):
+            v += W[a, c] * r[c]
+        q += v * v
     return -0.5 * (DA_NU + nd) * math.log1p(q / DA_NU)
 
 
@@ -160,16 +172,16 @@ def stretch_da_run(p0, nburn, nsteps, a, uz, uj, ua, ub, data, wts, geoms, pk, f
     logpost_batch(x, data, wts, geoms, pk, fk, prior, tol, lp)
     nevals = nw
     mu = np.empty(nd)
-    L = np.zeros((nd, nd))
+    W = np.zeros((nd, nd))
     r = np.empty(nd)
     ref = x[0].copy()
     s1 = np.zeros(nd)
     s2 = np.zeros((nd, nd))
     _accumulate(x, ref, s1, s2)
-    ok = _surrogate_fit(ref, s1, s2, nw, mu, L)
+    ok = _surrogate_fit(ref, s1, s2, nw, mu, W)
     ls = np.empty(nw)
     for k in range(nw):
-        ls[k] = _surrogate(x[k], mu, L, ok, prior, r)
+        ls[k] = _surrogate(x, k, mu, W, ok, prior, r)
     npts = 0
     s1[:] = 0.0
     s2[:, :] = 0.0
@@ -189,7 +201,7 @@ def stretch_da_run(p0, nburn, nsteps, a, uz, uj, ua, ub, data, wts, geoms, pk, f
                 u = uz[step, k]
                 z = ((a - 1.0) * u + 1.0) ** 2 / a
                 _propose(x, k, j, z, prop, n2)
-                sy = _surrogate(prop[n2], mu, L, ok, prior, r)
+                sy = _surrogate(prop, n2, mu, W, ok, prior, r)
                 if sy == -np.inf:
                     continue
                 d1 = (nd - 1.0) * math.log(z) + sy - ls[k]
@@ -218,9 +230,9 @@ def stretch_da_run(p0, nburn, nsteps, a, uz, uj, ua, ub, data, wts, geoms, pk, f
             _accumulate(x, ref, s1, s2)
             npts += nw
             if (step + 1) % DA_REFIT == 0 or step == nburn - 1:
-                ok = _surrogate_fit(ref, s1, s2, npts, mu, L)
+                ok = _surrogate_fit(ref, s1, s2, npts, mu, W)
                 for k in range(nw):
-                    ls[k] = _surrogate(x[k], mu, L, ok, prior, r)
+                    ls[k] = _surrogate(x, k, mu, W, ok, prior, r)
                 npts = 0
                 s1[:] = 0.0
                 s2[:, :] = 0.0
