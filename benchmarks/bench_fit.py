@@ -36,6 +36,7 @@ from shapecube.gmix import model_image
 from shapecube.survey import EUCLID, LSST
 
 SURVEYS = {"lsst": LSST, "euclid": EUCLID}
+FIT_SURVEYS = {"lsst": ["lsst"], "euclid": ["euclid"], "jointpix": ["lsst", "euclid"]}
 
 
 def make_galaxy(truth, rng, snr=20.0):
@@ -117,32 +118,43 @@ def real_mix(n, seed=20190101, save=None):
                           for code in list(codes)[2:] for k in out[code][0]})
 
 
-def da_check(n, repeats, seed=20190101, samplers=("stretch", "stretch-da")):
-    """Delayed acceptance (``sampler="stretch-da"``) against the stretch sampler on ``n`` galaxies
-    of the real mix, three fits each: ``repeats`` independent MCMC runs per sampler (streams
-    ``FitConfig(repeat=r)``) from the same LM point, interleaved. Per quantity q (posterior mean
-    of e1, e2, T, F; posterior sd of e1, e2; Delta_e = e_err) and fit, z = (mean_da - mean_st) /
-    (pooled run-to-run std x sqrt(2 / R)), Student-t with 2R - 2 dof if both sample the same
-    posterior equally well (as ``compare_ngmix.py`` (c)); the run-to-run std ratio (da / stretch)
-    measures the Monte Carlo error per run, the CPU ratio the cost."""
+STATS = ("e1", "e2", "T", "F", "sd_e1", "sd_e2", "e_err")
+
+
+def _stats(o):
+    """A fit's posterior means of e1, e2, T, F, posterior sds of e1, e2, and Delta_e (STATS);
+    and the posterior sds of e1, e2, T, F."""
+    ch = o["chain"].reshape(-1, 6)
+    return (np.array([o["e"][0], o["e"][1], o["T"], o["F"], ch[:, 2].std(), ch[:, 3].std(), o["e_err"]]),
+            ch[:, 2:6].std(axis=0))
+
+
+def sampler_runs(n, repeats, samplers, seed=20190101, long=None):
+    """``repeats`` MCMC runs per sampler (LM + paper settings, streams ``FitConfig(repeat=r)``,
+    interleaved) of each of the three fits of ``n`` real-mix galaxies. Returns {(fit, sampler):
+    [(repeats, len(STATS)) per galaxy]}, the CPU seconds and the acceptances per sampler, and
+    with ``long`` = (burn-in, steps) one emcee run that long per galaxy and fit: {fit: [(its
+    STATS, its posterior sds of e1, e2, T, F) per galaxy]}."""
     import shapecube as sc
 
     cube = sc.simulate(n, seed=seed, chunk=n).compute()
     e0 = cube["e_lensed"].values.astype(np.float64)
     cfg = FitConfig()
-    fits = {"lsst": ["lsst"], "euclid": ["euclid"], "jointpix": ["lsst", "euclid"]}
-    quants = ("e1", "e2", "T", "F", "sd_e1", "sd_e2", "e_err")
     for smp in samplers:  # compile / load the cache
         fit_one({"lsst": cube["image_lsst"].values[0].astype(np.float64)},
                 {"lsst": cube["weight_lsst"].values[0].astype(np.float64)}, e0[0], 0, 7, "lsst",
                 cfg.replace(nburn=2, nsteps=2, thin=1, nwalkers=12, sampler=smp), SURVEYS)
-    vals = {(f, smp): [] for f in fits for smp in samplers}  # per galaxy: (R, len(quants))
-    cpu = {smp: 0.0 for smp in samplers}
-    acc = {(f, smp): [] for f in fits for smp in samplers}
+    vals = {(f, smp): [] for f in FIT_SURVEYS for smp in samplers}
+    acc = {(f, smp): [] for f in FIT_SURVEYS for smp in samplers}
+    cpu = dict.fromkeys(samplers, 0.0)
+    refs = {f: [] for f in FIT_SURVEYS}
     for g in range(n):
-        for f, names in fits.items():
+        for f, names in FIT_SURVEYS.items():
             ims = {s: cube[f"image_{s}"].values[g].astype(np.float64) for s in names}
             wts = {s: cube[f"weight_{s}"].values[g].astype(np.float64) for s in names}
+            if long:
+                refs[f].append(_stats(fit_one(ims, wts, e0[g], g, 7, f, cfg.replace(
+                    nburn=long[0], nsteps=long[1], repeat=99), SURVEYS, return_chain=True)))
             rows = {smp: [] for smp in samplers}
             for r in range(repeats):
                 for smp in samplers:
@@ -150,24 +162,32 @@ def da_check(n, repeats, seed=20190101, samplers=("stretch", "stretch-da")):
                     o = fit_one(ims, wts, e0[g], g, 7, f, cfg.replace(sampler=smp, repeat=r + 1), SURVEYS,
                                 return_chain=True)
                     cpu[smp] += time.process_time() - t0
-                    ch = o["chain"].reshape(-1, 6)
-                    rows[smp].append([o["e"][0], o["e"][1], o["T"], o["F"], ch[:, 2].std(), ch[:, 3].std(),
-                                      o["e_err"]])
+                    rows[smp].append(_stats(o)[0])
                     acc[(f, smp)].append(o["acceptance"])
             for smp in samplers:
                 vals[(f, smp)].append(np.array(rows[smp]))
+    return vals, cpu, acc, refs
+
+
+def da_check(n, repeats, seed=20190101, samplers=("stretch", "stretch-da")):
+    """Two samplers (default: delayed acceptance, ``sampler="stretch-da"``, against the stretch
+    sampler) on ``n`` galaxies of the real mix, three fits each, ``sampler_runs``. Per quantity
+    q (STATS) and fit, z = (mean_2 - mean_1) / (pooled run-to-run std x sqrt(2 / R)), Student-t
+    with 2R - 2 dof if both runs scatter about the same value (as ``compare_ngmix.py`` (c)); the
+    run-to-run std ratio measures the Monte Carlo error per run, the CPU ratio the cost."""
+    vals, cpu, acc, _ = sampler_runs(n, repeats, samplers, seed)
+    s0, s1 = samplers
     print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs; {n} galaxies of the real mix (seed {seed}), "
           f"3 fits each, {repeats} runs per sampler (LM + MCMC, paper settings), interleaved")
-    s0, s1 = samplers
     print(f"CPU per galaxy (3 fits, LM included): {s0} {cpu[s0] / n / repeats:.3f} s, {s1} "
           f"{cpu[s1] / n / repeats:.3f} s: {cpu[s0] / cpu[s1]:.2f}x; z and std ratio: {s1} against {s0}\n")
-    print(f"| fit | acceptance {s0} / {s1} | " + " | ".join(f"{q}: rms z, std ratio" for q in quants) + " |")
-    print("|" + " --- |" * (2 + len(quants)))
+    print(f"| fit | acceptance {s0} / {s1} | " + " | ".join(f"{q}: rms z, std ratio" for q in STATS) + " |")
+    print("|" + " --- |" * (2 + len(STATS)))
     allz = []
     worst_rows = []
-    for f in fits:
-        a = np.array(vals[(f, samplers[1])])  # (n, R, q)
-        b = np.array(vals[(f, samplers[0])])
+    for f in FIT_SURVEYS:
+        a = np.array(vals[(f, s1)])  # (n, R, q)
+        b = np.array(vals[(f, s0)])
         ok = np.all(np.isfinite(a), axis=(1, 2)) & np.all(np.isfinite(b), axis=(1, 2))
         a, b = a[ok], b[ok]
         sa, sb = a.std(axis=1, ddof=1), b.std(axis=1, ddof=1)
@@ -175,11 +195,11 @@ def da_check(n, repeats, seed=20190101, samplers=("stretch", "stretch-da")):
         z = (a.mean(axis=1) - b.mean(axis=1)) / (pooled * np.sqrt(2.0 / repeats))
         allz.append(z.ravel())
         cells = [f"{np.sqrt(np.mean(z[:, i] ** 2)):.2f}, {np.median(sa[:, i] / sb[:, i]):.2f}"
-                 for i in range(len(quants))]
+                 for i in range(len(STATS))]
         worst = np.unravel_index(np.argmax(np.abs(z)), z.shape)
-        worst_rows.append(f"{f}: galaxy {np.flatnonzero(ok)[worst[0]]} {quants[worst[1]]} z = {z[worst]:+.2f}; "
+        worst_rows.append(f"{f}: galaxy {np.flatnonzero(ok)[worst[0]]} {STATS[worst[1]]} z = {z[worst]:+.2f}; "
                           f"{s1} {np.round(a[worst[0], :, worst[1]], 5)} {s0} {np.round(b[worst[0], :, worst[1]], 5)}")
-        print(f"| {f} ({ok.sum()}) | {np.mean(acc[(f, samplers[0])]):.3f} / {np.mean(acc[(f, samplers[1])]):.3f} | "
+        print(f"| {f} ({ok.sum()}) | {np.mean(acc[(f, s0)]):.3f} / {np.mean(acc[(f, s1)]):.3f} | "
               + " | ".join(cells) + " |")
     allz = np.concatenate(allz)
     dof = 2 * repeats - 2
@@ -191,56 +211,24 @@ def da_check(n, repeats, seed=20190101, samplers=("stretch", "stretch-da")):
 
 
 def accuracy(n, repeats, samplers, seed=20190101, long=(3000, 2000)):
-    """Error against a long chain, per sampler: on ``n`` real-mix galaxies and the three fits, one
-    emcee run of ``long`` = (burn-in, sampling) steps is the reference; each sampler runs
-    ``repeats`` times at the paper's settings (LM + 50 walkers x (300 + 200)), interleaved. Error
-    of a run: (x - x_ref) / sd_ref for the posterior means of e1, e2, T, F (sd_ref the
-    reference chain's posterior sd), x / x_ref - 1 for the posterior sds of e1, e2 and
-    Delta_e. Printed: the rms over galaxies and runs (bias and chain noise together, what a
-    user's single run carries) and the CPU per galaxy: a sampler that is cheaper at the same
-    rms error is better; one whose runs only scatter more is not."""
-    import shapecube as sc
-
-    cube = sc.simulate(n, seed=seed, chunk=n).compute()
-    e0 = cube["e_lensed"].values.astype(np.float64)
-    cfg = FitConfig()
-    fits = {"lsst": ["lsst"], "euclid": ["euclid"], "jointpix": ["lsst", "euclid"]}
-    names = ("e1", "e2", "T", "F", "sd_e1", "sd_e2", "e_err")
-    for smp in samplers:
-        fit_one({"lsst": cube["image_lsst"].values[0].astype(np.float64)},
-                {"lsst": cube["weight_lsst"].values[0].astype(np.float64)}, e0[0], 0, 7, "lsst",
-                cfg.replace(nburn=2, nsteps=2, thin=1, nwalkers=12, sampler=smp), SURVEYS)
-
-    def stats(o):
-        ch = o["chain"].reshape(-1, 6)
-        return np.array([o["e"][0], o["e"][1], o["T"], o["F"], ch[:, 2].std(), ch[:, 3].std(), o["e_err"]]), \
-            np.array([ch[:, 2].std(), ch[:, 3].std(), ch[:, 4].std(), ch[:, 5].std()])
-
-    err = {(f, smp): [] for f in fits for smp in samplers}
-    cpu = dict.fromkeys(samplers, 0.0)
-    for g in range(n):
-        for f, nm in fits.items():
-            ims = {s: cube[f"image_{s}"].values[g].astype(np.float64) for s in nm}
-            wts = {s: cube[f"weight_{s}"].values[g].astype(np.float64) for s in nm}
-            ref, sd = stats(fit_one(ims, wts, e0[g], g, 7, f, cfg.replace(nburn=long[0], nsteps=long[1], repeat=99),
-                                    SURVEYS, return_chain=True))
-            for r in range(repeats):
-                for smp in samplers:
-                    t0 = time.process_time()
-                    o = fit_one(ims, wts, e0[g], g, 7, f, cfg.replace(sampler=smp, repeat=r + 1), SURVEYS,
-                                return_chain=True)
-                    cpu[smp] += time.process_time() - t0
-                    x, _ = stats(o)
-                    err[(f, smp)].append(np.concatenate([(x[:4] - ref[:4]) / sd, x[4:] / ref[4:] - 1]))
+    """Error against a long chain, per sampler (``sampler_runs``): one emcee run of ``long`` =
+    (burn-in, sampling) steps per galaxy and fit is the reference. Error of a run: (x - x_ref) /
+    sd_ref for the posterior means of e1, e2, T, F (sd_ref the reference chain's posterior sd),
+    x / x_ref - 1 for the posterior sds of e1, e2 and Delta_e. Printed: the rms over galaxies
+    and runs (bias and chain noise together, what a user's single run carries) and the CPU per
+    galaxy: a sampler that is cheaper at the same rms error is better; one whose runs only
+    scatter more is not."""
+    vals, cpu, _, refs = sampler_runs(n, repeats, samplers, seed, long)
     print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs; {n} galaxies of the real mix (seed {seed}), "
           f"3 fits each; reference: one emcee run of {long[0]} + {long[1]} steps; {repeats} runs per sampler at "
           f"the paper's settings, interleaved")
     print("CPU per galaxy (3 fits, LM included): " + ", ".join(f"{smp} {cpu[smp] / n / repeats:.3f} s" for smp in samplers))
-    print("\n| fit | sampler | " + " | ".join(f"rms err {q}" for q in names) + " |")
-    print("|" + " --- |" * (2 + len(names)))
-    for f in fits:
+    print("\n| fit | sampler | " + " | ".join(f"rms err {q}" for q in STATS) + " |")
+    print("|" + " --- |" * (2 + len(STATS)))
+    for f in FIT_SURVEYS:
         for smp in samplers:
-            e = np.array(err[(f, smp)])
+            e = np.concatenate([np.hstack([(x[:, :4] - ref[:4]) / sd, x[:, 4:] / ref[4:] - 1])
+                                for x, (ref, sd) in zip(vals[(f, smp)], refs[f])])
             e = e[np.all(np.isfinite(e), axis=1)]
             print(f"| {f} | {smp} | " + " | ".join(f"{v:.3f}" for v in np.sqrt(np.mean(e**2, axis=0))) + " |")
     print("\n(e1, e2, T, F: in units of the reference's posterior sd; sd_e1, sd_e2, e_err: relative.)")
