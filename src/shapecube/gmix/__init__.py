@@ -4,9 +4,9 @@ Modules: ``models`` (mixture coefficients, numpy reference images), ``prior`` (t
 the one definition), ``stamps`` (``StampSet``: a fit's stamps packed for the kernels, and the
 Python entry points); the numba kernels by job: ``mixture`` (a mixture on a pixel grid, shared),
 ``likelihood`` (batched log-posteriors, truncation bound), ``render`` (model images, residuals),
-``stretch`` (the numba stretch-move sampler), ``redblue`` (emcee's sampler, step for step and bit
-for bit, in numba). ``_cache`` keeps numba's on-disk cache in step
-with these sources (numba alone would miss an edit of a callee in another module).
+``stretch`` (the numba stretch-move sampler, plain and with delayed acceptance), ``redblue``
+(emcee's sampler, step for step and bit for bit, in numba). ``_cache`` keeps numba's on-disk
+cache in step with these sources (numba alone would miss an edit of a callee in another module).
 """
 
 from pathlib import Path as _Path
