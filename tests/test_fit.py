@@ -259,6 +259,7 @@ def test_stretch_sampler_matches_emcee(sampler):
     assert np.all(np.abs(a["e"] - b["e"]) < 0.3 * a["e_err"])
     assert b["e_err"] == pytest.approx(a["e_err"], rel=0.2)
     assert b["T"] == pytest.approx(a["T"], abs=0.3 * a["T_err"])
+    # delayed acceptance's rate counts moves accepted at both stages: ~0.48 against ~0.51
     assert b["acceptance"] == pytest.approx(a["acceptance"], abs=0.05 if sampler == "stretch" else 0.1)
     assert not np.array_equal(a["chain"], b["chain"])
     ch = b["chain"]

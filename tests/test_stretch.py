@@ -72,9 +72,11 @@ def test_sampler_moments_on_a_banana(name):
     """Mean of 4 independent runs of 50 walkers x (1,000 + 6,000) steps against the target's
     moments. Tolerances ~4.5 standard errors of that mean (measured from the scatter of 8
     runs: 0.0026 / 0.0015 / 0.0004 / 0.0004 / 0.00014 / 0.0005 / 0.2 for the seven statistics, the
-    larger of the two samplers). A delayed-acceptance sampler without its second stage samples
-    the surrogate instead: 5-10x the variances and cov(e1^2, e2) < 0 (measured), instead of
-    3.0e-3."""
+    larger of the two samplers). Broken copies of the delayed-acceptance kernel fail it (checked
+    by hand): without the second stage (it then samples the surrogate: 6-13x the variances of
+    e1 and e2, cov(e1^2, e2) between -0.0008 and +0.0015 instead of 3.0e-3), without or with a
+    doubled z^(d-1), with the walker's surrogate value not updated on a move, with stage 1's
+    uniform reused in stage 2."""
     runs = [_run(name, seed) for seed in (1, 2, 3, 4)]
     got = {k: np.mean([_stats(c)[k] for c, _, _ in runs]) for k in TRUTH}
     tol = {"mean_e1": 0.012, "mean_e2": 0.0065, "var_e1": 0.0018, "var_e2": 0.0019,
@@ -124,3 +126,33 @@ def test_surrogate_fit_and_its_flat_fallback():
     outside = flat[0].copy()
     outside[2:4] = 0.8  # |e| > 1
     assert _sur(outside[None], 0, mu, W, False, prior) == -np.inf
+
+
+def test_da_walkers_starting_outside_the_support():
+    """Delayed acceptance with five walkers that start at |e| > 1, outside the prior's support
+    (log p = log s = -inf there, so any proposal inside the support must be taken, as the plain
+    sampler does): the chains are in the support and the banana's (e1, e2) moments come out
+    (2 runs of 50 x (500 + 4,000) steps; tolerances ~1.5x those of the test above). (The flat
+    surrogate of a degenerate ensemble is tested above on its own: a sampler run cannot reach
+    it validly, since walkers on a hyperplane never leave it and the stretch move's z^(d-1)
+    assumes they span all d dimensions.)"""
+    kern = _on_banana(stretch.stretch_da_run)
+    got = []
+    for seed in (5, 6):
+        rng = np.random.default_rng(seed)
+        nw, nburn, nsteps = 50, 500, 4000
+        p0 = np.column_stack([rng.normal(0, 0.02, nw), rng.normal(0, 0.02, nw), rng.normal(0, 0.05, nw),
+                              rng.normal(M2, 0.05, nw), rng.normal(0.5, 0.05, nw), rng.normal(100, 5, nw)])
+        p0[:5, 2:4] = rng.uniform(0.75, 0.9, (5, 2))
+        u = [rng.random((nburn + nsteps, nw)) for _ in range(4)]
+        chain = np.empty((nsteps, nw, 6))
+        nacc = np.zeros(nw, np.int64)
+        nevals = kern(p0, nburn, nsteps, 2.0, *u, np.zeros(1), np.zeros(1), np.zeros((1, 11)), np.ones(1),
+                      np.ones(1), Prior(sigma_c=3.2).packed(), 0.0, chain, nacc)
+        assert np.all(np.hypot(chain[..., 2], chain[..., 3]) < 1)
+        assert nacc.sum() <= nevals <= nw * (nburn + nsteps + 1)
+        got.append(_stats(chain))
+    for k, tol in (("mean_e1", 0.018), ("mean_e2", 0.01), ("var_e1", 0.0027), ("var_e2", 0.0029),
+                   ("cov_e1sq_e2", 0.0009)):
+        v = np.mean([g[k] for g in got])
+        assert abs(v - TRUTH[k]) < tol, (k, v, TRUTH[k])

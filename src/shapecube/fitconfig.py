@@ -93,7 +93,8 @@ class FitConfig:
     the same algorithm, different random streams, hence other chains; now as fast) or
     "stretch-da" (that move with delayed acceptance, ``gmix.stretch.stretch_da_run``: a cheap
     surrogate screens the proposals, the same posterior with ~60% of the likelihood
-    evaluations; docs/decisions.md#mcmc).
+    evaluations; its acceptance counts moves accepted at both stages, ~0.48 against ~0.51;
+    docs/decisions.md#mcmc).
 
     Limits (a ConfigError names the field otherwise): nwalkers an even integer >= 12 (twice the
     6 parameters, as emcee's stretch move needs, and even for its red-blue half-steps); nburn

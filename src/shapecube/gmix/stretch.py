@@ -17,8 +17,9 @@ from .prior import log_prior_nb
 __all__ = ["DA_INFLATE", "DA_NU", "DA_REFIT", "stretch_da_run", "stretch_run"]
 
 #: delayed acceptance's surrogate (``stretch_da_run``): a Student-t density with DA_NU degrees
-#: of freedom and DA_INFLATE times the ensemble's covariance, refitted to the walkers of the
-#: last DA_REFIT burn-in steps (measured choices, benchmarks/RESULTS.md)
+#: of freedom and scale matrix DA_INFLATE times the ensemble's covariance (so its own covariance
+#: is DA_NU / (DA_NU - 2) x DA_INFLATE ~ 2.2 times the ensemble's), refitted to the walkers of
+#: DA_REFIT burn-in steps at a time (measured choices, benchmarks/RESULTS.md)
 DA_NU = 5.0
 DA_INFLATE = 1.3
 DA_REFIT = 50
@@ -94,8 +95,8 @@ def _accumulate(x, ref, s1, s2):
 @njit(**_JIT)
 def _surrogate_fit(ref, s1, s2, n, mu, W):
     """mu: the mean of the n accumulated points (sums about ref); W: the inverse of the Cholesky
-    factor L of DA_INFLATE times their covariance (lower triangular; W (x - mu) has unit
-    covariance). False (W unusable) where the covariance is not positive definite beyond
+    factor L of DA_INFLATE times their covariance, the surrogate's scale matrix (lower
+    triangular; Q = |W (x - mu)|^2). False (W unusable) where the covariance is not positive definite beyond
     rounding (a pivot <= 1e-10 of its parameter's mean square about ref)."""
     nd = mu.size
     for a in range(nd):
@@ -157,11 +158,13 @@ def stretch_da_run(p0, nburn, nsteps, a, uz, uj, ua, ub, data, wts, geoms, pk, f
     target with known moments). Every accepted move still needs p(y): at the stretch move's
     ~50% acceptance at most half of the evaluations can go.
 
-    s: a Student-t density (DA_NU degrees of freedom) with the ensemble's mean and DA_INFLATE
-    times its covariance, fitted to the starting walkers and refitted every DA_REFIT burn-in
-    steps to the walkers of those steps (and at the end of the burn-in); fixed during the
+    s: a Student-t density (DA_NU degrees of freedom) with the ensemble's mean and scale matrix
+    DA_INFLATE times its covariance, fitted to the starting walkers and refitted to the walkers
+    of each DA_REFIT burn-in steps, counted back from the end of the burn-in (so the last fit,
+    used for all sampling steps, always sees min(DA_REFIT, nburn) steps); fixed during the
     sampling steps, so those are a fixed Markov kernel. Flat on the prior's support where a
-    fit is unusable (covariance not positive definite).
+    fit is unusable (covariance not positive definite). The acceptance (nacc) counts moves
+    accepted at both stages: below the plain sampler's (0.48 against 0.51 on real galaxies).
 
     uz, uj, ua as for ``stretch_run``, ub: (nburn + nsteps, nw) uniforms for stage 2; ua is
     stage 1's. Returns the number of log-posterior evaluations (nw for the start included)."""
@@ -229,7 +232,7 @@ def stretch_da_run(p0, nburn, nsteps, a, uz, uj, ua, ub, data, wts, geoms, pk, f
                 ref[:] = x[0]
             _accumulate(x, ref, s1, s2)
             npts += nw
-            if (step + 1) % DA_REFIT == 0 or step == nburn - 1:
+            if (nburn - 1 - step) % DA_REFIT == 0:  # ends at the burn-in's last step
                 ok = _surrogate_fit(ref, s1, s2, npts, mu, W)
                 for k in range(nw):
                     ls[k] = _surrogate(x, k, mu, W, ok, prior, r)
