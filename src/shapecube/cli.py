@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--sampler", choices=["emcee", "stretch", "stretch-da"],
                      help="MCMC sampler: emcee's EnsembleSampler (the paper's; default), shapecube's numba "
                      "implementation of the same stretch move (statistically equivalent, not bit-equal), or that "
-                     "move with delayed acceptance (same posterior, ~60% of the likelihood evaluations)")
+                     "move with delayed acceptance (same posterior, ~60%% of the likelihood evaluations)")
     run.add_argument("--config", type=Path, metavar="FILE.toml",
                      help="settings from a TOML file with tables [lsst] [euclid] [sim] [fit] (keys as for --set)")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
