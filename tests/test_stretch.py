@@ -5,6 +5,7 @@ so delayed acceptance is correct only if its second stage is)."""
 
 from __future__ import annotations
 
+import functools
 import types
 
 import numpy as np
@@ -34,9 +35,11 @@ def _banana_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
                          + ((T - 0.5) / 0.05) ** 2 + ((F - 100.0) / 5.0) ** 2)
 
 
-def _on_banana(kernel):
-    """``kernel`` compiled from its own source with the banana in place of logpost_batch."""
-    py = kernel.py_func
+@functools.cache
+def _on_banana(name):
+    """The kernel ``stretch.<name>`` compiled from its own source with the banana in place of
+    logpost_batch (once per kernel)."""
+    py = getattr(stretch, name).py_func
     g = dict(py.__globals__, logpost_batch=_banana_batch)
     fn = types.FunctionType(py.__code__, g, py.__name__, py.__defaults__, py.__closure__)
     return njit(**{**_JIT, "cache": False})(fn)
@@ -49,22 +52,25 @@ def _stats(chain):
             "cov_e1sq_e2": np.cov(e1 * e1, e2)[0, 1], "mean_T": f[:, 4].mean(), "var_F": f[:, 5].var()}
 
 
-def _run(name, seed, nw=50, nburn=1000, nsteps=6000):
+def _run(name, seed, nw=50, nburn=1000, nsteps=6000, outside=0):
+    """One run of ``stretch.<name>`` on the banana from walkers about its centre (the first
+    ``outside`` of them at |e| > 1, outside the prior's support): (chain, accepted moves per
+    walker, log-density evaluations)."""
     rng = np.random.default_rng(seed)
     p0 = np.column_stack([rng.normal(0, 0.02, nw), rng.normal(0, 0.02, nw), rng.normal(0, 0.05, nw),
                           rng.normal(M2, 0.05, nw), rng.normal(0.5, 0.05, nw), rng.normal(100, 5, nw)])
+    if outside:
+        p0[:outside, 2:4] = rng.uniform(0.75, 0.9, (outside, 2))
     u = [rng.random((nburn + nsteps, nw)) for _ in range(4)]
     chain = np.empty((nsteps, nw, 6))
     nacc = np.zeros(nw, np.int64)
     tail = (np.zeros(1), np.zeros(1), np.zeros((1, 11)), np.ones(1), np.ones(1),
             Prior(sigma_c=3.2).packed(), 0.0, chain, nacc)
-    kern = _on_banana(getattr(stretch, name))
+    kern = _on_banana(name)
     if name == "stretch_run":
         kern(p0, nburn, nsteps, 2.0, u[0], u[1], u[2], *tail)
-        nevals = nw * (nburn + nsteps + 1)
-    else:
-        nevals = kern(p0, nburn, nsteps, 2.0, u[0], u[1], u[2], u[3], *tail)
-    return chain, nacc / nsteps, nevals / (nw * (nburn + nsteps))
+        return chain, nacc, nw * (nburn + nsteps + 1)
+    return chain, nacc, kern(p0, nburn, nsteps, 2.0, u[0], u[1], u[2], u[3], *tail)
 
 
 @pytest.mark.parametrize("name", ["stretch_run", "stretch_da_run"])
@@ -83,8 +89,8 @@ def test_sampler_moments_on_a_banana(name):
            "cov_e1sq_e2": 0.0006, "mean_T": 0.0025, "var_F": 1.0}
     for k in TRUTH:
         assert abs(got[k] - TRUTH[k]) < tol[k], (k, got[k], TRUTH[k])
-    acc = np.mean([a.mean() for _, a, _ in runs])
-    frac = np.mean([f for _, _, f in runs])
+    acc = np.mean([a.mean() / 6000 for _, a, _ in runs])
+    frac = np.mean([f / (50 * 7000) for _, _, f in runs])
     assert 0.2 < acc < 0.7
     if name == "stretch_da_run":  # the screen removes evaluations, but no fewer than the accepted moves
         assert acc <= frac < 0.9
@@ -136,21 +142,11 @@ def test_da_walkers_starting_outside_the_support():
     surrogate of a degenerate ensemble is tested above on its own: a sampler run cannot reach
     it validly, since walkers on a hyperplane never leave it and the stretch move's z^(d-1)
     assumes they span all d dimensions.)"""
-    kern = _on_banana(stretch.stretch_da_run)
     got = []
     for seed in (5, 6):
-        rng = np.random.default_rng(seed)
-        nw, nburn, nsteps = 50, 500, 4000
-        p0 = np.column_stack([rng.normal(0, 0.02, nw), rng.normal(0, 0.02, nw), rng.normal(0, 0.05, nw),
-                              rng.normal(M2, 0.05, nw), rng.normal(0.5, 0.05, nw), rng.normal(100, 5, nw)])
-        p0[:5, 2:4] = rng.uniform(0.75, 0.9, (5, 2))
-        u = [rng.random((nburn + nsteps, nw)) for _ in range(4)]
-        chain = np.empty((nsteps, nw, 6))
-        nacc = np.zeros(nw, np.int64)
-        nevals = kern(p0, nburn, nsteps, 2.0, *u, np.zeros(1), np.zeros(1), np.zeros((1, 11)), np.ones(1),
-                      np.ones(1), Prior(sigma_c=3.2).packed(), 0.0, chain, nacc)
+        chain, nacc, nevals = _run("stretch_da_run", seed, nburn=500, nsteps=4000, outside=5)
         assert np.all(np.hypot(chain[..., 2], chain[..., 3]) < 1)
-        assert nacc.sum() <= nevals <= nw * (nburn + nsteps + 1)
+        assert nacc.sum() <= nevals <= 50 * (500 + 4000 + 1)
         got.append(_stats(chain))
     for k, tol in (("mean_e1", 0.018), ("mean_e2", 0.01), ("var_e1", 0.0027), ("var_e2", 0.0029),
                    ("cov_e1sq_e2", 0.0009)):
