@@ -1,0 +1,61 @@
+"""A fixed small run's store is bit-identical to the one recorded before the package's layout
+changed (issue 19): one sha256 per variable (values, dtype, dims) and one over the store's attrs.
+
+The digests in ``tests/data/store_digests.json`` were recorded by running this file as a script
+(``python tests/test_store_digests.py --record``) on the flat layout's last commit; a change that
+moves numbers on purpose records them again and says why in its commit.
+"""
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+DIGESTS = Path(__file__).parent / "data" / "store_digests.json"
+#: the run: small, two chunks, every method, short chains
+RUN = ["--galaxies", "6", "--chunk", "3", "--walkers", "12", "--burn", "10", "--steps", "10", "--seed", "3",
+       "--scheduler", "synchronous", "--no-progress"]
+#: written per session, not part of the run's result
+VOLATILE = {"compute_seconds", "done_at"}
+
+
+def store_digests(path) -> dict:
+    ds = xr.open_zarr(path, consolidated=False)
+    out = {}
+    for name in sorted(ds.variables):
+        if name in VOLATILE:
+            continue
+        v = ds[name]
+        values = np.asarray(v.values)
+        h = hashlib.sha256(f"{values.dtype.str}|{v.dims}|{values.shape}".encode())
+        h.update("\x00".join(map(str, values.ravel().tolist())).encode() if values.dtype.kind in "TUO" else values.tobytes())
+        out[name] = h.hexdigest()
+    out["attrs"] = hashlib.sha256(json.dumps(ds.attrs, sort_keys=True, default=str).encode()).hexdigest()
+    return out
+
+
+def _run(path):
+    from shapecube.cli import main
+
+    assert main(["run", "--store", str(path), *RUN]) == 0
+
+
+def test_fixed_run_is_bit_identical_to_the_recorded_store(tmp_path):
+    _run(tmp_path / "s.zarr")
+    expected = json.loads(DIGESTS.read_text())
+    got = store_digests(tmp_path / "s.zarr")
+    assert set(got) == set(expected)
+    changed = sorted(k for k in got if got[k] != expected[k])
+    assert not changed, f"variables whose bits changed: {changed}"
+
+
+if __name__ == "__main__" and "--record" in sys.argv:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        _run(Path(tmp) / "s.zarr")
+        DIGESTS.write_text(json.dumps(store_digests(Path(tmp) / "s.zarr"), indent=1, sort_keys=True) + "\n")
+    print(f"recorded {DIGESTS}")
