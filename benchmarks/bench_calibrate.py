@@ -1,6 +1,6 @@
 """Benchmark: precision calibration of 2^20 galaxies x 4 methods x 50 bootstraps.
 
-Runs ``shapecube.calibrate.calibrate`` on a synthetic cube (a) in memory and (b) lazily from a
+Runs ``shapecube.analysis.calibration.calibrate`` on a synthetic cube (a) in memory and (b) lazily from a
 Zarr v3 store holding only the variables calibration reads, and prints wall time and peak
 memory (tracemalloc: numpy allocations of the call; ru_maxrss: the process high-water mark).
 
@@ -25,7 +25,7 @@ import numpy as np
 import xarray as xr
 from machine import cpu_model  # benchmarks/machine.py
 
-from shapecube import calibrate
+from shapecube.analysis import calibration as calibrate
 from shapecube.testing import synthetic_cube
 
 NEEDED = ["mag", "size", "g_true", "e_true", "e", "e_err", "fit_flags"]
@@ -90,10 +90,11 @@ def compare(ds, n_bootstrap):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     import calibrate_reference as ref
 
-    from shapecube import calibrate_core as core
+    from shapecube.analysis import calibration_kernels as core
+    from shapecube.analysis import grids
 
     me, se = calibrate.grid_edges("precision", ds.mag.values, ds["size"].values)
-    cell = core.cell_index(ds.mag.values, ds["size"].values, me, se)
+    cell = grids.cell_index(ds.mag.values, ds["size"].values, me, se)
     e, err = ds.e.values, ds.e_err.values
     good = np.isfinite(e).all(-1) & np.isfinite(err) & (ds.fit_flags.values == 0) & (cell >= 0)[:, None]
     args = (cell, ds.g_true.values, ds.e_true.values, e, err, good, 360)

@@ -3,7 +3,7 @@
 Run single-threaded:  NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 python benchmarks/bench_fit.py
 Options: --quick (fewer repetitions), --galaxies N (galaxies in the per-galaxy timing),
 --float32-budget N: the rounding budget single precision would have (see ``float32_budget``);
---real N: instead, N galaxies of the real COSMOS mix (``shapecube.simulate``), each fitted in
+--real N: instead, N galaxies of the real COSMOS mix (``shapecube.sim.stamps``), each fitted in
 turn with stock emcee, shapecube's LeanEnsembleSampler, its numba emcee (the default) and the
 stretch sampler (interleaved per galaxy, CPU time): per-galaxy cost and a check that the three
 emcee runs are bit-identical.
@@ -23,17 +23,11 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 import numpy as np
 from machine import cpu_model, timeit  # benchmarks/machine.py
 
-from shapecube.fit import (
-    MCMC_LOGL_TOL,
-    FitConfig,
-    _lm_on_stampset,
-    fit_galaxies,
-    fit_one,
-    make_stampset,
-    start_point,
-)
-from shapecube.gmix import model_image
-from shapecube.survey import EUCLID, LSST
+from shapecube.fit.batch import fit_galaxies, fit_one
+from shapecube.fit.config import MCMC_LOGL_TOL, FitConfig, make_stampset
+from shapecube.fit.gmix.stamps import model_image
+from shapecube.fit.lm import _lm_on_stampset, start_point
+from shapecube.sim.survey import EUCLID, LSST
 
 SURVEYS = {"lsst": LSST, "euclid": EUCLID}
 FIT_SURVEYS = {"lsst": ["lsst"], "euclid": ["euclid"], "jointpix": ["lsst", "euclid"]}
@@ -67,17 +61,15 @@ def emcee_overhead(cfg):
 def real_mix(n, seed=20190101, save=None):
     """Per-galaxy CPU seconds on ``n`` galaxies of the real mix: stock / lean / numba emcee and
     stretch, interleaved per galaxy; the emcee outputs must be bit-identical."""
-    import functools
+    from emcee_engines import emcee_engine  # benchmarks/
 
     import shapecube as sc
-    import shapecube.ensemble as ens
 
     cube = sc.simulate(n, seed=seed, chunk=n).compute()
     images = {s: cube[f"image_{s}"].values.astype(np.float64) for s in SURVEYS}
     weights = {s: cube[f"weight_{s}"].values.astype(np.float64) for s in SURVEYS}
     e0 = cube["e_lensed"].values.astype(np.float64)
     idx = np.arange(n)
-    orig = ens.run_emcee_stamps
     cfg = FitConfig()
     codes = {"emcee (stock EnsembleSampler)": (cfg, "stock"), "emcee (LeanEnsembleSampler)": (cfg, "lean"),
              "emcee (numba, default)": (cfg, "numba"), "stretch": (cfg.replace(sampler="stretch"), "numba"),
@@ -91,12 +83,11 @@ def real_mix(n, seed=20190101, save=None):
     for g in range(n):
         sl = slice(g, g + 1)
         for code, (c, engine) in codes.items():
-            ens.run_emcee_stamps = functools.partial(orig, engine=engine)
-            t0 = time.process_time()
-            out[code].append(fit_galaxies({k: v[sl] for k, v in images.items()},
-                                          {k: v[sl] for k, v in weights.items()}, e0[sl], idx[sl], 7, c))
-            t[code][g] = time.process_time() - t0
-            ens.run_emcee_stamps = orig
+            with emcee_engine(engine):
+                t0 = time.process_time()
+                out[code].append(fit_galaxies({k: v[sl] for k, v in images.items()},
+                                              {k: v[sl] for k, v in weights.items()}, e0[sl], idx[sl], 7, c))
+                t[code][g] = time.process_time() - t0
     emc = [out[k] for k in list(codes)[:3]]
     same = all(np.array_equal(x[key], y[key], equal_nan=True)
                for other in emc[1:] for x, y in zip(emc[0], other) for key in x)

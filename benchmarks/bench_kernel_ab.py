@@ -28,9 +28,10 @@ import numpy as np
 from machine import cpu_model  # benchmarks/machine.py
 from numba import njit
 
-from shapecube.fit import MCMC_LOGL_TOL, FitConfig, _lm_on_stampset, make_stampset, start_point
-from shapecube.gmix.likelihood import logpost_batch
-from shapecube.survey import EUCLID, LSST
+from shapecube.fit.config import MCMC_LOGL_TOL, FitConfig, make_stampset
+from shapecube.fit.gmix.likelihood import logpost_batch
+from shapecube.fit.lm import _lm_on_stampset, start_point
+from shapecube.sim.survey import EUCLID, LSST
 
 SURVEYS = {"lsst": LSST, "euclid": EUCLID}
 FITS = {"lsst": ["lsst"], "euclid": ["euclid"], "joint": ["lsst", "euclid"]}

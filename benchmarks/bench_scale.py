@@ -142,7 +142,7 @@ def main():
         store = tmp / f"w{workers}.zarr"
         wall = run(["--galaxies", str(args.galaxies), "--chunk", str(args.chunk), *chain, "--scheduler", "local",
                     "--workers", str(workers)], store)
-        from shapecube.cube import store_status
+        from shapecube.store.group import store_status
 
         st = store_status(store)
         rates[workers] = 3600 * args.galaxies / wall

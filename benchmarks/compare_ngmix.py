@@ -73,9 +73,13 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/machine.py, also when imported by tests
 from machine import cpu_model, timeit  # noqa: E402
 
-from shapecube.fit import FitConfig, fit_one, lm_fit, log_posterior, make_stampset, start_point  # noqa: E402
-from shapecube.gmix import F_MAX, T_MAX, mixture_T_over_rhalf2, model_image  # noqa: E402
-from shapecube.survey import EUCLID, LSST  # noqa: E402
+from shapecube.fit.batch import fit_one
+from shapecube.fit.config import FitConfig, make_stampset
+from shapecube.fit.gmix.models import mixture_T_over_rhalf2
+from shapecube.fit.gmix.prior import F_MAX, T_MAX
+from shapecube.fit.gmix.stamps import model_image  # noqa: E402
+from shapecube.fit.lm import lm_fit, log_posterior, start_point  # noqa: E402
+from shapecube.sim.survey import EUCLID, LSST  # noqa: E402
 
 SURVEYS = {"lsst": LSST, "euclid": EUCLID}
 FITS = {"lsst": ("lsst",), "euclid": ("euclid",), "jointpix": ("lsst", "euclid")}
@@ -175,7 +179,7 @@ def ngmix_exact_logpost(ngmix, images, weights, names, p_sc, prior, coeffs="ngmi
     if coeffs == "ngmix":
         gm0 = ngmix.GMixModel(pn, "exp")
     else:
-        from shapecube.gmix import get_model
+        from shapecube.fit.gmix.models import get_model
 
         pk, fk = get_model("exp")
         gm0 = ngmix.gmix.gmix_concat([ngmix.GMixModel([pn[0], pn[1], pn[2], pn[3], pn[4] * f, pn[5] * q], "gauss")
@@ -467,7 +471,7 @@ def time_loglike(ngmix, g, cfg):
 def emcee_overhead(cfg, lean):
     """CPU seconds of one emcee run at ``cfg``'s settings with a trivial vectorised log-prob:
     stock ``emcee.EnsembleSampler`` (lean=False) or shapecube's ``LeanEnsembleSampler``."""
-    from shapecube.ensemble import run_emcee
+    from emcee_engines import run_emcee  # benchmarks/
 
     def lp(x):
         return -0.5 * np.einsum("ij,ij->i", x, x)
@@ -493,23 +497,17 @@ def ngmix_galaxy(ngmix, g, cfg, prior, seed):
 
 def shapecube_galaxy(g, cfg, seed, engine="numba"):
     """CPU seconds of shapecube's three fits (``fit_one``: LM + MCMC) of one galaxy; with
-    ``sampler="emcee"``, ``engine`` picks how emcee runs (``ensemble.run_emcee_stamps``:
+    ``sampler="emcee"``, ``engine`` picks how emcee runs (``benchmarks/emcee_engines.py``:
     "numba", the default, "lean" ``LeanEnsembleSampler`` or "stock" ``emcee.EnsembleSampler``;
     the same chains, bit for bit: the before/after of each step in one run)."""
-    import functools
+    from emcee_engines import emcee_engine  # benchmarks/
 
-    import shapecube.ensemble as ens
-
-    orig = ens.run_emcee_stamps
-    ens.run_emcee_stamps = functools.partial(orig, engine=engine)
-    try:
+    with emcee_engine(engine):
         t0 = time.process_time()
         for fit, names in FITS.items():
             fit_one({n: g["images"][n] for n in names}, {n: g["weights"][n] for n in names},
                     g["e_lensed"], g["index"], seed, fit, cfg, SURVEYS)
         return time.process_time() - t0
-    finally:
-        ens.run_emcee_stamps = orig
 
 
 def timing_mode(ngmix, gals, cfg, repeats, seed):

@@ -46,7 +46,7 @@ def fetch_wheel(directory: Path) -> Path:
 
 def build(wheel: Path) -> bytes:
     sys.path.insert(0, str(ROOT / "src"))
-    from shapecube.population import select_galsim_cosmos, write_table_bytes
+    from shapecube.sim.population import select_galsim_cosmos, write_table_bytes
 
     raw = wheel.read_bytes()
     if sha256(raw) != WHEEL_SHA256:

@@ -5,17 +5,18 @@ four ways (LSST alone, Euclid alone, catalogue combination, joint-pixel), calibr
 and precision, and report effective galaxy numbers.
 """
 
-from . import simd as _simd  # noqa: F401  (first: applies SHAPECUBE_SIMD_WIDTH before numba loads)
+from shapecube import simd as _simd  # noqa: F401  (first: applies SHAPECUBE_SIMD_WIDTH before numba loads)
 
 # isort: split
-from . import accessor as _accessor  # noqa: F401  (registers ds.shapecube)
-from . import validate  # noqa: E402  (sc.validate.gelman_rubin)
-from ._version import __version__
-from .cube import METHODS, open_cube
-from .errors import CatalogueError, ConfigError, CubeError, ShapecubeError, StoreError
-from .fit import FitConfig
-from .simulate import SimConfig, simulate
-from .survey import EUCLID, LSST, Survey
+from shapecube import accessor as _accessor  # noqa: F401  (registers ds.shapecube)
+from shapecube._version import __version__
+from shapecube.analysis import convergence as validate  # noqa: E402  (sc.validate.gelman_rubin)
+from shapecube.errors import CatalogueError, ConfigError, CubeError, ShapecubeError, StoreError
+from shapecube.fit.config import FitConfig
+from shapecube.schema import METHODS
+from shapecube.sim.stamps import SimConfig, simulate
+from shapecube.sim.survey import EUCLID, LSST, Survey
+from shapecube.store.group import open_cube
 
 __all__ = [
     "__version__",

@@ -36,7 +36,7 @@ def _nonneg_int(text: str) -> int:
 
 def _scheduler(text: str) -> str:
     from shapecube.errors import ConfigError
-    from shapecube.execute import validate_scheduler
+    from shapecube.store.runner import validate_scheduler
 
     try:
         return validate_scheduler(text)
@@ -136,8 +136,8 @@ def _bootstrap_args(parser):
 
 def _run_config(args):
     """(galaxies, chunk, SimConfig, FitConfig) of ``shapecube run``: defaults < preset <
-    --config < explicit flags < --set (``shapecube.config``)."""
-    from shapecube import config
+    --config < explicit flags < --set (``shapecube.settings``)."""
+    from shapecube import settings as config
 
     preset = PRESETS[args.preset]
     layers = [{"fit.nwalkers": preset["walkers"], "fit.nburn": preset["burn"], "fit.nsteps": preset["steps"]}]
@@ -154,46 +154,36 @@ def _run_config(args):
 
 def cmd_run(args) -> int:
     import shapecube as sc
-    from shapecube.cube import _image_pixels, check_store, open_cube, to_store
-    from shapecube.execute import SCHEDULERS, connect
-    from shapecube.lock import check_unlocked
-    from shapecube.simulate import CLIENT_BYTES_PER_GALAXY, check_memory
-    from shapecube.store import estimate_store_bytes, store_status
-    from shapecube.summary import quick_summary
+    from shapecube.report.run_summary import quick_summary
+    from shapecube.sim.stamps import CLIENT_BYTES_PER_GALAXY
+    from shapecube.store.group import open_cube, store_status
+    from shapecube.store.preflight import estimate_store_bytes, image_pixels, preflight
+    from shapecube.store.write import to_store
 
     galaxies, chunk, sim, fit = _run_config(args)
     if args.print_config:
-        from shapecube.config import to_toml
+        from shapecube.settings import to_toml
 
         print(to_toml(sim, fit, header=f"shapecube {sc.__version__}: effective configuration of `shapecube run`\n"
                       f"(run-level, command line only: --galaxies {galaxies} --chunk {chunk} --seed {args.seed})"),
               end="")
         return 0
-    check_memory(galaxies)  # before anything is allocated
-    cube = sc.simulate(n_galaxies=galaxies, seed=args.seed, chunk=chunk, config=sim)
+    cube = sc.simulate(n_galaxies=galaxies, seed=args.seed, chunk=chunk, config=sim)  # refuses what memory cannot hold
     cube = cube.shapecube.fit(config=fit)
-    disk = estimate_store_bytes(_image_pixels(cube), galaxies)
+    disk = estimate_store_bytes(image_pixels(cube), galaxies)
     print(f"shapecube run: {galaxies:,} galaxies in chunks of {chunk}, "
           f"{fit.nwalkers} walkers x ({fit.nburn} + {fit.nsteps}) steps, seed {args.seed} -> {args.store}\n"
           f"estimate: at most {disk / galaxies / 1024:.0f} KiB per galaxy on disk uncompressed "
           f"({disk / 2**30:,.2f} GiB in all; about a quarter of that after compression), "
           f"{CLIENT_BYTES_PER_GALAXY * galaxies / 2**20:,.1f} MiB of memory here", flush=True)
-    state = check_store(cube, args.store)  # refuse before starting any worker
-    check_unlocked(args.store)
-    if state == "resume":
-        st = store_status(args.store)
-        print(f"resuming: {st['chunks_done']}/{st['chunks_total']} chunks already done")
-    scheduler = args.scheduler
-    client = None
-    if scheduler not in SCHEDULERS:
-        client = scheduler = connect(scheduler)  # reachable before any work
+    # the one pre-flight: another run's store, a live writer or an unreachable cluster is refused before any work
+    plan = preflight(cube, args.store, args.scheduler)
+    if plan.state == "resume":
+        print(f"resuming: {plan.chunks_done}/{plan.chunks_total} chunks already done" if plan.chunks_total is not None
+              else "resuming: the store's progress is unreadable (damaged metadata: --verify rebuilds it)", flush=True)
     t0 = time.time()
-    try:
-        to_store(cube, args.store, scheduler=scheduler, progress=not args.no_progress, verify=args.verify,
-                 workers=args.workers)
-    finally:
-        if client is not None:
-            client.close()
+    to_store(cube, args.store, scheduler=args.scheduler, progress=not args.no_progress, verify=args.verify,
+             workers=args.workers, plan=plan)
     st = store_status(args.store)
     print(f"done: {st['chunks_done']}/{st['chunks_total']} chunks, {st['galaxies_done']} galaxies, "
           f"{time.time() - t0:.1f} s this session")
@@ -202,7 +192,8 @@ def cmd_run(args) -> int:
 
 
 def cmd_status(args) -> int:
-    from shapecube.store import damaged_chunks, store_status, verify_store
+    from shapecube.store.group import store_status
+    from shapecube.store.verify import damaged_chunks, verify_store
 
     st = store_status(args.path)
     if args.verify:
@@ -229,11 +220,11 @@ def cmd_status(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from shapecube.completeness import PARTIAL_ATTR, finished_only
-    from shapecube.cube import open_cube, store_status
+    from shapecube.analysis.pending import PARTIAL_ATTR, finished_only
     from shapecube.errors import StoreError
-    from shapecube.report import write_report
-    from shapecube.store import verify_store
+    from shapecube.report.markdown import write_report
+    from shapecube.store.group import open_cube, store_status
+    from shapecube.store.verify import verify_store
 
     out = args.out or args.path.with_name(args.path.stem + "_report")
     cube = open_cube(args.path)
@@ -248,9 +239,9 @@ def cmd_report(args) -> int:
         print(cube.attrs[PARTIAL_ATTR])
     gr = None
     if args.gelman_rubin:
-        from shapecube.fit import FitConfig
+        from shapecube.analysis.convergence import gelman_rubin
+        from shapecube.fit.config import FitConfig
         from shapecube.schema import decode_setting
-        from shapecube.validate import gelman_rubin
 
         config = FitConfig.from_dict(decode_setting(cube.attrs, "fit_config", str(args.path)))
         galaxies, repeats = args.gelman_rubin
@@ -259,7 +250,7 @@ def cmd_report(args) -> int:
     cal, cal_acc, note = _grids_for(cube, args.precision_grid, residuals=args.residuals)
     if note:
         print(note)
-    from shapecube.analysis import bootstrap, edges_of
+    from shapecube.analysis.headline import bootstrap, edges_of
 
     print(f"bootstrap: {args.bootstrap} resamplings of the galaxies for the errors ...", flush=True)
     errors = bootstrap(cube, edges=None if cal is None else edges_of(cal), n_resamples=args.bootstrap, seed=args.seed,
@@ -288,14 +279,15 @@ def _grids_for(cube, precision_grid=None, residuals="observed"):
     """The paper's grids when the cube is big enough; otherwise coarser grids (with a note) so
     that a quick run still gets a report: precision n_mag x n_size with >= MIN_PER_CELL
     galaxies per cell, accuracy 2 x 2 (edges 20, 24, 25.2 and 0.05", 0.4", 3"). residuals: the
-    unit of delta_e (``shapecube.calibrate``), applied to both grids."""
+    unit of delta_e (``shapecube.analysis.calibration``), applied to both grids."""
 
-    from shapecube.calibrate import COARSE_ACCURACY_EDGES, calibrate, grid_edges, with_delta_e
+    from shapecube.analysis.calibration import calibrate, with_delta_e
+    from shapecube.analysis.grids import COARSE_ACCURACY_EDGES, grid_edges
 
     n = cube.sizes["galaxy"]
     if precision_grid is None and n >= 360 * MIN_PER_CELL and residuals == "observed":
         return None, None, ""
-    from shapecube.analysis import grid_shape
+    from shapecube.analysis.grids import grid_shape
 
     n_mag, n_size = grid_shape(n, precision_grid)
     truth = cube[["mag", "size"]].compute()
@@ -314,13 +306,13 @@ def _grids_for(cube, precision_grid=None, residuals="observed"):
     if small_acc:
         notes.append("a 2 x 2 accuracy grid (too few galaxies for the paper's 4 x 6)")
     if residuals != "observed":
-        notes.append(f"delta_e with residuals={residuals!r} (see shapecube.calibrate)")
+        notes.append(f"delta_e with residuals={residuals!r} (see shapecube.analysis.calibration)")
     return cal, cal_acc, ("note: " + " and ".join(notes)) if notes else ""
 
 
 def cmd_compare(args) -> int:
-    from shapecube.cube import open_cube
-    from shapecube.report import write_compare
+    from shapecube.report.markdown import write_compare
+    from shapecube.store.group import open_cube
 
     cubes = [open_cube(p) for p in args.stores]
     print(f"compare: {len(cubes)} stores, {args.bootstrap} bootstrap resamplings each ...", flush=True)

@@ -53,10 +53,10 @@ def encode_setting(value) -> str:
 def decode_setting(attrs: dict, key: str, what: str = "this cube"):
     """The setting ``key`` of ``attrs`` decoded; a missing or unreadable one is an error naming
     it (never a silent default)."""
-    from .errors import CubeError
+    from shapecube.errors import CubeError
 
     if key not in attrs:
-        raise CubeError(f"{what} lacks its {key!r} attribute (the run's settings); was it made by shapecube.simulate?")
+        raise CubeError(f"{what} lacks its {key!r} attribute (the run's settings); was it made by shapecube.sim.stamps?")
     value = attrs[key]
     if not isinstance(value, str):
         return value
@@ -68,7 +68,7 @@ def decode_setting(attrs: dict, key: str, what: str = "this cube"):
 
 def require(ds, names, what: str) -> None:
     """Refuse a cube that lacks any of the variables ``names``, naming them and ``what`` needs them."""
-    from .errors import CubeError
+    from shapecube.errors import CubeError
 
     missing = [n for n in names if n not in ds.variables]
     if missing:
@@ -87,7 +87,7 @@ def pixel_centres(n: int, pixel_scale: float):
 def run_seed(attrs: dict, what: str = "this cube") -> int:
     """The run's seed (attribute ``seed``): the one seed from which the population, the noise
     and the MCMC streams all derive (docs/cube.md); missing is an error naming it."""
-    from .errors import CubeError
+    from shapecube.errors import CubeError
 
     value = decode_setting(attrs, "seed", what)
     try:

@@ -2,7 +2,7 @@
 
 ``synthetic_cube`` draws the truth from simple distributions and the estimates from the
 calibration model itself, e^D = e_true + (1 + m^D) g + c^D + N(0, noise^D), so the calibration
-(:mod:`shapecube.calibrate`) must give back the injected m, c and noise.
+(:mod:`shapecube.analysis.calibration`) must give back the injected m, c and noise.
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ import contextlib
 import numpy as np
 import xarray as xr
 
-from .schema import METHODS, SHEAR_SIGMA, SIGMA_SN
+from shapecube.schema import METHODS, SHEAR_SIGMA, SIGMA_SN
 
-__all__ = ["METHODS", "assert_stores_equal", "poison_stamps", "raise_if_dask_computes", "synthetic_cube"]
+__all__ = ["assert_stores_equal", "poison_stamps", "raise_if_dask_computes", "synthetic_cube"]
 
 
 
@@ -166,7 +166,7 @@ def raise_if_dask_computes(max_computes: int = 0):
 def assert_stores_equal(a, b, ignore=("compute_seconds", "done_at")):
     """Assert two stores hold the same variables with identical values (the timing
     bookkeeping ignored): what a resumed, repaired or distributed run must end as."""
-    from .cube import open_cube
+    from shapecube.store.group import open_cube
 
     da, db = open_cube(a).drop_vars(list(ignore)).compute(), open_cube(b).drop_vars(list(ignore)).compute()
     assert set(da.variables) == set(db.variables), set(da.variables) ^ set(db.variables)

@@ -4,8 +4,8 @@ at 2^20 galaxies, given the per-cell shrinkage measured on a small run?
 Method (docs/results/sensitivity.md, "The grid effect"):
 
 1. Occupancy at 2^20 from the truth only: draw 2^20 galaxies from the embedded catalogue
-   (``shapecube.population.draw_population``, seed 1, no stamps), take the paper's grid edges
-   (``calibrate.grid_edges("precision", ..., 30, 12)``) and count the galaxies per cell; keep the
+   (``shapecube.sim.population.draw_population``, seed 1, no stamps), take the paper's grid edges
+   (``grids.grid_edges("precision", ..., 30, 12)``) and count the galaxies per cell; keep the
    cells holding >= MIN_COUNT galaxies (20: the calibration needs one galaxy, two entries, per
    shear bin on average; 20 shear bins) and each cell's galaxy-mean true magnitude and log10 size.
 2. A smooth model of the per-cell shrinkage: on a run's calibration (grid FIT_GRID), fit
@@ -29,9 +29,10 @@ import json
 
 import numpy as np
 
-from shapecube.calibrate import calibrate, cell_index, grid_edges
-from shapecube.cube import open_cube
-from shapecube.population import draw_population
+from shapecube.analysis.calibration import calibrate
+from shapecube.analysis.grids import cell_index, grid_edges
+from shapecube.store.group import open_cube
+from shapecube.sim.population import draw_population
 
 METHODS = ("lsst", "euclid", "catcomb")
 MIN_COUNT = 20
@@ -183,7 +184,7 @@ def main():
 def raw_cells(sub, edges, idx=None, n_bootstrap=20):
     """Per-cell ratios on ``edges`` from calibrate_arrays (no minimum-size refusal), optionally
     on the galaxies ``idx`` only; plus the median per-galaxy fitter-error ratio per cell."""
-    from shapecube.calibrate import calibrate_arrays
+    from shapecube.analysis.calibration_kernels import calibrate_arrays
 
     s = sub if idx is None else sub.isel(galaxy=idx)
     mag, size = s["mag"].values, s["size"].values

@@ -19,8 +19,9 @@ import argparse
 import numpy as np
 import pandas as pd
 
-from shapecube.calibrate import calibrate, grid_edges, with_delta_e
-from shapecube.cube import open_cube
+from shapecube.analysis.calibration import calibrate, with_delta_e
+from shapecube.analysis.grids import grid_edges
+from shapecube.store.group import open_cube
 
 SIG = 0.28
 

@@ -1,0 +1,235 @@
+"""One galaxy's fits and a batch of galaxies (paper section 2.2; docs/decisions.md#model, #mcmc,
+#catalogue-combination): Levenberg-Marquardt then MCMC for LSST alone, Euclid alone and the
+joint-pixel fit, plus the catalogue combination.
+
+Per galaxy and fit (``fit_one``):
+
+1. Start (docs/decisions.md#start-point): centre (0, 0); e at the true lensed value (clipped to |e| <= 0.99);
+   F = sum(pixels) * pixel_area; T = discrete second moment of the pixels about the stamp
+   centre minus the PSF's T; for a joint fit the F and T starts are the means over the stamps;
+   T is then clipped to [2 pixel areas, 100 arcsec^2] (see T_START_FLOOR_PIXELS). A start F below the noise level of the flux sum
+   (pixel_area * sqrt(sum 1/w)) is raised to that level.
+2. LM (``lm_fit``): scipy.optimize.least_squares(method="lm") on the residuals sqrt(w) (d - m)
+   plus the centre prior c_i / sigma_c. The hard priors (|e| < 1, 0 <= T <= 1e5,
+   0 <= F <= 1e7) enter by projection with a penalty: outside the support the model is
+   evaluated at the nearest allowed point and ``LM_PENALTY`` x (distance outside) is appended
+   as an extra residual, so the objective is continuous and equals the posterior inside. The
+   best point is projected onto the support (flag FLAG_LM_AT_BOUND if it had to be moved). Its
+   covariance is (J^T J)^-1 with J the central-difference Jacobian of all residuals (prior
+   rows included) at the best point.
+3. MCMC: emcee.EnsembleSampler(nwalkers, 6, log_prob, vectorize=True) with its StretchMove
+   (run by ``samplers.emcee_numba.run_emcee_stamps``: the run's random stream drawn up front as emcee
+   draws it, the steps in numba, stock emcee's chains bit for bit, see ``shapecube.fit.samplers.emcee_numba``)
+   on the batched log-posterior of all walkers of a half-step (``gmix.logpost_batch``, as
+   ``StampSet.log_prob_fn`` hands it to emcee itself: the log-posterior with the model
+   truncated at a noise-scaled level that provably changes the log-likelihood by at most
+   MCMC_LOGL_TOL = 1e-3, see ``gmix.likelihood``; LM, s2n and ``log_posterior`` use the exact
+   model); walkers drawn from Normal(LM point, LM covariance) with the
+   per-galaxy Generator ``galaxy_rng(seed, index, "mcmc:<method>[:<repeat>]")``, walkers
+   outside the prior redrawn (up to 100 rounds, then a small ball); emcee's RandomState seeded
+   from the same Generator, so results are bit-reproducible and independent of batching.
+   nburn burn-in steps, then nsteps stored steps.
+4. Outputs: e = posterior mean of (e1, e2) over the post-burn-in chain (all walkers and steps);
+   e_err = std (ddof=0) of |e| over the chain thinned to every ``thin``-th step (docs/decisions.md#fit-outputs; the
+   true spread, not ngmix 1.x's off-by-one cov slice); T, F, T_err, F_err: mean and std over
+   the post-burn-in chain; acceptance: mean acceptance fraction of the sampling phase;
+   s2n = sum(d m w) / sqrt(sum(m^2 w)) at the LM point (at the posterior mean if LM failed);
+   e_lm: the LM point's e.
+
+Catalogue combination (docs/decisions.md#catalogue-combination): w = e_err^-2, e = (wL eL + wE eE) / (wL + wE),
+e_err = (wL + wE)^-1/2, s2n = sqrt(s2nL^2 + s2nE^2); e_lm, T, T_err, F, F_err, acceptance are
+NaN; flags are OR-ed.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+
+from shapecube.errors import ConfigError
+from shapecube.fit.catcomb import catcomb
+from shapecube.fit.config import (
+    _OUTPUT_KEYS_F,
+    FIT_METHODS,
+    FLAG_BAD_INPUT,
+    FLAG_LM_COV_BAD,
+    FLAG_LM_FAILED,
+    FLAG_LOW_ACCEPTANCE,
+    FLAG_MCMC_FAILED,
+    FLAG_NONFINITE,
+    FLAG_STUCK_WALKERS,
+    FitConfig,
+    _default_surveys,
+    make_stampset,
+    mcmc_stream,
+    stamp_ok,
+)
+from shapecube.fit.lm import _lm_on_stampset, _project, start_point
+from shapecube.fit.mcmc import run_mcmc
+from shapecube.schema import METHODS
+from shapecube.sim.seeds import galaxy_rng
+
+__all__ = ["fit_galaxies", "fit_one"]
+
+log = logging.getLogger(__name__)
+
+
+def _empty_result(flags):
+    r = {k: np.nan for k in _OUTPUT_KEYS_F}
+    r["e"] = np.full(2, np.nan)
+    r["e_lm"] = np.full(2, np.nan)
+    r["fit_flags"] = int(flags)
+    r["lm_params"] = np.full(6, np.nan)
+    r["lm_cov"] = np.full((6, 6), np.nan)
+    r["chain"] = None
+    return r
+
+
+def fit_one(images: dict, weights: dict, e_start, galaxy_index: int, seed: int,
+            method: str, config: FitConfig | None = None, surveys: dict | None = None,
+            return_chain: bool = False) -> dict[str, Any]:
+    """LM + MCMC fit of one galaxy's stamps (``images``: {survey: 2-D}); ``method`` names the MCMC
+    stream ("lsst", "euclid", "jointpix"). Never raises for bad data: returns flags and NaNs.
+    Keys: e (2,), e_err, e_lm (2,), s2n, T, T_err, F, F_err, acceptance, fit_flags, lm_params,
+    lm_cov, chain ((nsteps, nwalkers, 6) if return_chain else None)."""
+    config = config or FitConfig()
+    surveys = _default_surveys(surveys)
+    if not all(stamp_ok(images[n], weights[n]) for n in images):
+        return _empty_result(FLAG_BAD_INPUT)
+    ss = make_stampset(images, weights, surveys, config)
+    guess = start_point(ss, e_start)
+    params, cov, flags = _lm_on_stampset(ss, guess, config)
+    out = _empty_result(flags)
+    out["lm_params"] = params
+    out["lm_cov"] = cov
+    if flags & FLAG_LM_FAILED:
+        centre, mcov = _project(guess, ss.prior)[0], None
+    else:
+        centre = params
+        mcov = None if flags & FLAG_LM_COV_BAD else cov
+        out["e_lm"] = params[2:4].copy()
+    rng = galaxy_rng(seed, int(galaxy_index), mcmc_stream(method, config.repeat))
+    try:
+        chain, acc = run_mcmc(ss, centre, mcov, rng, config)
+    except Exception as exc:  # noqa: BLE001 - a failed fit is flagged, never kills the batch
+        log.warning("MCMC of galaxy %s (%s) failed: %r", galaxy_index, method, exc)
+        out["fit_flags"] |= FLAG_MCMC_FAILED
+        return out
+    flat = chain.reshape(-1, 6)
+    out["e"] = flat[:, 2:4].mean(axis=0)
+    thinned = chain[:: config.thin].reshape(-1, 6)
+    out["e_err"] = float(np.std(np.hypot(thinned[:, 2], thinned[:, 3])))
+    out["T"] = float(flat[:, 4].mean())
+    out["T_err"] = float(flat[:, 4].std())
+    out["F"] = float(flat[:, 5].mean())
+    out["F_err"] = float(flat[:, 5].std())
+    out["acceptance"] = float(acc.mean())
+    best = params if not (flags & FLAG_LM_FAILED) else flat.mean(axis=0)
+    out["s2n"] = ss.s2n(best)
+    if out["acceptance"] < config.min_acceptance:
+        out["fit_flags"] |= FLAG_LOW_ACCEPTANCE
+    if np.any(acc == 0):
+        out["fit_flags"] |= FLAG_STUCK_WALKERS
+    vals = [out["e_err"], out["T"], out["F"], *out["e"]]
+    if not np.all(np.isfinite(vals)):
+        out["fit_flags"] |= FLAG_NONFINITE
+    if return_chain:
+        out["chain"] = chain
+    return out
+
+
+# --- batch ----------------------------------------------------------------------------------------
+def _check_batch(images, weights, e_start, galaxy_index, surveys):
+    for name in ("lsst", "euclid"):
+        if name not in images or name not in weights:
+            raise ConfigError(f"fit_galaxies: images and weights need a {name!r} entry")
+        if name not in surveys:
+            raise ConfigError(f"fit_galaxies: surveys needs a {name!r} entry")
+    n = None
+    for name in ("lsst", "euclid"):
+        im = np.asarray(images[name])
+        wt = np.asarray(weights[name])
+        N = surveys[name].stamp_size
+        if im.ndim != 3 or im.shape[1:] != (N, N):
+            raise ConfigError(f"fit_galaxies: images[{name!r}] must have shape (n, {N}, {N}), got {im.shape}")
+        if wt.shape != im.shape:
+            raise ConfigError(f"fit_galaxies: weights[{name!r}] shape {wt.shape} != images shape {im.shape}")
+        if n is None:
+            n = im.shape[0]
+        elif im.shape[0] != n:
+            raise ConfigError(f"fit_galaxies: lsst and euclid hold different numbers of galaxies "
+                              f"({n} vs {im.shape[0]})")
+    e_start = np.asarray(e_start, dtype=np.float64)
+    if e_start.shape != (n, 2):
+        raise ConfigError(f"fit_galaxies: e_start must have shape ({n}, 2), got {e_start.shape}")
+    galaxy_index = np.asarray(galaxy_index)
+    if galaxy_index.shape != (n,) or not np.issubdtype(galaxy_index.dtype, np.integer):
+        raise ConfigError(f"fit_galaxies: galaxy_index must be an integer array of shape ({n},), "
+                          f"got {galaxy_index.dtype} {galaxy_index.shape}")
+    return n, e_start, galaxy_index
+
+
+def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], e_start: np.ndarray,
+                 galaxy_index: np.ndarray, seed: int, config: FitConfig | None = None,
+                 surveys: dict | None = None, return_chains: bool = False,
+                 progress: bool = False) -> dict[str, np.ndarray]:
+    """images/weights: {"lsst": (n, 32, 32), "euclid": (n, 64, 64)} float arrays; e_start: (n, 2)
+    true lensed e; galaxy_index: (n,) int global galaxy indices (for seeds); surveys default
+    {"lsst": LSST, "euclid": EUCLID}.
+    Returns arrays with method axis in METHODS order: "e" (n,4,2), "e_err" (n,4), "e_lm" (n,4,2),
+    "s2n" (n,4), "T","T_err","F","F_err","acceptance" (n,4) float64, "fit_flags" (n,4) int32.
+    If return_chains: also "chains": {method: (n, nsteps, nwalkers, 6)} for lsst, euclid,
+    jointpix. Shapes/inconsistent inputs raise ConfigError before any fit; per-galaxy bad data
+    (NaN pixels, zero weights) are flagged FLAG_BAD_INPUT with NaN outputs.
+    """
+    config = config or FitConfig()
+    if not isinstance(config, FitConfig):
+        raise ConfigError(f"fit_galaxies: config must be a FitConfig, got {type(config).__name__}")
+    surveys = _default_surveys(surveys)
+    n, e_start, galaxy_index = _check_batch(images, weights, e_start, galaxy_index, surveys)
+    nm = len(METHODS)
+    res = {
+        "e": np.full((n, nm, 2), np.nan),
+        "e_lm": np.full((n, nm, 2), np.nan),
+        "fit_flags": np.zeros((n, nm), dtype=np.int32),
+    }
+    for k in _OUTPUT_KEYS_F:
+        res[k] = np.full((n, nm), np.nan)
+    chains = None
+    if return_chains:
+        chains = {m: np.full((n, config.nsteps, config.nwalkers, 6), np.nan) for m in FIT_METHODS}
+    it = range(n)
+    if progress:
+        try:
+            from tqdm.auto import tqdm
+
+            it = tqdm(it, desc="fit", unit="gal")
+        except ImportError:  # pragma: no cover
+            pass
+    mi = {m: METHODS.index(m) for m in METHODS}
+    for g in it:
+        for method, names in FIT_METHODS.items():
+            ims = {s: images[s][g] for s in names}
+            wts = {s: weights[s][g] for s in names}
+            r = fit_one(ims, wts, e_start[g], int(galaxy_index[g]), seed, method, config,
+                        surveys, return_chain=return_chains)
+            j = mi[method]
+            res["e"][g, j] = r["e"]
+            res["e_lm"][g, j] = r["e_lm"]
+            res["fit_flags"][g, j] = r["fit_flags"]
+            for k in _OUTPUT_KEYS_F:
+                res[k][g, j] = r[k]
+            if return_chains and r["chain"] is not None:
+                chains[method][g] = r["chain"]
+        jl, je, jc = mi["lsst"], mi["euclid"], mi["catcomb"]
+        e, err, s2n = catcomb(res["e"][g, jl], res["e_err"][g, jl], res["s2n"][g, jl],
+                              res["e"][g, je], res["e_err"][g, je], res["s2n"][g, je])
+        res["e"][g, jc] = e
+        res["e_err"][g, jc] = err
+        res["s2n"][g, jc] = s2n
+        res["fit_flags"][g, jc] = res["fit_flags"][g, jl] | res["fit_flags"][g, je]
+    if return_chains:
+        res["chains"] = chains
+    return res

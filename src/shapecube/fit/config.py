@@ -1,0 +1,207 @@
+"""Settings and flags of the fitting engine: ``FitConfig``, the ``fit_flags`` bits, the
+constants the fits share, and the set-up of one galaxy's problem (``stamp_ok``,
+``make_stampset``). The engine itself: ``shapecube.fit.lm`` (the Levenberg-Marquardt start),
+``shapecube.fit.mcmc`` (the sampling) and ``shapecube.fit.batch`` (one galaxy, a batch, catalogue
+combination)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shapecube.errors import ConfigError
+from shapecube.fit.gmix.models import MODELS
+from shapecube.fit.gmix.stamps import StampSet
+from shapecube.sim.survey import EUCLID, LSST
+
+__all__ = ["FIT_METHODS", "FLAG_BAD_INPUT", "FLAG_LM_AT_BOUND", "FLAG_LM_COV_BAD", "FLAG_LM_FAILED", "FLAG_LOW_ACCEPTANCE", "FLAG_MCMC_FAILED", "FLAG_NAMES", "FLAG_NONFINITE", "FLAG_STUCK_WALKERS", "MCMC_LOGL_TOL", "SAMPLERS", "FitConfig", "decode_flags", "make_stampset", "mcmc_stream", "stamp_ok"]
+
+#: the three pixel fits and the surveys each uses
+FIT_METHODS = {"lsst": ("lsst",), "euclid": ("euclid",), "jointpix": ("lsst", "euclid")}
+
+# --- fit flags (bits of the int32 fit_flags) ----------------------------------------------------
+FLAG_BAD_INPUT = 1 << 0  #: NaN/inf pixels or weights, negative or all-zero weights, no signal: not fitted
+FLAG_LM_FAILED = 1 << 1  #: LM did not converge / non-finite: MCMC started from the start point
+FLAG_LM_COV_BAD = 1 << 2  #: LM covariance not positive definite: walkers from a small ball
+FLAG_LM_AT_BOUND = 1 << 3  #: LM optimum outside the hard prior, projected onto its boundary
+FLAG_LOW_ACCEPTANCE = 1 << 4  #: mean acceptance of the sampling phase < config.min_acceptance
+FLAG_STUCK_WALKERS = 1 << 5  #: some walker accepted no move in the sampling phase
+FLAG_NONFINITE = 1 << 6  #: a non-finite result (e, e_err, T, F)
+FLAG_MCMC_FAILED = 1 << 7  #: the sampler raised; outputs NaN
+
+FLAG_NAMES = {
+    FLAG_BAD_INPUT: "BAD_INPUT",
+    FLAG_LM_FAILED: "LM_FAILED",
+    FLAG_LM_COV_BAD: "LM_COV_BAD",
+    FLAG_LM_AT_BOUND: "LM_AT_BOUND",
+    FLAG_LOW_ACCEPTANCE: "LOW_ACCEPTANCE",
+    FLAG_STUCK_WALKERS: "STUCK_WALKERS",
+    FLAG_NONFINITE: "NONFINITE",
+    FLAG_MCMC_FAILED: "MCMC_FAILED",
+}
+
+#: penalty weight (per unit distance outside the hard prior) in the LM residuals
+LM_PENALTY = 1e6
+#: |e| of the LM projection onto the unit disk, and of the start-point clip
+E_MAX_LM = 1.0 - 1e-6
+E_MAX_START = 0.99
+#: the start T is clipped to [T_START_FLOOR_PIXELS * pixel_area (largest of the stamps),
+#: T_START_MAX]: from T << pixel area the model is a spike between pixel centres, its
+#: derivatives vanish and LM wanders off to |e| -> 1 (measured: Euclid starts at T < 0.005
+#: arcsec^2 fail, >= 0.01 converge to the same optimum as T = 1 or 10).
+T_START_FLOOR_PIXELS = 2.0
+T_START_MAX = 100.0
+
+SAMPLERS = ("emcee", "stretch", "stretch-da")
+
+#: bound on |log-likelihood - exact log-likelihood| of the model truncation used by the MCMC
+#: (``StampSet.log_posterior(tol)``, proof in ``gmix.likelihood``): a change of at most
+#: exp(2 MCMC_LOGL_TOL) - 1 = 0.2% in any acceptance ratio, far below the Monte Carlo noise.
+MCMC_LOGL_TOL = 1e-3
+
+_OUTPUT_KEYS_F = ("e_err", "s2n", "T", "T_err", "F", "F_err", "acceptance")
+
+
+def decode_flags(flags: int) -> list[str]:
+    """Names of the bits set in ``flags``."""
+    return [name for bit, name in FLAG_NAMES.items() if int(flags) & bit]
+
+
+def mcmc_stream(method: str, repeat: int = 0) -> str:
+    """Name of the MCMC random stream of ``method`` (``repeat`` > 0 for Gelman-Rubin repeats)."""
+    return "mcmc:" + method + (f":{int(repeat)}" if repeat else "")
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Fitting settings (defaults: the paper's). All values validated on construction.
+
+    nwalkers, nburn, nsteps, thin: emcee walkers, burn-in steps, stored steps, thinning of the
+    chain for e_err. pixel_response: add pixel_scale^2/12 to the PSF variance. model: "exp" or
+    "gauss". repeat: mixed into the MCMC seed stream (Gelman-Rubin repeats). lm_max_nfev,
+    lm_ftol, lm_xtol: least_squares settings. min_acceptance: FLAG_LOW_ACCEPTANCE threshold.
+    stretch_a: the stretch-move scale a. sampler: "emcee" (emcee.EnsembleSampler, vectorised:
+    the paper's/ngmix's sampler, default; run by ``samplers.emcee_numba.run_emcee_stamps``, which gives
+    stock emcee's chains bit for bit with no Python per step), "stretch" (our numba
+    implementation of the same Goodman & Weare stretch move, ``samplers.stretch.stretch_run``:
+    the same algorithm, different random streams, hence other chains; now as fast) or
+    "stretch-da" (that move with delayed acceptance, ``samplers.stretch.stretch_da_run``: a cheap
+    surrogate screens the proposals, the same posterior with ~60% of the likelihood
+    evaluations; its acceptance counts moves accepted at both stages, ~0.48 against ~0.51;
+    docs/decisions.md#mcmc).
+
+    Limits (a ConfigError names the field otherwise): nwalkers an even integer >= 12 (twice the
+    6 parameters, as emcee's stretch move needs, and even for its red-blue half-steps); nburn
+    >= 0; nsteps >= 1; 1 <= thin <= nsteps; repeat >= 0; lm_max_nfev >= 10; lm_ftol, lm_xtol > 0;
+    0 <= min_acceptance < 1; stretch_a > 1; model in MODELS; sampler in SAMPLERS.
+    """
+
+    nwalkers: int = 50
+    nburn: int = 300
+    nsteps: int = 200
+    thin: int = 10
+    pixel_response: bool = False
+    model: str = "exp"
+    repeat: int = 0
+    lm_max_nfev: int = 2000
+    lm_ftol: float = 1e-10
+    lm_xtol: float = 1e-10
+    min_acceptance: float = 0.1
+    stretch_a: float = 2.0
+    sampler: str = "emcee"
+
+    def __post_init__(self):
+        def _int(name, lo):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise ConfigError(f"FitConfig.{name} must be an integer >= {lo}, got {v!r}")
+            object.__setattr__(self, name, int(v))
+
+        def _pos(name, allow_zero=False):
+            v = getattr(self, name)
+            ok = isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool)
+            ok = ok and math.isfinite(v) and (v >= 0 if allow_zero else v > 0)
+            if not ok:
+                raise ConfigError(f"FitConfig.{name} must be a {'non-negative' if allow_zero else 'positive'} "
+                                  f"finite number, got {v!r}")
+            object.__setattr__(self, name, float(v))
+
+        _int("nwalkers", 12)
+        if self.nwalkers % 2:
+            raise ConfigError(f"FitConfig.nwalkers must be even (emcee's red-blue split), got {self.nwalkers}")
+        _int("nburn", 0)
+        _int("nsteps", 1)
+        _int("thin", 1)
+        if self.thin > self.nsteps:
+            raise ConfigError(f"FitConfig.thin ({self.thin}) must not exceed nsteps ({self.nsteps})")
+        _int("repeat", 0)
+        _int("lm_max_nfev", 10)
+        if not isinstance(self.pixel_response, (bool, np.bool_)):
+            raise ConfigError(f"FitConfig.pixel_response must be a bool, got {self.pixel_response!r}")
+        object.__setattr__(self, "pixel_response", bool(self.pixel_response))
+        if self.model not in MODELS:
+            raise ConfigError(f"FitConfig.model must be one of {sorted(MODELS)}, got {self.model!r}")
+        _pos("lm_ftol")
+        _pos("lm_xtol")
+        _pos("min_acceptance", allow_zero=True)
+        if self.min_acceptance >= 1:
+            raise ConfigError(f"FitConfig.min_acceptance must be < 1, got {self.min_acceptance!r}")
+        if self.sampler not in SAMPLERS:
+            raise ConfigError(f"FitConfig.sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+        _pos("stretch_a")
+        if self.stretch_a <= 1:
+            raise ConfigError(f"FitConfig.stretch_a must be > 1, got {self.stretch_a!r}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> FitConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ConfigError(f"FitConfig: unknown field(s) {sorted(unknown)}")
+        return cls(**d)
+
+    def replace(self, **kw) -> FitConfig:
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = set(kw) - names
+        if unknown:
+            raise ConfigError(f"FitConfig: unknown field(s) {sorted(unknown)}")
+        return dataclasses.replace(self, **kw)
+
+
+# --- problem set-up -------------------------------------------------------------------------------
+def _default_surveys(surveys):
+    return {"lsst": LSST, "euclid": EUCLID} if surveys is None else surveys
+
+
+def stamp_ok(image, weight) -> bool:
+    """Whether one stamp can be fitted: finite pixels and weights, weights >= 0, not all 0, and
+    an image with signal (its weighted pixels not all equal: an all-zero or constant image holds
+    no galaxy and no noise, and would "fit" to a zero flux)."""
+    image = np.asarray(image)
+    weight = np.asarray(weight)
+    if image.ndim != 2 or weight.shape != image.shape:
+        return False
+    if not (np.all(np.isfinite(image)) and np.all(np.isfinite(weight))):
+        return False
+    if not (np.all(weight >= 0) and np.any(weight > 0)):
+        return False
+    seen = image[weight > 0]
+    return bool(seen.max() > seen.min())
+
+
+def make_stampset(images: dict, weights: dict, surveys: dict, config: FitConfig) -> StampSet:
+    """A StampSet of one galaxy's stamps for the surveys named in ``images`` (dict order)."""
+    names = list(images)
+    return StampSet(
+        [images[n] for n in names], [weights[n] for n in names],
+        [surveys[n].pixel_scale for n in names], [surveys[n].psf_sigma for n in names],
+        model=config.model, pixel_response=config.pixel_response,
+    )
+
+

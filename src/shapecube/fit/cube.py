@@ -1,0 +1,86 @@
+"""The fit stage over a cube: ``fit_cube`` adds the four methods' estimates lazily, one
+``xr.map_blocks`` task per galaxy chunk (``fit_block``)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import xarray as xr
+
+from shapecube.errors import ConfigError
+from shapecube.schema import FIT_VARIABLES, METHODS, STAMP_VARIABLES, decode_setting, encode_setting, run_seed
+from shapecube.schema import require as _require
+
+#: object dtype: Zarr v3 stores it as variable-length UTF-8 (fixed-width strings have no v3 spec)
+_METHOD_COORD = np.array(METHODS, dtype=object)
+
+
+_ANCILLARY = {"e": "e_err", "T": "T_err", "F": "F_err"}
+
+
+def _fit_attrs(name):
+    dims, dtype, units, long_name = FIT_VARIABLES[name]
+    attrs = {"units": units, "long_name": long_name}
+    if name in _ANCILLARY:
+        attrs["ancillary_variables"] = _ANCILLARY[name]
+    return attrs
+
+
+def fit_block(block: xr.Dataset, seed: int, config_json: str) -> xr.Dataset:
+    """Fit the galaxies of one block (numpy-backed): the function ``fit_cube`` maps."""
+    from shapecube.fit.batch import fit_galaxies
+    from shapecube.fit.config import FitConfig
+    from shapecube.sim.stamps import SimConfig
+
+    config = FitConfig.from_dict(json.loads(config_json))
+    sim = SimConfig.from_dict(decode_setting(block.attrs, "simulation_config", "fit(): the cube"))
+    images = {s: block[f"image_{s}"].values for s in ("lsst", "euclid")}
+    weights = {s: block[f"weight_{s}"].values for s in ("lsst", "euclid")}
+    res = fit_galaxies(images, weights, block["e_lensed"].values, block["galaxy"].values, seed, config=config,
+                       surveys={"lsst": sim.lsst, "euclid": sim.euclid})
+    out = xr.Dataset(coords={"galaxy": block["galaxy"], "method": _METHOD_COORD, "component": block["component"]})
+    for name, (dims, dtype, _, _) in FIT_VARIABLES.items():
+        out[name] = xr.Variable(("galaxy",) + dims, np.asarray(res[name], dtype=dtype), _fit_attrs(name))
+    return out
+
+
+def _fit_template(ds: xr.Dataset) -> xr.Dataset:
+    import dask.array as da
+
+    chunks = ds.chunks["galaxy"]
+    n = ds.sizes["galaxy"]
+    out = xr.Dataset(coords={"galaxy": ds["galaxy"], "method": _METHOD_COORD, "component": ds["component"]})
+    for name, (dims, dtype, _, _) in FIT_VARIABLES.items():
+        shape = (n,) + tuple(len(METHODS) if d == "method" else 2 for d in dims)
+        out[name] = xr.Variable(("galaxy",) + dims, da.empty(shape, chunks=(chunks,) + shape[1:], dtype=dtype), _fit_attrs(name))
+    return out
+
+
+def fit_cube(ds: xr.Dataset, config=None) -> xr.Dataset:
+    """Add the fit variables of the four methods, lazily (``xr.map_blocks`` over galaxy chunks).
+
+    config: ``shapecube.FitConfig`` (default: the paper's settings). The MCMC streams derive
+    from the cube's ``seed`` attribute, so one seed drives the whole run; independent chains of
+    the same galaxies come from ``FitConfig(repeat=k)``.
+    """
+    from shapecube.fit.config import FitConfig
+
+    _require(ds, STAMP_VARIABLES + ("e_lensed",), "fit()")
+    config = config or FitConfig()
+    if not isinstance(config, FitConfig):
+        raise ConfigError(f"config must be a shapecube.FitConfig, got {type(config).__name__}")
+    seed = run_seed(ds.attrs, "fit(): the cube")
+    if ds.chunks is None or "galaxy" not in ds.chunks:
+        ds = ds.chunk({"galaxy": min(256, ds.sizes["galaxy"])})
+    inputs = ds[list(STAMP_VARIABLES) + ["e_lensed"]]
+    inputs.attrs = {k: v for k, v in ds.attrs.items() if k == "simulation_config"}
+    decode_setting(ds.attrs, "simulation_config", "fit(): the cube")  # the surveys the stamps were made with
+    config_json = encode_setting(config.to_dict())
+    fitted = xr.map_blocks(fit_block, inputs, kwargs={"seed": seed, "config_json": config_json},
+                           template=_fit_template(ds))
+    out = xr.merge([ds, fitted], combine_attrs="override")
+    out.attrs = dict(ds.attrs)
+    out.attrs["fit_config"] = config_json
+    out["method"].attrs = {"long_name": "shape measurement method", "units": "1"}
+    return out

@@ -1,0 +1,333 @@
+"""numba kernels, part 2: batched log-posteriors, ``logpost_batch`` (log prior + log likelihood
+of many parameter vectors), with its two stamp kernels and the truncation that the MCMC uses.
+
+Likelihood: log L = -1/2 sum_stamps sum_pixels w (d - m)^2, written as sum(w d^2) +
+sum_{model>0} w m (m - 2 d), so pixels where the model is negligible cost nothing. The prior is
+``prior.log_prior_nb`` (``prior.Prior``, docs/decisions.md#priors); -inf outside its support.
+
+Speed (see benchmarks/RESULTS.md):
+* no exp per pixel. Column kernel (``_stamp_cols``, the default): over the bounding box of a
+  component's ellipse, row i+1 of the component is row i times S_j T_i, with S_j =
+  exp(-B h dx_j) per column and T_{i+1} = T_i exp(-C h^2): one vectorisable loop per box row,
+  v[:] *= S[:] T_i; model_row[:] += v[:] (two multiplies and an add per pixel and component,
+  4 pixels per AVX2 instruction); it starts on the box's first row (row recurrence along it)
+  and runs down. Components with |correlation| > RHO_MAX or A h^2, C h^2 > NARROW_MAX (range
+  safety, see ``_stamp_cols``) send their stamp to the row kernel (``_stamp_cross``, on the
+  row recurrence of ``mixture``);
+* exact mode (tol = 0): each component is evaluated where its value exceeds
+  exp(-CHI2_CUT / 2) = 1e-16 of its own peak (row kernel: ranges computed analytically, see
+  ``mixture``; column kernel: the ellipse's bounding box, a superset);
+* truncated mode (tol > 0, used by the MCMC, ``shapecube.fit.config.MCMC_LOGL_TOL``): see "Truncation";
+* one kernel call evaluates a whole batch of parameter vectors (all emcee walkers of a
+  half-step), priors included, so Python is entered once per half-step.
+
+Truncation (``logpost_batch(..., tol)``, ``_cuts``). Per stamp (tol_s = tol / n_stamps),
+K = number of components, M = sum_k norm_k (>= the model's maximum: every component is <=
+its peak norm_k), SW = sum w, SWD = sum w |d|; tau = min(tol_s / (2 K (SWD + M SW)),
+sqrt(tol_s / SW) / K). Component k is evaluated wherever norm_k exp(-chi^2/2) >= tau, i.e.
+chi^2 < cut_k = 2 ln(norm_k / tau) (capped at CHI2_CUT, the exact mode's level; no pixel at
+all if norm_k <= tau). Claim: |loglike_trunc - loglike_exact| <= tol_s per stamp, so <= tol
+in all. Proof: at every pixel p the dropped model delta_p = m_p - t_p (t the truncated model)
+is a sum over dropped components of values < tau each, so 0 <= delta_p < K tau, and
+0 <= t_p <= m_p <= M. With L(x) = -1/2 sum w (d - x)^2,
+  L(t) - L(m) = sum_p w_p delta_p (t_p - d_p) + 1/2 sum_p w_p delta_p^2,
+  |L(t) - L(m)| <= K tau (sum w |d| + M sum w) + 1/2 K^2 tau^2 sum w
+               <= tol_s / 2 + tol_s / 2.
+(Pixels dropped only by the CHI2_CUT cap belong to the exact model's own 1e-16 truncation.)
+Tested on noisy, masked stamps for random parameters (tests/test_gmix.py). The bound is
+conservative: measured differences at tol = 1e-3 are ~1e-8.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .mixture import _JIT, _JIT_NORC, CHI2_CUT, _accumulate_row, _prepass, _setup, _workspace, vexp_fma
+from .prior import log_prior_nb
+
+__all__ = ["NARROW_MAX", "RHO_MAX", "logpost_batch"]
+
+
+@njit(**_JIT_NORC)
+def _stamp_cross(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q, buf,
+                 jlo, jhi, ex, bits, cut):
+    """sum over the stamp of w m (m - 2 d) (chi^2 minus sum w d^2)."""
+    _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits, cut)
+    acc = 0.0
+    for i in range(ny):
+        ulo = nx
+        uhi = -1
+        for k in range(ncomp):
+            t = k * ny + i
+            lo = jlo[t]
+            hi = jhi[t]
+            if lo > hi:
+                continue
+            _accumulate_row(buf, lo, hi, norm[k] * ex[2 * t], ex[2 * t + 1], q[k])
+            ulo = min(ulo, lo)
+            uhi = max(uhi, hi)
+        base = off + i * nx
+        for j in range(ulo, uhi + 1):
+            m = buf[j]
+            acc += wts[base + j] * m * (m - 2.0 * data[base + j])
+            buf[j] = 0.0
+    return acc
+
+
+#: column kernel applicability (see _stamp_cols): |correlation| of each component <= RHO_MAX
+#: and A h^2, C h^2 <= NARROW_MAX; otherwise the stamp goes through the row kernel.
+RHO_MAX = 0.85
+NARROW_MAX = 50.0
+NEX_COL = 6
+
+
+@njit(**_JIT_NORC)
+def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q,
+                mbuf, v, S, ex, bits, box, cut, wconst):
+    """Same quantity as ``_stamp_cross`` (sum over the stamp of w m (m - 2 d)), computed with
+    SIMD-friendly column recurrences; returns NaN (and touches nothing) where not applicable.
+
+    Component k is evaluated over the bounding box (clipped to the stamp) of its ellipse
+    chi^2 < cut[k] (CHI2_CUT in exact mode; see "Truncation"), i.e. |dx| <= sqrt(cut Sxx),
+    |dy| <= sqrt(cut Syy): a superset of the row kernel's pixels, so every dropped value is
+    again < norm_k exp(-cut[k]/2) (the extra box pixels are simply evaluated). From row i to
+    row i+1 the exponent changes by -B h dx_j - C h (dy_i + h/2): the value of column j is
+    multiplied by S_j T_i with S_j = exp(-B h dx_j) (fixed per column) and T_i
+    (T_{i+1} = T_i exp(-C h^2)), so a whole box row is v[:] *= S[:] * T_i; mbuf_row[:] += v[:]
+    (independent across j: vectorised by LLVM; two rows per sweep). The recurrence starts on
+    the box's first row (values from the row recurrence along it) and runs down to its last:
+    one sweep, two arrays (v, S).
+
+    Range safety (cut[k] <= CHI2_CUT): in the box chi^2 <= 2 cut / (1 - |rho|) (corners), rho
+    the component's correlation coefficient, so with |rho| <= RHO_MAX every box value is
+    >= exp(-CHI2_CUT / (1 - RHO_MAX)) ~ 1e-214 of the peak (no underflow to 0 or denormals);
+    the per-row/per-column factors are bounded by exp(sqrt(NARROW_MAX CHI2_CUT / (1 - rho^2)))
+    < 1e51, the first row's factors over two columns by their square (no overflow); every value
+    computed on the way is a box value. Rounding: <= ~2 multiplies per row step (<= ny steps):
+    relative error ~ 4 ny eps of the value (tested against the exact model and the row
+    kernel)."""
+    h2 = h * h
+    uilo = ny
+    uihi = -1
+    ujlo = nx
+    ujhi = -1
+    for k in range(ncomp):
+        Ak = A[k]
+        Bk = B[k]
+        Ck = C[k]
+        if not (Bk * Bk <= RHO_MAX * RHO_MAX * Ak * Ck and Ak * h2 <= NARROW_MAX
+                and Ck * h2 <= NARROW_MAX):
+            return np.nan
+        ck = cut[k]
+        if not (ck > 0.0):  # component below the truncation level everywhere
+            box[4 * k] = 1
+            box[4 * k + 1] = 0
+            continue
+        idet = Ak * Ck - Bk * Bk
+        hx = math.sqrt(ck * Ck / idet)
+        hy = math.sqrt(ck * Syy[k])
+        fjlo = min(max(np.ceil((c1 - hx - x0) / h), 0.0), nx * 1.0)
+        fjhi = max(min(np.floor((c1 + hx - x0) / h), nx - 1.0), -1.0)
+        film = min(max(np.ceil((c2 - hy - y0) / h), 0.0), ny * 1.0)
+        fihi = max(min(np.floor((c2 + hy - y0) / h), ny - 1.0), -1.0)
+        jlo = int(fjlo)
+        jhi = int(fjhi)
+        ilo = int(film)
+        ihi = int(fihi)
+        if jlo > jhi or ilo > ihi:
+            box[4 * k] = 1
+            box[4 * k + 1] = 0
+            continue
+        box[4 * k] = ilo
+        box[4 * k + 1] = ihi
+        box[4 * k + 2] = jlo
+        box[4 * k + 3] = jhi
+        uilo = min(uilo, ilo)
+        uihi = max(uihi, ihi)
+        ujlo = min(ujlo, jlo)
+        ujhi = max(ujhi, jhi)
+        dy = y0 + film * h - c2  # the box's first row: one sweep down from it
+        dx = x0 + fjlo * h - c1
+        t = NEX_COL * k
+        ex[t] = -0.5 * (Ak * dx * dx + 2.0 * Bk * dx * dy + Ck * dy * dy)
+        ex[t + 1] = -0.5 * (Ak * (2.0 * dx * h + h2) + 2.0 * Bk * h * dy)
+        ex[t + 2] = -Bk * h * dx
+        ex[t + 3] = -Bk * h2
+        ex[t + 4] = -0.5 * Ck * (2.0 * dy * h + h2)
+        ex[t + 5] = -Ck * h2
+    if uihi < 0:
+        return 0.0
+    vexp_fma(ex, bits, NEX_COL * ncomp)
+    for k in range(ncomp):
+        ilo = box[4 * k]
+        ihi = box[4 * k + 1]
+        if ilo > ihi:
+            continue
+        jlo = box[4 * k + 2]
+        jhi = box[4 * k + 3]
+        nb = jhi - jlo + 1
+        t = NEX_COL * k
+        ic = ilo
+        # first row: two-multiply recurrence along the row and the column factors S_j, as two
+        # interleaved chains (even and odd columns); from column j to j + 2 the value is
+        # multiplied by r_j r_{j+1} = r_j^2 q, which itself is multiplied by q^4
+        qk = q[k]
+        va = norm[k] * ex[t]
+        vb = va * ex[t + 1]
+        ra = ex[t + 1] * ex[t + 1] * qk
+        rb = ra * qk * qk
+        q4 = qk * qk
+        q4 = q4 * q4
+        sa = ex[t + 2]
+        sr = ex[t + 3]
+        sb = sa * sr
+        sr2 = sr * sr
+        row = mbuf[ic * nx + jlo: ic * nx + jlo + nb]
+        j = 0
+        while j + 1 < nb:
+            v[j] = va
+            S[j] = sa
+            row[j] += va
+            v[j + 1] = vb
+            S[j + 1] = sb
+            row[j + 1] += vb
+            va *= ra
+            vb *= rb
+            ra *= q4
+            rb *= q4
+            sa *= sr2
+            sb *= sr2
+            j += 2
+        if j < nb:
+            v[j] = va
+            S[j] = sa
+            row[j] += va
+        T = ex[t + 4]
+        qc = ex[t + 5]
+        # two rows per sweep over the columns (fewer loads/stores of v and S per pixel)
+        i = ic + 1
+        while i + 1 <= ihi:
+            T2 = T * qc
+            row = mbuf[i * nx + jlo: i * nx + jlo + nb]
+            row2 = mbuf[(i + 1) * nx + jlo: (i + 1) * nx + jlo + nb]
+            for j in range(nb):
+                sj = S[j]
+                x = v[j] * (sj * T)
+                y = x * (sj * T2)
+                v[j] = y
+                row[j] += x
+                row2[j] += y
+            T = T2 * qc
+            i += 2
+        if i <= ihi:
+            row = mbuf[i * nx + jlo: i * nx + jlo + nb]
+            for j in range(nb):
+                x = v[j] * (S[j] * T)
+                v[j] = x
+                row[j] += x
+    # the reduction over whole rows uilo..uihi: one long contiguous loop (the pixels outside
+    # the union box's columns hold m = 0 and add exactly 0); a stamp of one weight (wconst >
+    # 0) reads no weights (two streams instead of three: ~2x faster where they exceed L1)
+    acc = 0.0
+    b = uilo * nx
+    n = (uihi - uilo + 1) * nx
+    mrow = mbuf[b: b + n]
+    drow = data[off + b: off + b + n]
+    if wconst > 0.0:
+        for j in range(n):
+            m = mrow[j]
+            acc += m * (m - 2.0 * drow[j])
+            mrow[j] = 0.0
+        return wconst * acc
+    wrow = wts[off + b: off + b + n]
+    for j in range(n):
+        m = mrow[j]
+        acc += wrow[j] * m * (m - 2.0 * drow[j])
+        mrow[j] = 0.0
+    return acc
+
+
+@njit(**_JIT_NORC)
+def _cuts(tol, sum_w_absd, sum_w, ncomp, norm, cut):
+    """Per-component chi^2 cuts such that truncating the stamp's model changes its
+    log-likelihood by at most ``tol`` (proof: module docstring, "Truncation"):
+    tau = min(tol / (2 K (sum w|d| + M sum w)), sqrt(tol / sum w) / K), M = sum_k norm_k,
+    K = ncomp; component k is kept where norm_k exp(-chi^2/2) >= tau, i.e.
+    chi^2 < 2 ln(norm_k / tau), capped at CHI2_CUT (the exact-model level); <= 0: dropped."""
+    M = 0.0
+    for k in range(ncomp):
+        M += norm[k]
+    tau = min(tol / (2.0 * ncomp * (sum_w_absd + M * sum_w)), math.sqrt(tol / sum_w) / ncomp)
+    for k in range(ncomp):
+        if norm[k] > tau:
+            cut[k] = min(CHI2_CUT, 2.0 * math.log(norm[k] / tau))
+        else:
+            cut[k] = 0.0
+
+
+@njit(**_JIT)
+def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
+    """out[w] = log prior + log likelihood (up to a constant) for each row of ``pars`` (nw, 6).
+
+    prior: ``Prior.packed()``, evaluated by ``log_prior_nb`` (-inf outside its support, and
+    then no likelihood). Likelihood: -0.5 sum_stamps sum_pixels w (d - m)^2, with each stamp's
+    model truncated to change its log-likelihood by at most tol / n_stamps (tol = 0: exact).
+    """
+    nw = pars.shape[0]
+    nst = geoms.shape[0]
+    ncomp = pk.size
+    A = np.empty(ncomp)
+    B = np.empty(ncomp)
+    C = np.empty(ncomp)
+    Syy = np.empty(ncomp)
+    norm = np.empty(ncomp)
+    q = np.empty(ncomp)
+    buf, jlo, jhi, ex, bits = _workspace(geoms, ncomp)
+    maxnx = buf.size
+    maxpix = 1
+    for s in range(nst):
+        maxpix = max(maxpix, int(geoms[s, 0]) * int(geoms[s, 1]))
+    mbuf = np.zeros(maxpix)
+    cv = np.empty(maxnx)
+    cS = np.empty(maxnx)
+    cex = np.empty(NEX_COL * ncomp)
+    cbits = np.empty(NEX_COL * ncomp, np.int64)
+    box = np.empty(4 * ncomp, np.int64)
+    cut = np.full(ncomp, CHI2_CUT)
+    tol_s = tol / nst
+    for iw in range(nw):
+        c1 = pars[iw, 0]
+        c2 = pars[iw, 1]
+        e1 = pars[iw, 2]
+        e2 = pars[iw, 3]
+        T = pars[iw, 4]
+        F = pars[iw, 5]
+        lp = log_prior_nb(c1, c2, e1, e2, T, F, prior)
+        if lp == -np.inf:
+            out[iw] = -np.inf
+            continue
+        chi2 = 0.0
+        ok = True
+        for s in range(nst):
+            ny = int(geoms[s, 0])
+            nx = int(geoms[s, 1])
+            off = int(geoms[s, 2])
+            h = geoms[s, 5]
+            if not _setup(e1, e2, T, F, geoms[s, 6], h, pk, fk, A, B, C, Syy, norm, q):
+                ok = False
+                break
+            if tol_s > 0.0:
+                _cuts(tol_s, geoms[s, 8], geoms[s, 9], ncomp, norm, cut)
+            cr = _stamp_cols(c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,
+                             ncomp, A, B, C, Syy, norm, q, mbuf, cv, cS, cex, cbits, box, cut,
+                             geoms[s, 10])
+            if cr != cr:  # column kernel not applicable (very elongated / narrow component)
+                cr = _stamp_cross(
+                    c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,
+                    ncomp, A, B, C, Syy, norm, q, buf, jlo, jhi, ex, bits, cut,
+                )
+            chi2 += geoms[s, 7] + cr
+        out[iw] = lp - 0.5 * chi2 if ok else -np.inf

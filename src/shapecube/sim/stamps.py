@@ -1,0 +1,324 @@
+"""GalSim stamps of every galaxy in both surveys (paper 2.1; docs/decisions.md#stamps).
+
+Each galaxy is a GalSim Sersic profile with the catalogue's index and half-light radius, given
+the lensed ellipticity, convolved with the survey's circular Gaussian PSF and drawn with the
+pixel response into a stamp centred on the galaxy. Noise is Poisson on the electrons of galaxy +
+sky; the sky is subtracted; stamps are rescaled to surface brightness in the common flux unit F0
+(flux of an AB 24 source) per arcsec^2 (``Survey.electrons_per_flux_unit``), and carry
+inverse-variance weights in the same unit.
+
+Drawing method per survey (``Survey.draw_method``): LSST-like stamps by FFT (the 0.7" PSF keeps
+the FFT small: 1-4 ms); Euclid-like stamps by photon shooting, whose cost is bounded for every
+Sersic index (an FFT with the 0.06" PSF explodes for n = 6: seconds and GBs), and which produces
+the source's Poisson noise exactly; the sky's Poisson noise is added to it.
+
+Randomness: galaxy i's noise in survey S comes from ``galaxy_seed(seed, i, "noise:S")`` only, so
+any chunk recomputes bit-identically whatever the chunking.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field
+
+import galsim
+import numpy as np
+import xarray as xr
+
+from shapecube.errors import ConfigError
+from shapecube.schema import SHEAR_SIGMA, encode_setting, pixel_centres
+from shapecube.sim.psf import galsim_psf
+from shapecube.sim.seeds import galaxy_seed
+from shapecube.sim.survey import EUCLID, LSST, Survey
+
+__all__ = ["SIZE_CONVENTIONS", "SimConfig", "simulate", "galaxy_profile", "draw_stamp"]
+
+SURVEY_NAMES = ("lsst", "euclid")
+#: How the catalogue's major-axis half-light radius is given to GalSim (see galaxy_profile).
+SIZE_CONVENTIONS = ("circularised", "major_axis")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulation settings.
+
+    surveys: the two survey descriptions; random_rotation: rotate each galaxy randomly instead of
+    the catalogue's orientation (docs/decisions.md#population); weight_includes_source: add the source's Poisson
+    variance (from the noiseless image) to the weights (default: sky only, docs/decisions.md#stamps);
+    shear_sigma: per-component rms of the applied shear; catalogue: path of a user's GalSim
+    COSMOS catalogue, or None for the embedded sample; size_convention: how the catalogue's
+    major-axis half-light radius ``size`` becomes GalSim's ``half_light_radius`` (one of
+    :data:`SIZE_CONVENTIONS`; see :func:`galaxy_profile` and docs/decisions.md#population).
+    """
+
+    lsst: Survey = LSST
+    euclid: Survey = EUCLID
+    random_rotation: bool = False
+    weight_includes_source: bool = False
+    shear_sigma: float = SHEAR_SIGMA
+    catalogue: str | None = None
+    size_convention: str = "circularised"
+    surveys: tuple = field(default=SURVEY_NAMES, repr=False)
+
+    def __post_init__(self):
+        if not isinstance(self.lsst, Survey) or not isinstance(self.euclid, Survey):
+            raise ConfigError("SimConfig: lsst and euclid must be shapecube.Survey instances")
+        if not (self.shear_sigma >= 0):
+            raise ConfigError(f"SimConfig: shear_sigma must be >= 0, got {self.shear_sigma!r}")
+        if self.size_convention not in SIZE_CONVENTIONS:
+            raise ConfigError(f"SimConfig: size_convention must be one of {SIZE_CONVENTIONS}, "
+                              f"got {self.size_convention!r}")
+
+    def survey(self, name: str) -> Survey:
+        return {"lsst": self.lsst, "euclid": self.euclid}[name]
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("surveys")
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SimConfig:
+        d = dict(d)
+        d["lsst"] = Survey.from_dict(d["lsst"])
+        d["euclid"] = Survey.from_dict(d["euclid"])
+        return cls(**d)
+
+
+def galaxy_profile(size: float, sersic_n: float, e_true_abs: float, e_lensed, flux: float,
+                   size_convention: str = "circularised") -> galsim.GSObject:
+    """The lensed Sersic galaxy, with total ``flux``.
+
+    ``size`` is the catalogue's half-light radius along the major axis. size_convention
+    "circularised" (the default, GalSim's COSMOS convention): Sersic(n, half_light_radius =
+    size * sqrt(q)), whose sheared image has ``size`` as its major-axis radius; "major_axis":
+    ``size`` given to GalSim as the (circular) half_light_radius unchanged, so that the sheared
+    galaxy is 1/sqrt(q) larger along its major axis (a reading of the paper, docs/decisions.md).
+    The circular profile is sheared to the intrinsic shape and the lensing shear then acts on
+    it; the composition of the two shears is a shear to e_lensed plus a rotation, invisible on
+    the circular profile, so the lensed galaxy is the circular profile sheared directly to
+    e_lensed.
+    """
+    if size_convention not in SIZE_CONVENTIONS:
+        raise ConfigError(f"size_convention must be one of {SIZE_CONVENTIONS}, got {size_convention!r}")
+    q = (1.0 - e_true_abs) / (1.0 + e_true_abs)
+    hlr = float(size) * (math.sqrt(q) if size_convention == "circularised" else 1.0)
+    gal = galsim.Sersic(n=float(sersic_n), half_light_radius=hlr, flux=float(flux))
+    return gal.shear(g1=float(e_lensed[0]), g2=float(e_lensed[1]))
+
+
+def draw_stamp(
+    survey: Survey,
+    galaxy: galsim.GSObject,
+    seed: int | None,
+    method: str | None = None,
+    need_noiseless: bool = False,
+):
+    """Draw one stamp in electrons.
+
+    galaxy: profile with flux in electrons; seed: noise seed (None -> noiseless FFT drawing);
+    method: override ``survey.draw_method``. Returns (noisy electrons with the sky subtracted,
+    noiseless electrons or None), both float64 arrays [y, x].
+    """
+    n = survey.stamp_size
+    obj = galsim.Convolve(galaxy, galsim_psf(survey))
+    method = method or survey.draw_method
+    if seed is None:
+        im = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto")
+        return im.array.astype(np.float64), im.array.astype(np.float64)
+    rng = galsim.BaseDeviate(int(seed))
+    sky = survey.sky_electrons
+    noiseless = None
+    if method == "phot":
+        im = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="phot", rng=rng)
+        sky_im = galsim.ImageD(n, n, scale=survey.pixel_scale)
+        sky_im.addNoise(galsim.PoissonNoise(rng, sky_level=sky))  # Poisson(sky) - sky
+        noisy = im.array.astype(np.float64) + sky_im.array
+        if need_noiseless:
+            noiseless = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto").array.astype(np.float64)
+    elif method == "fft":
+        im = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto")
+        noiseless = im.array.astype(np.float64).copy()
+        im.addNoise(galsim.PoissonNoise(rng, sky_level=sky))  # Poisson(image + sky) - sky
+        noisy = im.array.astype(np.float64)
+    else:
+        raise ConfigError(f"draw method must be 'fft' or 'phot', got {method!r}")
+    return noisy, noiseless
+
+
+def _simulate_arrays(truth: dict, index: np.ndarray, seed: int, config: SimConfig) -> dict:
+    """Stamps and weights (float32, common unit) for the galaxies of one block."""
+    out = {}
+    e_abs = np.hypot(truth["e_true"][:, 0], truth["e_true"][:, 1])
+    for name in SURVEY_NAMES:
+        survey = config.survey(name)
+        n = survey.stamp_size
+        epfu = survey.electrons_per_flux_unit
+        images = np.empty((len(index), n, n), dtype=np.float32)
+        weights = np.empty((len(index), n, n), dtype=np.float32)
+        sky_var = survey.sky_electrons
+        for k, i in enumerate(index):
+            electrons = survey.electrons(truth["mag"][k])
+            gal = galaxy_profile(truth["size"][k], truth["sersic_n"][k], e_abs[k], truth["e_lensed"][k], electrons,
+                                 config.size_convention)
+            noisy, noiseless = draw_stamp(
+                survey, gal, galaxy_seed(seed, int(i), f"noise:{name}"), need_noiseless=config.weight_includes_source
+            )
+            images[k] = noisy / epfu
+            var = sky_var + (np.clip(noiseless, 0.0, None) if config.weight_includes_source else 0.0)
+            weights[k] = epfu**2 / var
+        out[f"image_{name}"] = images
+        out[f"weight_{name}"] = weights
+    return out
+
+
+# --- the lazy cube -------------------------------------------------------------------------
+
+_TRUTH_ATTRS = {
+    "mag": ("mag", "true F814W (i-like) AB magnitude"),
+    "size": ("arcsec", "true half-light radius along the major axis"),
+    "sersic_n": ("1", "true Sersic index (GalSim-clipped to [0.3, 6], rounded to 0.05)"),
+    "source_id": ("1", "row of the input catalogue this galaxy was drawn from"),
+    "e_true": ("1", "intrinsic ellipticity, (a-b)/(a+b) convention"),
+    "g_true": ("1", "applied reduced shear"),
+    "e_lensed": ("1", "lensed ellipticity"),
+    "flux": ("F0", "true total flux in the common unit of the stamps (F0 = flux of an AB 24 source)"),
+}
+
+
+def stamp_attrs(name: str, survey: Survey) -> dict:
+    return {
+        f"image_{name}": {
+            "units": "F0 arcsec-2",
+            "long_name": f"{survey.name.upper()}-like stamp: sky-subtracted surface brightness",
+            "pixel_scale_arcsec": survey.pixel_scale,
+            "ancillary_variables": f"weight_{name}",
+        },
+        f"weight_{name}": {"units": "F0-2 arcsec4", "long_name": f"{survey.name.upper()}-like inverse-variance weight"},
+    }
+
+
+def truth_dataset(pop: dict, n_galaxies: int) -> xr.Dataset:
+    """The truth variables as an in-memory Dataset over (galaxy, component)."""
+    coords = {"galaxy": np.arange(n_galaxies, dtype=np.int64), "component": np.array([1, 2], dtype=np.int64)}
+    data_vars = {}
+    for key, (units, long_name) in _TRUTH_ATTRS.items():
+        arr = pop[key]
+        dims = ("galaxy", "component") if arr.ndim == 2 else ("galaxy",)
+        data_vars[key] = xr.Variable(dims, arr, {"units": units, "long_name": long_name})
+    ds = xr.Dataset(data_vars, coords=coords)
+    ds["galaxy"].attrs = {"long_name": "galaxy index (seeds derive from it)", "units": "1"}
+    ds["component"].attrs = {"long_name": "ellipticity / shear component", "units": "1"}
+    return ds
+
+
+def _stamp_block(block: xr.Dataset, seed: int, config_json: str) -> xr.Dataset:
+    config = SimConfig.from_dict(json.loads(config_json))
+    truth = {k: block[k].values for k in ("mag", "size", "sersic_n", "e_true", "e_lensed")}
+    arrays = _simulate_arrays(truth, block["galaxy"].values, seed, config)
+    out = xr.Dataset(coords={"galaxy": block["galaxy"]})
+    for name in SURVEY_NAMES:
+        survey = config.survey(name)
+        dims = ("galaxy", f"{name}_y", f"{name}_x")
+        attrs = stamp_attrs(name, survey)
+        for var in (f"image_{name}", f"weight_{name}"):
+            out[var] = xr.Variable(dims, arrays[var], attrs[var])
+    return out
+
+
+def _stamp_template(truth: xr.Dataset, config: SimConfig) -> xr.Dataset:
+    import dask.array as da
+
+    chunks = truth.chunks["galaxy"]
+    out = xr.Dataset(coords={"galaxy": truth["galaxy"]})
+    for name in SURVEY_NAMES:
+        survey = config.survey(name)
+        n = survey.stamp_size
+        dims = ("galaxy", f"{name}_y", f"{name}_x")
+        attrs = stamp_attrs(name, survey)
+        for var in (f"image_{name}", f"weight_{name}"):
+            out[var] = xr.Variable(dims, da.empty((truth.sizes["galaxy"], n, n), chunks=(chunks, n, n), dtype=np.float32), attrs[var])
+    return out
+
+
+#: memory the client holds per galaxy of a lazy cube (truth, graph, bookkeeping): 245 B measured
+#: for 2^21 galaxies with fits; rounded up
+CLIENT_BYTES_PER_GALAXY = 400
+
+
+def _available_memory() -> int | None:
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(n_galaxies: int):
+    """Refuse up front a cube whose truth and graph would not fit in this machine's memory."""
+    if not isinstance(n_galaxies, (int, np.integer)) or isinstance(n_galaxies, bool) or n_galaxies <= 0:
+        raise ConfigError(f"n_galaxies must be a positive integer, got {n_galaxies!r}")
+    need = int(n_galaxies) * CLIENT_BYTES_PER_GALAXY
+    have = _available_memory()
+    if have is not None and need > have:
+        raise ConfigError(f"{int(n_galaxies):,} galaxies need about {need / 2**30:,.1f} GiB of memory for the cube's "
+                          f"truth and task graph ({CLIENT_BYTES_PER_GALAXY} bytes per galaxy), but only "
+                          f"{have / 2**30:,.1f} GiB are available: split the run into several stores")
+
+
+def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: SimConfig | None = None) -> xr.Dataset:
+    """The lazy, dask-backed cube of truth + stamps (docs/cube.md), generated chunk by chunk.
+
+    n_galaxies: number of galaxies; seed: master seed; chunk: galaxies per dask chunk;
+    config: SimConfig (default: Table 1 surveys, the embedded COSMOS sample).
+    The truth is drawn eagerly (cheap); the stamps are ``xr.map_blocks`` with a template.
+    """
+    from shapecube._version import __version__
+    from shapecube.sim.population import draw_population, load_default_catalogue, load_galsim_catalogue
+
+    config = config or SimConfig()
+    if not isinstance(chunk, (int, np.integer)) or chunk <= 0:
+        raise ConfigError(f"chunk must be a positive integer, got {chunk!r}")
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    check_memory(n_galaxies)
+    catalogue = load_galsim_catalogue(config.catalogue) if config.catalogue else load_default_catalogue()
+    pop = draw_population(
+        n_galaxies, seed, catalogue, random_rotation=config.random_rotation, shear_sigma=config.shear_sigma
+    )
+    truth = truth_dataset(pop, n_galaxies).chunk({"galaxy": int(chunk)})
+    config_json = encode_setting(config.to_dict())
+    stamps = xr.map_blocks(
+        _stamp_block, truth[["mag", "size", "sersic_n", "e_true", "e_lensed"]],
+        kwargs={"seed": int(seed), "config_json": config_json}, template=_stamp_template(truth, config),
+    )
+    cube = xr.merge([truth, stamps], combine_attrs="override")
+    for name in SURVEY_NAMES:
+        s = config.survey(name)
+        for ax in ("y", "x"):
+            n = s.stamp_size
+            cube = cube.assign_coords({f"{name}_{ax}": (f"{name}_{ax}", pixel_centres(n, s.pixel_scale),
+                                                         {"units": "arcsec", "long_name": f"{name.upper()} pixel-centre {ax} offset"})})
+    cube.attrs = {
+        "title": "shapecube: LSST-like x Euclid-like shape measurement cube",
+        "shapecube_version": __version__,
+        "seed": int(seed),
+        "n_galaxies": int(n_galaxies),
+        "catalogue": encode_setting(catalogue.meta),
+        "simulation_config": config_json,
+        "references": "Schuhmann, Heymans & Zuntz 2019, MNRAS; GalSim (Rowe et al. 2015)",
+    }
+    return cube
+
+
+# --- depth ---------------------------------------------------------------------------------
+
+

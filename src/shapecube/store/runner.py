@@ -1,0 +1,179 @@
+"""Running a store's pending chunks: one loop over a ``concurrent.futures`` executor.
+
+Every scheduler becomes an executor: "synchronous" (in the calling thread), "threads" (a
+thread pool), "local" (a temporary LocalCluster of single-threaded worker processes), or a
+running dask scheduler (a ``distributed.Client`` or its address, through
+``Client.get_executor``). Chunks are prepared just in time and submitted as earlier ones finish,
+so the client's memory and the scheduler's task count stay flat whatever the number of galaxies.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+from shapecube.errors import ClusterError, ConfigError
+
+__all__ = ["SCHEDULERS", "validate_scheduler", "connect", "executor", "run_chunks"]
+
+#: the named schedulers; anything else must be a scheduler address
+SCHEDULERS = ("local", "threads", "synchronous")
+_ADDRESS = re.compile(r"^((tcp|tls|ucx|ws|wss)://)?[A-Za-z0-9_.\-\[\]:]+:\d{1,5}$|^inproc://.+$")
+WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+
+
+def validate_scheduler(scheduler) -> object:
+    """The scheduler if it is one of SCHEDULERS, a distributed Client, None, or a well-formed
+    address (``tcp://host:port``); otherwise a ConfigError naming the choices."""
+    if scheduler is None or scheduler in SCHEDULERS or not isinstance(scheduler, str):
+        return scheduler
+    if _ADDRESS.match(scheduler):
+        return scheduler
+    raise ConfigError(f"scheduler {scheduler!r} is neither one of {', '.join(SCHEDULERS)} nor a dask scheduler "
+                      "address such as tcp://127.0.0.1:8786")
+
+
+def connect(address: str, timeout: float = 10.0):
+    """A distributed Client of a running scheduler, or a ClusterError saying it is unreachable."""
+    from distributed import Client
+
+    try:
+        return Client(address, timeout=timeout)
+    except (OSError, TimeoutError) as err:
+        raise ClusterError(f"cannot reach the dask scheduler at {address} within {timeout:.0f} s ({err}); is "
+                           "`dask scheduler` running there and reachable from this machine?") from err
+
+
+class _Synchronous(cf.Executor):
+    """Runs each task at submission, in the calling thread."""
+
+    def submit(self, fn, *args, **kwargs):
+        fut = cf.Future()
+        try:
+            fut.set_result(fn(*args, **kwargs))
+        except BaseException as err:  # noqa: BLE001 - delivered through the future
+            fut.set_exception(err)
+        return fut
+
+
+@contextlib.contextmanager
+def _workers_do_not_rerun_the_script():
+    """Worker processes are started with multiprocessing's "spawn", which re-imports the
+    caller's ``__main__`` module: a script calling ``to_store(scheduler="local")`` without an
+    ``if __name__ == "__main__":`` guard would then run again in every worker. The workers need
+    nothing from ``__main__`` (their tasks are shapecube's functions), so while the cluster
+    lives the main module is presented as an interactive session's, which spawn does not
+    re-import."""
+    main = sys.modules.get("__main__")
+    if main is None or not getattr(main, "__file__", None):
+        yield
+        return
+    saved = {k: main.__dict__[k] for k in ("__file__", "__spec__") if k in main.__dict__}
+    main.__dict__.pop("__file__", None)
+    main.__spec__ = None
+    try:
+        yield
+    finally:
+        main.__dict__.update(saved)
+
+
+@contextlib.contextmanager
+def executor(scheduler, workers: int | None = None):
+    """(executor, slots): a concurrent.futures executor for ``scheduler`` and how many tasks to
+    keep in flight (two per worker thread)."""
+    import dask
+
+    scheduler = validate_scheduler(scheduler)
+    if scheduler is None:
+        scheduler = {"processes": "local", "synchronous": "synchronous", "sync": "synchronous",
+                     "single-threaded": "synchronous"}.get(dask.config.get("scheduler", None), "threads")
+    n = workers or os.cpu_count() or 1
+    if scheduler == "synchronous":
+        yield _Synchronous(), 1
+    elif scheduler == "threads":
+        with cf.ThreadPoolExecutor(n) as pool:
+            yield pool, 2 * n
+    elif scheduler == "local":
+        from distributed import Client, LocalCluster
+
+        with _workers_do_not_rerun_the_script(), \
+                LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                             env=WORKER_ENV) as cluster, Client(cluster) as client:
+            yield client.get_executor(pure=False), 2 * n
+    else:
+        from distributed import Client
+
+        own = not isinstance(scheduler, Client)
+        client = connect(scheduler) if own else scheduler
+        try:
+            yield client.get_executor(pure=False), 2 * max(1, sum(client.nthreads().values()))
+        finally:
+            if own:
+                client.close()
+
+
+def _take(it, n: int) -> list:
+    out = []
+    for _ in range(n):
+        try:
+            out.append(next(it))
+        except StopIteration:
+            break
+    return out
+
+
+class LazyChunk:
+    """Hides a lazy chunk from dask's argument traversal, so the task itself computes it
+    (synchronously, one chunk in memory per task) and can time it."""
+
+    def __init__(self, ds):
+        self.ds = ds
+
+
+def prepared_chunk(ds, sl: slice) -> LazyChunk:
+    """One chunk's lazy cube with its graph culled to that chunk (a few tens of kB to ship to a
+    worker, instead of the whole run's graph and truth arrays)."""
+    import dask
+
+    (chunk,) = dask.optimize(ds.isel(galaxy=sl))
+    return LazyChunk(chunk)
+
+
+def compute_and_write(lazy: LazyChunk, path: str, start: int, stop: int, token: str | None = None) -> int:
+    """The task: compute one chunk, then write it (data, timing, status last)."""
+    from shapecube.store.chunks import write_chunk
+    from shapecube.store.group import BOOKKEEPING
+
+    t0 = time.time()
+    block = lazy.ds.compute(scheduler="synchronous")
+    data = {name: var.values for name, var in block.data_vars.items() if name not in BOOKKEEPING}
+    return write_chunk(Path(path), start, stop, data, time.time() - t0, token=token)
+
+
+def run_chunks(ds, path: Path, pending: list, scheduler=None, progress: bool = True, workers: int | None = None,
+               token: str | None = None):
+    """Compute and write the pending chunks (slices), keeping a bounded number in flight."""
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=sum(s.stop - s.start for s in pending), unit="gal", desc="shapecube", disable=not progress,
+               smoothing=0.05)
+    todo = iter(pending)
+    path = Path(path).absolute()  # workers may run elsewhere (another cwd, another node)
+    try:
+        with executor(scheduler, workers) as (pool, slots):
+            def submit(sl):
+                return pool.submit(compute_and_write, prepared_chunk(ds, sl), str(path), sl.start, sl.stop, token)
+
+            running = {submit(sl) for sl in _take(todo, slots)}
+            while running:
+                finished, running = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                for fut in finished:
+                    bar.update(fut.result())
+                    running |= {submit(sl) for sl in _take(todo, 1)}
+    finally:
+        bar.close()
