@@ -1,15 +1,19 @@
 """A/B of the MCMC log-posterior kernel, two versions in one process (not a test).
 
     NUMBA_NUM_THREADS=1 python benchmarks/bench_kernel_ab.py --ref-src DIR [--galaxies 12]
+        [--rounds 7] [--reps 40]
 
 DIR: the ``src`` folder of another shapecube version (``git archive <commit> src | tar -x -C
 /tmp/ref``, then ``--ref-src /tmp/ref/src``). Its ``gmix/{mixture,prior,likelihood}.py`` are
 copied into a temporary package and imported beside this tree's, so both kernels run in one
 process, interleaved. Per galaxy of the real COSMOS mix (seed 20190101) and fit (LSST, Euclid,
 joint): a batch of 25 walkers drawn from Normal(LM point, LM covariance), as the sampler calls
-it, ``logpost_batch(..., tol=MCMC_LOGL_TOL)`` called 40 times from numba (no dispatch
-overhead), best of 7 rounds, microseconds per evaluation. Also checks that both versions stay
-within the truncation bound of the exact (tol = 0) log-posterior of this tree.
+it, ``logpost_batch(..., tol=MCMC_LOGL_TOL)`` called ``--reps`` (40) times from numba (no
+dispatch overhead), best of ``--rounds`` (7) rounds, microseconds per evaluation; the two
+versions alternate which runs first in a round (on a shared machine the second of a pair was
+measured ~10% faster with both versions the same code). The speed-up column: mean, median and
+range over the galaxies of the per-galaxy ratio. Also checks that both versions stay within
+the truncation bound of the exact (tol = 0) log-posterior of this tree.
 """
 
 from __future__ import annotations
@@ -45,7 +49,8 @@ def reference_kernel(src: str):
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
     for name in ("mixture", "prior", "likelihood"):
-        shutil.copy(Path(src) / "shapecube" / "gmix" / f"{name}.py", pkg / f"{name}.py")
+        gmix = next(g for g in (Path(src) / "shapecube" / "fit" / "gmix", Path(src) / "shapecube" / "gmix") if g.is_dir())
+        shutil.copy(gmix / f"{name}.py", pkg / f"{name}.py")
     sys.path.insert(0, str(tmp))
     from ref_gmix.likelihood import logpost_batch as ref
     from ref_gmix.mixture import NGEOM
@@ -66,6 +71,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--ref-src", required=True)
     ap.add_argument("--galaxies", type=int, default=12)
+    ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--reps", type=int, default=40)
     args = ap.parse_args()
     import shapecube as sc
 
@@ -96,23 +103,26 @@ def main():
                 f(1, x, ss.data, ss.wts, geoms[k], ss.pk, ss.fk, ss.prior_arr, MCMC_LOGL_TOL, out)
                 fin = np.isfinite(exact)
                 worst[k] = max(worst[k], float(np.max(np.abs(out[fin] - exact[fin]), initial=0.0)))
-            for _ in range(7):
-                for k, f in kernels.items():
+            order = list(kernels.items())
+            for rnd in range(args.rounds):
+                for k, f in order[::-1] if rnd % 2 else order:
                     t0 = time.perf_counter()
-                    f(40, x, ss.data, ss.wts, geoms[k], ss.pk, ss.fk, ss.prior_arr, MCMC_LOGL_TOL, out)
+                    f(args.reps, x, ss.data, ss.wts, geoms[k], ss.pk, ss.fk, ss.prior_arr, MCMC_LOGL_TOL, out)
                     best[k] = min(best[k], time.perf_counter() - t0)
             for k in kernels:
-                t[k].append(best[k] / 40 / 25 * 1e6)
+                t[k].append(best[k] / args.reps / 25 * 1e6)
         a, b = np.array(t["reference"]), np.array(t["this tree"])
-        rows.append((fit, len(a), a.mean(), b.mean(), (a / b).mean(), (a / b).min(), (a / b).max(),
-                     worst["reference"], worst["this tree"]))
+        rows.append((fit, len(a), a.mean(), b.mean(), (a / b).mean(), np.median(a / b), (a / b).min(),
+                     (a / b).max(), worst["reference"], worst["this tree"]))
     print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs; {n} galaxies of the real mix, batches of 25 "
-          f"walkers about the LM point, tol = {MCMC_LOGL_TOL:g}, best of 7 interleaved rounds\n")
-    print("| fit | galaxies | reference µs / eval | this tree µs / eval | speed-up (mean, min-max per galaxy) "
-          "| max abs(trunc - exact): reference / this tree |")
+          f"walkers about the LM point, tol = {MCMC_LOGL_TOL:g}, best of {args.rounds} interleaved rounds of "
+          f"{args.reps} calls\n")
+    print("| fit | galaxies | reference µs / eval | this tree µs / eval | speed-up (mean, median, min-max per "
+          "galaxy) | max abs(trunc - exact): reference / this tree |")
     print("| --- | --- | --- | --- | --- | --- |")
-    for fit, ng, a, b, r, rmin, rmax, wa, wb in rows:
-        print(f"| {fit} | {ng} | {a:.2f} | {b:.2f} | {r:.2f} ({rmin:.2f}-{rmax:.2f}) | {wa:.1e} / {wb:.1e} |")
+    for fit, ng, a, b, r, rmed, rmin, rmax, wa, wb in rows:
+        print(f"| {fit} | {ng} | {a:.2f} | {b:.2f} | {r:.3f}, {rmed:.3f} ({rmin:.2f}-{rmax:.2f}) "
+              f"| {wa:.1e} / {wb:.1e} |")
 
 
 if __name__ == "__main__":

@@ -267,8 +267,8 @@ def test_column_kernel_equals_row_kernel(one_weight):
     """The column-recurrence kernel (default) and the row kernel (fallback) agree to rounding,
     with per-pixel weights and with one weight per stamp (the column kernel's weight-free
     reduction), and the per-pixel path agrees on a one-weight stamp too."""
-    from shapecube.fit.gmix.likelihood import _stamp_cols, _stamp_cross
-    from shapecube.fit.gmix.mixture import CHI2_CUT, _setup, _workspace
+    from shapecube.fit.gmix.likelihood import _col_workspace, _stamp_cols, _stamp_cross
+    from shapecube.fit.gmix.mixture import CHI2_CUT, G_PSF_VAR, G_WCONST, _comps, _grid, _setup, _workspace
 
     rng = np.random.default_rng(2)
     truth = np.array([0.0, 0.0, 0.3, -0.2, 0.4, 5.0])
@@ -276,25 +276,23 @@ def test_column_kernel_equals_row_kernel(one_weight):
     if one_weight:
         w = np.full_like(w, w.max())
     ss = StampSet([d], [w], [h], [ps])
-    g = ss.geoms[0]
-    assert (g[10] == w.max()) if one_weight else (g[10] == 0.0 and np.ptp(w) > 0)
-    ny, nx = int(g[0]), int(g[1])
+    wconst = ss.geoms[0, G_WCONST]
+    assert (wconst == w.max()) if one_weight else (wconst == 0.0 and np.ptp(w) > 0)
+    g = _grid(ss.geoms, 0)
+    assert g.off == 0 and (g.ny, g.nx) == d.shape and g.h == h
     nc = ss.pk.size
-    A, B, C, Syy, norm, q = (np.empty(nc) for _ in range(6))
-    buf, jlo, jhi, ex, bits = _workspace(ss.geoms, nc)
+    cm = _comps(nc)
+    rw = _workspace(ss.geoms, nc)
+    cw = _col_workspace(ss.geoms, nc)
     cut = np.full(nc, CHI2_CUT)
-    mb = np.zeros(nx * ny)
-    vv = [np.empty(nx) for _ in range(2)]
     nfall = 0
     for par in truth + rng.normal(0, 1, (30, 6)) * np.array([0.3, 0.3, 0.2, 0.2, 0.2, 1.0]):
         par[4] = abs(par[4])
-        assert _setup(par[2], par[3], par[4], par[5], g[6], h, ss.pk, ss.fk, A, B, C, Syy, norm, q)
-        a, a0 = (_stamp_cols(par[0], par[1], ss.data, ss.wts, 0, ny, nx, g[3], g[4], h, nc, A, B,
-                             C, Syy, norm, q, mb, *vv, np.empty(8 * nc), np.empty(8 * nc, np.int64),
-                             np.empty(4 * nc, np.int64), cut, wc) for wc in (g[10], 0.0))
-        b = _stamp_cross(par[0], par[1], ss.data, ss.wts, 0, ny, nx, g[3], g[4], h, nc, A, B, C,
-                         Syy, norm, q, buf, jlo, jhi, ex, bits, cut)
-        assert not mb.any()  # the model buffer is left zeroed
+        assert _setup(par[2], par[3], par[4], par[5], ss.geoms[0, G_PSF_VAR], h, ss.pk, ss.fk, cm)
+        a, a0 = (_stamp_cols(par[0], par[1], ss.data, ss.wts, g, cm, cw, cut, wc)
+                 for wc in (wconst, 0.0))
+        b = _stamp_cross(par[0], par[1], ss.data, ss.wts, g, cm, rw, cut)
+        assert not cw.mbuf.any()  # the model buffer is left zeroed
         if np.isnan(a):  # not applicable (|rho| > RHO_MAX): the row kernel is used instead
             nfall += 1
             continue

@@ -1,4 +1,4 @@
-"""numba kernels, part 2: batched log-posteriors, ``logpost_batch`` (log prior + log likelihood
+"""numba kernels: batched log-posteriors, ``logpost_batch`` (log prior + log likelihood
 of many parameter vectors), with its two stamp kernels and the truncation that the MCMC uses.
 
 Likelihood: log L = -1/2 sum_stamps sum_pixels w (d - m)^2, written as sum(w d^2) +
@@ -41,21 +41,50 @@ conservative: measured differences at tol = 1e-3 are ~1e-8.
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 from numba import njit
 
-from .mixture import _JIT, _JIT_NORC, CHI2_CUT, _accumulate_row, _prepass, _setup, _workspace, vexp_fma
+from .mixture import (
+    _JIT,
+    _JIT_NORC,
+    CHI2_CUT,
+    G_NX,
+    G_NY,
+    G_PSF_VAR,
+    G_SUM_W,
+    G_SUM_WABSD,
+    G_SUM_WD2,
+    G_WCONST,
+    _accumulate_row,
+    _comps,
+    _grid,
+    _prepass,
+    _setup,
+    _workspace,
+    vexp_fma,
+)
 from .prior import log_prior_nb
 
-__all__ = ["NARROW_MAX", "RHO_MAX", "logpost_batch"]
+__all__ = ["NARROW_MAX", "RHO_MAX", "ColWork", "logpost_batch"]
+
+#: the column kernel's scratch (``_col_workspace``): the model of the largest stamp (kept
+#: zeroed between calls), per-column values v and factors S, the exps (with vexp's int scratch)
+#: and the per-component boxes (ilo, ihi, jlo, jhi)
+ColWork = namedtuple("ColWork", ["mbuf", "v", "S", "ex", "bits", "box"])
 
 
 @njit(**_JIT_NORC)
-def _stamp_cross(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q, buf,
-                 jlo, jhi, ex, bits, cut):
-    """sum over the stamp of w m (m - 2 d) (chi^2 minus sum w d^2)."""
-    _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits, cut)
+def _stamp_cross(c1, c2, data, wts, g, cm, rw, cut):
+    """sum over the stamp ``g`` (``mixture.Grid``) of w m (m - 2 d) (chi^2 minus sum w d^2),
+    for the components ``cm`` (``mixture.Comps``), with the row kernel (scratch ``rw``:
+    ``mixture.RowWork``)."""
+    _prepass(c1, c2, g, cm, rw, cut)
+    off, ny, nx = g.off, g.ny, g.nx
+    norm, q = cm.norm, cm.q
+    buf, jlo, jhi, ex = rw.buf, rw.jlo, rw.jhi, rw.ex
+    ncomp = norm.size
     acc = 0.0
     for i in range(ny):
         ulo = nx
@@ -84,11 +113,23 @@ NARROW_MAX = 50.0
 NEX_COL = 6
 
 
+@njit(**_JIT)
+def _col_workspace(geoms, ncomp):
+    """The column kernel's scratch (``ColWork``) for the largest stamp of ``geoms``."""
+    maxnx = 1
+    maxpix = 1
+    for s in range(geoms.shape[0]):
+        maxnx = max(maxnx, int(geoms[s, G_NX]))
+        maxpix = max(maxpix, int(geoms[s, G_NY]) * int(geoms[s, G_NX]))
+    return ColWork(np.zeros(maxpix), np.empty(maxnx), np.empty(maxnx), np.empty(NEX_COL * ncomp),
+                   np.empty(NEX_COL * ncomp, np.int64), np.empty(4 * ncomp, np.int64))
+
+
 @njit(**_JIT_NORC)
-def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q,
-                mbuf, v, S, ex, bits, box, cut, wconst):
+def _stamp_cols(c1, c2, data, wts, g, cm, cw, cut, wconst):
     """Same quantity as ``_stamp_cross`` (sum over the stamp of w m (m - 2 d)), computed with
-    SIMD-friendly column recurrences; returns NaN (and touches nothing) where not applicable.
+    SIMD-friendly column recurrences (scratch ``cw``: ``ColWork``; ``wconst``: the stamp's one
+    weight, or 0); returns NaN (and touches nothing) where not applicable.
 
     Component k is evaluated over the bounding box (clipped to the stamp) of its ellipse
     chi^2 < cut[k] (CHI2_CUT in exact mode; see "Truncation"), i.e. |dx| <= sqrt(cut Sxx),
@@ -109,6 +150,10 @@ def _stamp_cols(c1, c2, data, wts, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, 
     computed on the way is a box value. Rounding: <= ~2 multiplies per row step (<= ny steps):
     relative error ~ 4 ny eps of the value (tested against the exact model and the row
     kernel)."""
+    off, ny, nx, x0, y0, h = g
+    A, B, C, Syy, norm, q = cm
+    mbuf, v, S, ex, bits, box = cw
+    ncomp = A.size
     h2 = h * h
     uilo = ny
     uihi = -1
@@ -279,23 +324,9 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
     nw = pars.shape[0]
     nst = geoms.shape[0]
     ncomp = pk.size
-    A = np.empty(ncomp)
-    B = np.empty(ncomp)
-    C = np.empty(ncomp)
-    Syy = np.empty(ncomp)
-    norm = np.empty(ncomp)
-    q = np.empty(ncomp)
-    buf, jlo, jhi, ex, bits = _workspace(geoms, ncomp)
-    maxnx = buf.size
-    maxpix = 1
-    for s in range(nst):
-        maxpix = max(maxpix, int(geoms[s, 0]) * int(geoms[s, 1]))
-    mbuf = np.zeros(maxpix)
-    cv = np.empty(maxnx)
-    cS = np.empty(maxnx)
-    cex = np.empty(NEX_COL * ncomp)
-    cbits = np.empty(NEX_COL * ncomp, np.int64)
-    box = np.empty(4 * ncomp, np.int64)
+    cm = _comps(ncomp)
+    rw = _workspace(geoms, ncomp)
+    cw = _col_workspace(geoms, ncomp)
     cut = np.full(ncomp, CHI2_CUT)
     tol_s = tol / nst
     for iw in range(nw):
@@ -312,22 +343,14 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
         chi2 = 0.0
         ok = True
         for s in range(nst):
-            ny = int(geoms[s, 0])
-            nx = int(geoms[s, 1])
-            off = int(geoms[s, 2])
-            h = geoms[s, 5]
-            if not _setup(e1, e2, T, F, geoms[s, 6], h, pk, fk, A, B, C, Syy, norm, q):
+            g = _grid(geoms, s)
+            if not _setup(e1, e2, T, F, geoms[s, G_PSF_VAR], g.h, pk, fk, cm):
                 ok = False
                 break
             if tol_s > 0.0:
-                _cuts(tol_s, geoms[s, 8], geoms[s, 9], ncomp, norm, cut)
-            cr = _stamp_cols(c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,
-                             ncomp, A, B, C, Syy, norm, q, mbuf, cv, cS, cex, cbits, box, cut,
-                             geoms[s, 10])
+                _cuts(tol_s, geoms[s, G_SUM_WABSD], geoms[s, G_SUM_W], ncomp, cm.norm, cut)
+            cr = _stamp_cols(c1, c2, data, wts, g, cm, cw, cut, geoms[s, G_WCONST])
             if cr != cr:  # column kernel not applicable (very elongated / narrow component)
-                cr = _stamp_cross(
-                    c1, c2, data, wts, off, ny, nx, geoms[s, 3], geoms[s, 4], h,
-                    ncomp, A, B, C, Syy, norm, q, buf, jlo, jhi, ex, bits, cut,
-                )
-            chi2 += geoms[s, 7] + cr
+                cr = _stamp_cross(c1, c2, data, wts, g, cm, rw, cut)
+            chi2 += geoms[s, G_SUM_WD2] + cr
         out[iw] = lp - 0.5 * chi2 if ok else -np.inf

@@ -1,4 +1,4 @@
-"""numba kernels, part 1: one Gaussian mixture on a pixel grid, the pieces that the likelihood
+"""numba kernels: one Gaussian mixture on a pixel grid, the pieces that the likelihood
 (``likelihood``) and the model images (``render``) share.
 
 Stamps are passed packed: all pixels of all stamps of one fit in one flat float64 array
@@ -6,10 +6,18 @@ Stamps are passed packed: all pixels of all stamps of one fit in one flat float6
 
     geoms[s] = (ny, nx, offset, x0, y0, h, psf_var, sum_w_d2, sum_w_absd, sum_w, w_const)
 
+(columns ``G_NY`` ... ``G_WCONST``: the kernels index ``geoms`` by these names only; numba
+reads module-level ints as compile-time constants)
+
 (x0, y0) the sky position (arcsec) of pixel (0, 0), h the pixel scale, psf_var the per-axis PSF
 variance added to each component, sum_w_d2 = sum(w d^2), sum_w_absd = sum(w |d|), sum_w =
 sum(w) of the stamp (precomputed once, ``stamps.StampSet``), w_const the weight where all of
 the stamp's pixels have one weight (> 0; sky-limited stamps, the simulation's default), else 0.
+
+The kernels pass their data in small named tuples (numba passes a tuple's fields as separate
+machine arguments, so this costs nothing): ``Grid`` (one stamp's pixel grid, ``_grid``),
+``Comps`` (the per-component arrays that ``_setup`` fills, ``_comps``), ``RowWork`` (the row
+kernel's scratch, ``_workspace``).
 
 Here: ``_setup`` (each component's inverse covariance, marginal y variance, normalisation and
 row ratio from (e1, e2, T, F) and the PSF); ``vexp`` (exp as a vectorisable loop); the row
@@ -37,16 +45,41 @@ kernel's pieces ``_prepass`` and ``_accumulate_row``, and ``_workspace`` (its sc
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 from numba import njit
 
-__all__ = ["CHI2_CUT", "NGEOM", "vexp", "vexp_fma"]
+__all__ = ["CHI2_CUT", "G_H", "G_NX", "G_NY", "G_OFF", "G_PSF_VAR", "G_SUM_W", "G_SUM_WABSD",
+           "G_SUM_WD2", "G_WCONST", "G_X0", "G_Y0", "NGEOM", "Comps", "Grid", "RowWork", "vexp",
+           "vexp_fma"]
 
 #: components are evaluated where chi^2 < CHI2_CUT, i.e. value > exp(-CHI2_CUT/2) ~ 1e-16 peak
 CHI2_CUT = 73.7
-#: columns of ``geoms`` (module docstring)
+#: columns of ``geoms`` (module docstring): pixel rows, columns, offset of the stamp's first
+#: pixel in the flat arrays (stored as floats, read with int()), sky position of pixel (0, 0)
+#: (arcsec), pixel scale, PSF variance per axis, sum(w d^2), sum(w |d|), sum(w), the one weight
+G_NY = 0
+G_NX = 1
+G_OFF = 2
+G_X0 = 3
+G_Y0 = 4
+G_H = 5
+G_PSF_VAR = 6
+G_SUM_WD2 = 7
+G_SUM_WABSD = 8
+G_SUM_W = 9
+G_WCONST = 10
 NGEOM = 11
+
+#: one stamp's pixel grid (``_grid``): flat offset, rows, columns, pixel (0, 0)'s position, scale
+Grid = namedtuple("Grid", ["off", "ny", "nx", "x0", "y0", "h"])
+#: per-component arrays (size ncomp) filled by ``_setup``: quadratic-form terms A, B, C, marginal
+#: y variance Syy, normalisation norm, row ratio factor q
+Comps = namedtuple("Comps", ["A", "B", "C", "Syy", "norm", "q"])
+#: the row kernel's scratch (``_workspace``): one model row, per (component, row) pixel ranges
+#: and exps (with vexp's int scratch)
+RowWork = namedtuple("RowWork", ["buf", "jlo", "jhi", "ex", "bits"])
 
 _FM = {"nsz", "arcp", "contract", "afn", "reassoc"}
 _JIT = {"fastmath": _FM, "cache": True, "nogil": True}
@@ -67,11 +100,26 @@ _JIT_NORC = {**_JIT, **_no_refcount()}
 _TWO_PI = 2.0 * math.pi
 
 
+@njit(**_JIT, inline="always")
+def _grid(geoms, s):
+    """Stamp s's ``Grid`` from its row of ``geoms``."""
+    return Grid(int(geoms[s, G_OFF]), int(geoms[s, G_NY]), int(geoms[s, G_NX]), geoms[s, G_X0],
+                geoms[s, G_Y0], geoms[s, G_H])
+
+
 @njit(**_JIT)
-def _setup(e1, e2, T, F, psf_var, h, pk, fk, A, B, C, Syy, norm, q):
-    """Per-component inverse-covariance terms (quadratic form A dx^2 + 2B dx dy + C dy^2),
-    marginal y variance, normalisation (F p_k / (2 pi sqrt det)) and row ratio factor q.
-    Returns False when the parameters give no valid Gaussian."""
+def _comps(ncomp):
+    """An uninitialised ``Comps`` for ncomp components."""
+    return Comps(np.empty(ncomp), np.empty(ncomp), np.empty(ncomp), np.empty(ncomp),
+                 np.empty(ncomp), np.empty(ncomp))
+
+
+@njit(**_JIT)
+def _setup(e1, e2, T, F, psf_var, h, pk, fk, cm):
+    """Fill ``cm`` (``Comps``): per-component inverse-covariance terms (quadratic form
+    A dx^2 + 2B dx dy + C dy^2), marginal y variance, normalisation (F p_k / (2 pi sqrt det))
+    and row ratio factor q. Returns False when the parameters give no valid Gaussian."""
+    A, B, C, Syy, norm, q = cm
     esq = e1 * e1 + e2 * e2
     if not (esq < 1.0):
         return False
@@ -151,11 +199,16 @@ def vexp_fma(x, bits, n):
 
 
 @njit(**_JIT)
-def _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits, cut):
-    """For every (component k, row i): the pixel range [jlo, jhi] where the component exceeds
+def _prepass(c1, c2, g, cm, rw, cut):
+    """For every (component k, row i) of the stamp ``g`` (``Grid``) and the components ``cm``
+    (``Comps``): the pixel range [jlo, jhi] (``rw``: ``RowWork``) where the component exceeds
     the cut (jlo > jhi: none; the range is where the row's chi^2 = A (dx - dx*)^2 + dy^2/Syy
     is < cut[k]), and exp of the value at jlo and of the ratio to the next pixel, in
     ex[2 (k ny + i)], ex[2 (k ny + i) + 1]. All loops branch-free (vectorisable)."""
+    ny, nx, x0, y0, h = g.ny, g.nx, g.x0, g.y0, g.h
+    A, B, C, Syy = cm.A, cm.B, cm.C, cm.Syy
+    jlo, jhi, ex, bits = rw.jlo, rw.jhi, rw.ex, rw.bits
+    ncomp = A.size
     for k in range(ncomp):
         Ak = A[k]
         Bk = B[k]
@@ -244,11 +297,12 @@ def _accumulate_row(buf, lo, hi, v0, r0, q):
 
 @njit(**_JIT)
 def _workspace(geoms, ncomp):
+    """The row kernel's scratch (``RowWork``) for the largest stamp of ``geoms``."""
     maxnx = 1
     maxny = 1
     for s in range(geoms.shape[0]):
-        maxny = max(maxny, int(geoms[s, 0]))
-        maxnx = max(maxnx, int(geoms[s, 1]))
+        maxny = max(maxny, int(geoms[s, G_NY]))
+        maxnx = max(maxnx, int(geoms[s, G_NX]))
     m = ncomp * maxny
-    return (np.zeros(maxnx), np.empty(m, np.int64), np.empty(m, np.int64), np.empty(2 * m),
-            np.empty(2 * m, np.int64))
+    return RowWork(np.zeros(maxnx), np.empty(m, np.int64), np.empty(m, np.int64), np.empty(2 * m),
+                   np.empty(2 * m, np.int64))

@@ -1,4 +1,4 @@
-"""numba kernels, part 3: the model images and the LM's residuals of one parameter vector
+"""numba kernels: the model images and the LM's residuals of one parameter vector
 (exact mode, row kernel of ``mixture``): ``render_flat`` (all stamps' model images into one flat
 array), ``residuals_flat`` (sqrt(w) (d - m)), and ``_render_stamp`` (one stamp)."""
 
@@ -7,16 +7,21 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .mixture import _JIT, CHI2_CUT, _accumulate_row, _prepass, _setup, _workspace
+from .mixture import _JIT, CHI2_CUT, G_PSF_VAR, _accumulate_row, _comps, _grid, _prepass, _setup, _workspace
 
 __all__ = ["render_flat", "residuals_flat"]
 
 
 @njit(**_JIT)
-def _render_stamp(c1, c2, out, off, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, norm, q,
-                  jlo, jhi, ex, bits, cut):
-    """out[off + i*nx + j] += model (out must be zeroed by the caller)."""
-    _prepass(c1, c2, ny, nx, x0, y0, h, ncomp, A, B, C, Syy, jlo, jhi, ex, bits, cut)
+def _render_stamp(c1, c2, out, g, cm, rw, cut):
+    """out[off + i*nx + j] += model of the components ``cm`` (``mixture.Comps``) on the stamp
+    ``g`` (``mixture.Grid``; out must be zeroed by the caller; scratch ``rw``:
+    ``mixture.RowWork``)."""
+    _prepass(c1, c2, g, cm, rw, cut)
+    off, ny, nx = g.off, g.ny, g.nx
+    norm, q = cm.norm, cm.q
+    jlo, jhi, ex = rw.jlo, rw.jhi, rw.ex
+    ncomp = norm.size
     for i in range(ny):
         row = out[off + i * nx: off + (i + 1) * nx]
         for k in range(ncomp):
@@ -31,23 +36,15 @@ def render_flat(par, geoms, pk, fk, out):
     """Model images of all stamps for one parameter vector into the flat ``out`` (overwritten).
     Returns False (out undefined) for parameters giving no valid Gaussian."""
     ncomp = pk.size
-    A = np.empty(ncomp)
-    B = np.empty(ncomp)
-    C = np.empty(ncomp)
-    Syy = np.empty(ncomp)
-    norm = np.empty(ncomp)
-    q = np.empty(ncomp)
-    buf, jlo, jhi, ex, bits = _workspace(geoms, ncomp)
+    cm = _comps(ncomp)
+    rw = _workspace(geoms, ncomp)
     cut = np.full(ncomp, CHI2_CUT)
     out[:] = 0.0
     for s in range(geoms.shape[0]):
-        h = geoms[s, 5]
-        if not _setup(par[2], par[3], par[4], par[5], geoms[s, 6], h, pk, fk, A, B, C, Syy, norm, q):
+        g = _grid(geoms, s)
+        if not _setup(par[2], par[3], par[4], par[5], geoms[s, G_PSF_VAR], g.h, pk, fk, cm):
             return False
-        _render_stamp(
-            par[0], par[1], out, int(geoms[s, 2]), int(geoms[s, 0]), int(geoms[s, 1]),
-            geoms[s, 3], geoms[s, 4], h, ncomp, A, B, C, Syy, norm, q, jlo, jhi, ex, bits, cut,
-        )
+        _render_stamp(par[0], par[1], out, g, cm, rw, cut)
     return True
 
 

@@ -42,7 +42,7 @@ class StampSet:
             w = np.asarray(wt, dtype=np.float64).ravel()
             self.data[offs[s]:offs[s + 1]] = d
             self.wts[offs[s]:offs[s + 1]] = w
-            self.geoms[s] = (
+            self.geoms[s] = (  # the columns mixture.G_NY ... G_WCONST, in that order
                 ny, nx, offs[s], pixel_coords(nx, h)[0], pixel_coords(ny, h)[0], h,
                 psf_variance(ps, h, pixel_response), float(np.sum(w * d * d)),
                 float(np.sum(w * np.abs(d))), float(np.sum(w)),

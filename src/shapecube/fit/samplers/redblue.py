@@ -1,11 +1,13 @@
-"""numba kernels, part 5: ``redblue_run``, emcee's ``EnsembleSampler`` with its default
-``StretchMove`` (two red-blue splits), step for step and bit for bit, on
-``likelihood.logpost_batch`` (``FitConfig(sampler="emcee")``, ``shapecube.ensemble.run_emcee``).
+"""The numba kernel of the paper's emcee: ``redblue_run``, emcee's ``EnsembleSampler`` with its
+default ``StretchMove`` (two red-blue splits), step for step and bit for bit, on
+``shapecube.fit.gmix.likelihood.logpost_batch`` (``FitConfig(sampler="emcee")``, called by
+``shapecube.fit.samplers.emcee_numba.run_emcee_stamps``; stock emcee is the sampler it
+reproduces).
 
 emcee's per-step Python (its ``sample`` loop, the ``RandomState`` calls, ``State`` objects,
 the backend) costs ~0.05 s per run even when trimmed (``LeanEnsembleSampler``, tests/fit/emcee_reference.py). The
 random numbers of an emcee run do not depend on the chain (the log-prob draws none), so
-``ensemble`` draws all of them up front from the run's ``RandomState`` stream, exactly as emcee's
+``emcee_numba`` draws all of them up front from the run's ``RandomState`` stream, exactly as emcee's
 calls would (``emcee_numba.legacy_step_draws``), and this kernel runs the steps: per step, the
 walkers are split by the shuffled labels ``inds[step]`` (0: first half, 1: second, each in
 ascending walker order, as emcee's boolean masks order them); each half in turn is moved

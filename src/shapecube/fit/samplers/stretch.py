@@ -1,4 +1,4 @@
-"""numba kernels, part 4: the affine-invariant ensemble sampler (Goodman & Weare stretch move)
+"""shapecube's own MCMC sampler in numba: the affine-invariant ensemble sampler (Goodman & Weare stretch move)
 run entirely in numba on ``likelihood.logpost_batch``: ``stretch_run`` (``FitConfig(sampler=
 "stretch")``) and its delayed-acceptance form ``stretch_da_run`` (``sampler="stretch-da"``);
 docs/decisions.md#mcmc."""
