@@ -200,12 +200,17 @@ def cmd_status(args) -> int:
         damage = verify_store(args.path)
         if damage:
             ranges = damaged_chunks(damage)
-            print(f"{args.path}: {len(ranges)} finished chunk(s) are damaged ({len(damage)} variable chunk(s)):")
+            coords = sorted({d.variable for d in damage if d.coordinate})
+            what = [f"{len(ranges)} finished chunk(s) damaged ({len(damage) - len(coords)} variable chunk(s))"] * bool(ranges)
+            what += [f"coordinate(s) {', '.join(coords)} damaged"] * bool(coords)
+            print(f"{args.path}: {'; '.join(what)}:")
             for d in damage[:50]:
                 print(f"  {d}")
             if len(damage) > 50:
                 print(f"  ... and {len(damage) - 50} more")
-            print("`shapecube run --verify` with the run's arguments recomputes exactly these chunks")
+            todo = ["rebuilds the coordinates from the run's definition"] * bool(coords)
+            todo += ["recomputes exactly these chunks"] * bool(ranges)
+            print(f"`shapecube run --verify` with the run's arguments {' and '.join(todo)}")
             return 4
         print(f"{args.path}: every variable of every finished chunk verified (checksums, presence, finite values)")
     print(f"{st['path']}: {st['chunks_done']}/{st['chunks_total']} chunks done "

@@ -70,7 +70,9 @@ def create_store(template, path: Path, encoding: dict):
     tmp = path.parent / f".{path.name}.creating-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     _remove_stale_creations(path)
     try:
-        template.to_zarr(tmp, mode="w-", compute=False, zarr_format=3, consolidated=False, encoding=encoding)
+        # every chunk written, fill values included: a coordinate chunk that is missing is damage
+        template.to_zarr(tmp, mode="w-", compute=False, zarr_format=3, consolidated=False, encoding=encoding,
+                         write_empty_chunks=True)
         _fsync_tree(tmp)
         os.rename(tmp, path)
     except FileExistsError as err:

@@ -16,7 +16,7 @@ from shapecube.store.group import check_shapecube_store
 from shapecube.store.lock import WriterLock
 from shapecube.store.preflight import check_store, preflight
 from shapecube.store.runner import run_chunks
-from shapecube.store.verify import damaged_chunks, repair_metadata, verify_store
+from shapecube.store.verify import damaged_chunks, repair_coordinates, repair_metadata, verify_store
 
 __all__ = ["to_store"]
 
@@ -53,7 +53,11 @@ def to_store(ds: xr.Dataset, path, scheduler=None, progress: bool = True, verify
                 _, _, arrays = check_shapecube_store(path)
                 status = np.asarray(arrays["status"][:])
                 if verify:
-                    for start, stop in damaged_chunks(verify_store(path)):
+                    damage = verify_store(path)
+                    rebuilt = repair_coordinates(path, template, store_encoding(template, chunk), damage)
+                    if rebuilt and progress:
+                        print(f"rebuilt the coordinate(s) {', '.join(rebuilt)} from the run's definition")
+                    for start, stop in damaged_chunks(damage):
                         mark_pending(path, start, stop)  # pending in the store first, then recomputed below
                         status[start:stop] = 0
             else:
