@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -44,6 +45,18 @@ def _scheduler(text: str) -> str:
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
+class _Renamed(argparse.Action):
+    """An option that was renamed: refused with a message naming its new name."""
+
+    def __init__(self, option_strings, dest, new, **kwargs):
+        self.new = new
+        super().__init__(option_strings, dest, nargs="?", default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error(f"{option_string} is the master seed of `shapecube run` only; the seed of the bootstrap is "
+                     f"{self.new}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="shapecube",
@@ -56,32 +69,48 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Simulate galaxies (GalSim) and fit them four ways into a Zarr store. Started "
                          "again with the same arguments, it finishes the missing chunks only.")
     run.add_argument("--preset", choices=sorted(PRESETS), default="quick",
-                     help=f"quick: {PRESETS['quick']['galaxies']} galaxies at the paper's chain settings (minutes on 2 "
-                     "cores); paper: 1,048,576 galaxies, 50 walkers x (300 + 200) steps")
-    run.add_argument("--store", type=Path, default=Path("store/quick.zarr"), help="Zarr store path (default: %(default)s)")
-    run.add_argument("--galaxies", type=_positive_int, help="number of galaxies (overrides the preset)")
-    run.add_argument("--seed", type=_nonneg_int, default=1, help="master seed (default: %(default)s)")
-    run.add_argument("--chunk", type=_positive_int, help="galaxies per chunk (overrides the preset)")
-    run.add_argument("--walkers", type=_positive_int, help="emcee walkers (paper: 50)")
-    run.add_argument("--burn", type=_nonneg_int, help="burn-in steps (paper: 300)")
-    run.add_argument("--steps", type=_positive_int, help="sampling steps (paper: 200)")
+                     help=f"quick: {PRESETS['quick']['galaxies']} galaxies in chunks of {PRESETS['quick']['chunk']} "
+                     "at the paper's chain settings (minutes on 2 cores); paper: 1,048,576 galaxies in chunks of "
+                     f"{PRESETS['paper']['chunk']}, 50 walkers x (300 + 200) steps (default: %(default)s)")
+    run.add_argument("--store", type=Path, metavar="PATH",
+                     help="Zarr store path (default: store/PRESET.zarr, i.e. store/quick.zarr or store/paper.zarr)")
+    run.add_argument("--galaxies", type=_positive_int, metavar="N",
+                     help="number of galaxies (default: the preset's, quick 256, paper 1,048,576)")
+    run.add_argument("--seed", type=_nonneg_int, default=1, help="master seed of the run (default: %(default)s)")
+    run.add_argument("--chunk", type=_positive_int, metavar="GALAXIES",
+                     help="galaxies per chunk, the unit of work and of resumption (default: the preset's, "
+                     "quick 32, paper 256)")
+    run.add_argument("--walkers", type=_positive_int, help="MCMC walkers (default: the preset's, 50 as in the paper)")
+    run.add_argument("--burn", type=_nonneg_int, metavar="STEPS",
+                     help="burn-in steps per walker (default: the preset's, 300 as in the paper)")
+    run.add_argument("--steps", type=_positive_int, help="sampling steps per walker after the burn-in (default: the "
+                     "preset's, 200 as in the paper)")
     run.add_argument("--sampler", choices=["emcee", "stretch", "stretch-da"],
-                     help="MCMC sampler: emcee's EnsembleSampler (the paper's; default), shapecube's numba "
-                     "implementation of the same stretch move (statistically equivalent, not bit-equal), or that "
-                     "move with delayed acceptance (same posterior, ~60%% of the likelihood evaluations)")
+                     help="MCMC sampler: emcee's EnsembleSampler (the paper's; default: fit.sampler, emcee), "
+                     "shapecube's numba implementation of the same stretch move (statistically equivalent, not "
+                     "bit-equal), or that move with delayed acceptance (same posterior, ~60%% of the likelihood "
+                     "evaluations)")
     run.add_argument("--config", type=Path, metavar="FILE.toml",
-                     help="settings from a TOML file with tables [lsst] [euclid] [sim] [fit] (keys as for --set)")
+                     help="settings from a TOML file with tables [lsst] [euclid] [sim] [fit] (keys as for --set; "
+                     "default: none)")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
-                     help="one setting, repeatable: lsst.<field> / euclid.<field> (every Survey field, e.g. "
-                     "lsst.psf_width_is=sigma, euclid.depth_definition=s2n_w), sim.<SimConfig field>, "
-                     "fit.<FitConfig field>. Precedence: defaults < --preset < --config < flags such as "
-                     "--walkers < --set")
+                     help="one setting, repeatable (default: none): lsst.<field> / euclid.<field> (every Survey "
+                     "field, e.g. lsst.psf_width_is=sigma, euclid.depth_definition=s2n_w), sim.<SimConfig field>, "
+                     "fit.<FitConfig field>; `shapecube run --list-keys` lists every key with its type, default "
+                     "and unit. Precedence: defaults < --preset < --config < flags such as --walkers < --set")
+    run.add_argument("--list-keys", action="store_true",
+                     help="print every key --set and --config accept, with its type, default and unit, and exit")
     run.add_argument("--print-config", action="store_true",
                      help="print the effective configuration as TOML (usable as --config) and exit")
     run.add_argument("--scheduler", default="local", type=_scheduler,
-                     help="'local' (a LocalCluster of one single-threaded worker process per core; default), "
-                     "'threads', 'synchronous', or the address of a running dask scheduler (tcp://host:8786)")
-    run.add_argument("--workers", type=_positive_int, help="worker processes of the local cluster (default: cores)")
+                     help="'local' (a LocalCluster of one single-threaded worker process per core), 'threads', "
+                     "'synchronous', or the address of a running dask scheduler (tcp://host:8786) "
+                     "(default: %(default)s)")
+    run.add_argument("--workers", type=_positive_int, metavar="PROCESSES",
+                     help="worker processes of the local cluster (default: one per core)")
+    run.add_argument("--dashboard", nargs="?", const=":8787", metavar="ADDRESS",
+                     help="serve dask's dashboard and print its link, with --scheduler local or an address "
+                     "(default: no dashboard; --dashboard alone: port 8787, or a free port if that is taken)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--verify", action="store_true",
                      help="before resuming, rebuild unreadable variable metadata from the run's definition, check "
@@ -90,21 +119,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     status = sub.add_parser("status", help="progress of a store: chunks done, rate, time left",
                             description="Chunks done / total, galaxies per hour so far and the estimated time left.")
-    status.add_argument("path", type=Path)
+    status.add_argument("path", type=Path, help="the run's Zarr store")
     status.add_argument("--verify", action="store_true",
                         help="check every variable of every finished chunk (checksum, presence, finite values where "
                         "the fit is good) and list each damaged chunk by variable and galaxy range (exit 4)")
 
     report = sub.add_parser("report", help="the paper's figures and the headline table from a store",
                             description="Write fig1..fig6 (PNG) and report.md (summary table) for a finished store.")
-    report.add_argument("path", type=Path)
-    report.add_argument("--out", type=Path, help="output folder (default: PATH without .zarr + '_report')")
+    report.add_argument("path", type=Path, help="the run's Zarr store")
+    report.add_argument("--out", type=Path, metavar="DIR",
+                        help="output folder (default: PATH without .zarr + '_report')")
     report.add_argument("--precision-grid", nargs=2, type=_positive_int, metavar=("NMAG", "NSIZE"),
                         help="precision grid size (paper: 30 12; default: the paper's when the cube has >= "
                         f"{MIN_PER_CELL} galaxies per cell, else coarser)")
     report.add_argument("--gelman-rubin", nargs=2, type=_positive_int, metavar=("GALAXIES", "REPEATS"),
                         help="also refit the first GALAXIES galaxies REPEATS times from different walker starts "
-                        "(the run's chain settings) and report Gelman-Rubin R (paper: 1024 x 32)")
+                        "(the run's chain settings) and report Gelman-Rubin R (paper: 1024 x 32; default: no refits)")
     report.add_argument("--partial", action="store_true",
                         help="report on the finished galaxies of an unfinished store (refused otherwise); the report "
                         "says so in its first line and its table")
@@ -116,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "galaxies; Figure 6 of all stores overlaid and Figure 3 side by side (PNG). Writes "
                              "compare.md, compare.csv, compare_fig6.png, compare_fig3.png into --out.")
     compare.add_argument("stores", nargs="+", type=Path, metavar="STORE")
-    compare.add_argument("--out", type=Path, required=True, help="output folder")
+    compare.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (required)")
     compare.add_argument("--precision-grid", nargs=2, type=_positive_int, metavar=("NMAG", "NSIZE"),
                          help="precision grid, the same for every store (default: as report chooses it for "
                          "the smallest store)")
@@ -127,8 +157,10 @@ def build_parser() -> argparse.ArgumentParser:
 def _bootstrap_args(parser):
     parser.add_argument("--bootstrap", type=_positive_int, default=100, metavar="N",
                         help="bootstrap resamplings of the galaxies for the errors of the headline numbers "
-                        "(default: %(default)s; each costs about one precision calibration)")
-    parser.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the bootstrap (default: %(default)s)")
+                        "(default: %(default)s resamplings; each costs about one precision calibration)")
+    parser.add_argument("--bootstrap-seed", type=_nonneg_int, default=0, metavar="SEED",
+                        help="seed of the bootstrap resamplings (default: %(default)s)")
+    parser.add_argument("--seed", action=_Renamed, new="--bootstrap-seed", help=argparse.SUPPRESS)
     parser.add_argument("--residuals", choices=["observed", "calibrated"], default="observed",
                         help="unit of the robust delta_e: 'observed' = std(eta) of the bias model (default) or "
                         "'calibrated' = the paper's literal true minus calibrated shear, std(eta)/|1+m|")
@@ -160,12 +192,25 @@ def cmd_run(args) -> int:
     from shapecube.store.preflight import estimate_store_bytes, image_pixels, preflight
     from shapecube.store.write import to_store
 
+    if args.list_keys:
+        from shapecube.settings import describe_keys
+
+        print(describe_keys(), end="")
+        return 0
+    if args.store is None:  # the default follows the preset
+        args.store = Path(f"store/{args.preset}.zarr")
+    if args.dashboard is not None and args.scheduler in ("threads", "synchronous"):
+        from shapecube.errors import ConfigError
+
+        raise ConfigError(f"--dashboard needs a dask cluster: --scheduler local or a scheduler address, not "
+                          f"{args.scheduler!r}")
     galaxies, chunk, sim, fit = _run_config(args)
     if args.print_config:
         from shapecube.settings import to_toml
 
         print(to_toml(sim, fit, header=f"shapecube {sc.__version__}: effective configuration of `shapecube run`\n"
-                      f"(run-level, command line only: --galaxies {galaxies} --chunk {chunk} --seed {args.seed})"),
+                      f"(run-level, command line only: --galaxies {galaxies} --chunk {chunk} --seed {args.seed} "
+                      f"--store {args.store})"),
               end="")
         return 0
     cube = sc.simulate(n_galaxies=galaxies, seed=args.seed, chunk=chunk, config=sim)  # refuses what memory cannot hold
@@ -176,14 +221,24 @@ def cmd_run(args) -> int:
           f"estimate: at most {disk / galaxies / 1024:.0f} KiB per galaxy on disk uncompressed "
           f"({disk / 2**30:,.2f} GiB in all; about a quarter of that after compression), "
           f"{CLIENT_BYTES_PER_GALAXY * galaxies / 2**20:,.1f} MiB of memory here", flush=True)
-    # the one pre-flight: another run's store, a live writer or an unreachable cluster is refused before any work
-    plan = preflight(cube, args.store, args.scheduler)
-    if plan.state == "resume":
-        print(f"resuming: {plan.chunks_done}/{plan.chunks_total} chunks already done" if plan.chunks_total is not None
-              else "resuming: the store's progress is unreadable (damaged metadata: --verify rebuilds it)", flush=True)
-    t0 = time.time()
-    to_store(cube, args.store, scheduler=args.scheduler, progress=not args.no_progress, verify=args.verify,
-             workers=args.workers, plan=plan)
+    with contextlib.ExitStack() as stack:
+        scheduler = args.scheduler
+        if args.dashboard is not None:  # a cluster of our own (or the given scheduler's client), to show its link
+            from shapecube.store.runner import connect, local_cluster
+
+            scheduler = stack.enter_context(local_cluster(args.workers, dashboard_address=args.dashboard)
+                                            if scheduler == "local" else connect(scheduler))
+            print(f"dashboard: {scheduler.dashboard_link}", flush=True)
+        # the one pre-flight: another run's store, a live writer or an unreachable cluster is refused before any work
+        plan = preflight(cube, args.store, scheduler)
+        if plan.state == "resume":
+            print(f"resuming: {plan.chunks_done}/{plan.chunks_total} chunks already done"
+                  if plan.chunks_total is not None
+                  else "resuming: the store's progress is unreadable (damaged metadata: --verify rebuilds it)",
+                  flush=True)
+        t0 = time.time()
+        to_store(cube, args.store, scheduler=scheduler, progress=not args.no_progress, verify=args.verify,
+                 workers=args.workers, plan=plan)
     st = store_status(args.store)
     print(f"done: {st['chunks_done']}/{st['chunks_total']} chunks, {st['galaxies_done']} galaxies, "
           f"{time.time() - t0:.1f} s this session")
@@ -253,7 +308,7 @@ def cmd_report(args) -> int:
     from shapecube.analysis.headline import bootstrap, edges_of
 
     print(f"bootstrap: {args.bootstrap} resamplings of the galaxies for the errors ...", flush=True)
-    errors = bootstrap(cube, edges=None if cal is None else edges_of(cal), n_resamples=args.bootstrap, seed=args.seed,
+    errors = bootstrap(cube, edges=None if cal is None else edges_of(cal), n_resamples=args.bootstrap, seed=args.bootstrap_seed,
                        residuals=args.residuals)
     path = write_report(cube, out, cal=cal, cal_acc=cal_acc, gr=gr, errors=errors)
     st = store_status(args.path)
@@ -317,7 +372,7 @@ def cmd_compare(args) -> int:
     cubes = [open_cube(p) for p in args.stores]
     print(f"compare: {len(cubes)} stores, {args.bootstrap} bootstrap resamplings each ...", flush=True)
     path = write_compare(cubes, [str(p) for p in args.stores], args.out, precision_grid=args.precision_grid,
-                         n_resamples=args.bootstrap, seed=args.seed, residuals=args.residuals)
+                         n_resamples=args.bootstrap, seed=args.bootstrap_seed, residuals=args.residuals)
     print(f"wrote {path}")
     return 0
 

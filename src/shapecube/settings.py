@@ -40,7 +40,7 @@ from shapecube.schema import decode_setting
 from shapecube.sim.stamps import SimConfig
 from shapecube.sim.survey import Survey
 
-__all__ = ["SECTIONS", "keys", "parse_set", "parse_toml", "load_toml", "resolve", "flatten", "unflatten",
+__all__ = ["SECTIONS", "keys", "UNITS", "key_defaults", "describe_keys", "parse_set", "parse_toml", "load_toml", "resolve", "flatten", "unflatten",
            "to_toml", "diff", "from_attrs", "attrs_diff"]
 
 SECTIONS = ("lsst", "euclid", "sim", "fit")
@@ -66,6 +66,50 @@ def _section_types(section: str) -> dict:
 def keys() -> list[str]:
     """Every dotted setting key, in section order."""
     return [f"{s}.{k}" for s in SECTIONS for k in _section_types(s)]
+
+
+#: units of the settings that have one, by field name (the Survey's from its docstring)
+UNITS = {
+    "pixel_scale": "arcsec/pixel", "stamp_size": "pixels per side", "psf_fwhm": "arcsec",
+    "mirror_diameter": "m", "exposure_time": "s per exposure", "sky_per_exposure": "e-/pixel per exposure",
+    "zeta": "e-/(m^2 s) for an AB m0 source", "m0": "AB mag", "sky_brightness": "AB mag/arcsec^2",
+    "n_exposures": "exposures", "shear_sigma": "per shear component", "nwalkers": "walkers",
+    "nburn": "steps", "nsteps": "steps", "thin": "steps", "lm_max_nfev": "function evaluations",
+}
+
+
+def _type_name(typ) -> str:
+    nullable, base = _allows_none(typ)
+    name = getattr(base, "__name__", str(base))
+    return f"{name} or none" if nullable else name
+
+
+def _set_text(value) -> str:
+    """``value`` as ``--set`` reads it back."""
+    if value is None:
+        return "none"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def key_defaults() -> dict:
+    """{dotted key: default value} of every key (the dataclass defaults), in :func:`keys` order."""
+    flat = flatten(SimConfig(), FitConfig())
+    return {k: flat[k] for k in keys()}
+
+
+def describe_keys() -> str:
+    """The table that ``shapecube run --list-keys`` prints: every key, its type, its default
+    (as ``--set`` reads it) and its unit."""
+    defaults = key_defaults()
+    rows = [("KEY", "TYPE", "DEFAULT", "UNIT")]
+    for key, value in defaults.items():
+        section, _, name = key.partition(".")
+        rows.append((key, _type_name(_section_types(section)[name]), _set_text(value), UNITS.get(name, "")))
+    widths = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r[:3], widths)) + (f"  {r[3]}" if r[3] else "") for r in rows]
+    return "\n".join(line.rstrip() for line in lines) + "\n"
 
 
 def _split(key: str) -> tuple[str, str, type]:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from shapecube.errors import ClusterError, ConfigError
 
-__all__ = ["SCHEDULERS", "validate_scheduler", "connect", "executor", "run_chunks"]
+__all__ = ["SCHEDULERS", "validate_scheduler", "connect", "local_cluster", "executor", "run_chunks"]
 
 #: the named schedulers; anything else must be a scheduler address
 SCHEDULERS = ("local", "threads", "synchronous")
@@ -82,6 +82,30 @@ def _workers_do_not_rerun_the_script():
         main.__dict__.update(saved)
 
 
+#: where the scheduler's HTTP server listens when no dashboard is asked for: distributed starts
+#: it whatever ``dashboard_address`` says (None means its default port, 8787, and a "Port 8787 is
+#: already in use" warning when that is taken); a free port of the loopback interface, no dashboard
+_NO_DASHBOARD = "127.0.0.1:0"
+
+
+@contextlib.contextmanager
+def local_cluster(workers: int | None = None, dashboard_address: str | None = None):
+    """A distributed Client of a temporary LocalCluster: ``workers`` single-threaded worker
+    processes (default: one per core). No dashboard unless ``dashboard_address`` is given
+    (":8787", "localhost:0"...; ``client.dashboard_link`` then says where)."""
+    from distributed import Client, LocalCluster
+
+    n = workers or os.cpu_count() or 1
+    if dashboard_address is None:
+        http = {"dashboard_address": None, "scheduler_kwargs": {"dashboard": False, "dashboard_address": _NO_DASHBOARD}}
+    else:
+        http = {"dashboard_address": dashboard_address}
+    with _workers_do_not_rerun_the_script(), \
+            LocalCluster(n_workers=n, threads_per_worker=1, processes=True, env=WORKER_ENV, **http) as cluster, \
+            Client(cluster) as client:
+        yield client
+
+
 @contextlib.contextmanager
 def executor(scheduler, workers: int | None = None):
     """(executor, slots): a concurrent.futures executor for ``scheduler`` and how many tasks to
@@ -99,11 +123,7 @@ def executor(scheduler, workers: int | None = None):
         with cf.ThreadPoolExecutor(n) as pool:
             yield pool, 2 * n
     elif scheduler == "local":
-        from distributed import Client, LocalCluster
-
-        with _workers_do_not_rerun_the_script(), \
-                LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                             env=WORKER_ENV) as cluster, Client(cluster) as client:
+        with local_cluster(n) as client:
             yield client.get_executor(pure=False), 2 * n
     else:
         from distributed import Client
