@@ -11,7 +11,9 @@ N=${1:-32768}
 STORE=${2:-store/paper-$N.zarr}
 OUT=${3:-docs/results}
 GR=${GR:-"32 8"}   # Gelman-Rubin: galaxies, repeats (paper: 1024 32)
-SAMPLER=${SAMPLER:-stretch}   # as docs/results was made; emcee (the paper's sampler) now costs the same (benchmarks/RESULTS.md)
+# docs/results was made with the stretch sampler (docs/results/report.md's fit_config: "sampler": "stretch"),
+# not the package's default emcee (the paper's sampler, which now costs the same: benchmarks/RESULTS.md)
+SAMPLER=${SAMPLER:-stretch}
 shapecube run --preset paper --galaxies "$N" --chunk 64 --seed 1 --sampler "$SAMPLER" --store "$STORE"
 # shellcheck disable=SC2086
 shapecube report "$STORE" --out "$OUT" --gelman-rubin $GR

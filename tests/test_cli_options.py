@@ -242,3 +242,22 @@ def test_local_cluster_serves_the_dashboard_only_when_asked():
         assert link.startswith("http://127.0.0.1:") and link.endswith("/status"), link
         with urllib.request.urlopen(link, timeout=30) as page:
             assert page.status == 200
+
+
+# --- the reproduction's sampler, as recorded ----------------------------------------------------------
+
+def test_docs_name_the_sampler_the_reproduction_recorded():
+    """docs/results/report.md holds the run's recorded fit_config; scripts/reproduce.sh's default,
+    docs/results/README.md and docs/decisions.md say that sampler (they disagreed: "keeps emcee")."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    (sampler,) = re.findall(r'"sampler": "([\w-]+)"', (root / "docs/results/report.md").read_text())
+    assert re.search(rf"^SAMPLER=\$\{{SAMPLER:-{sampler}\}}$", (root / "scripts/reproduce.sh").read_text(), re.M)
+    results = (root / "docs/results/README.md").read_text()
+    assert f"- Sampler: `--sampler {sampler}`" in results
+    assert f"--sampler {sampler} --store STORE" in results
+    decisions = " ".join((root / "docs/decisions.md").read_text().split())
+    said = re.findall(r"the reproduction (?:in docs/results )?(?:keeps|used|uses)[^;.]*?(?:plain )?`?(emcee|stretch-da|"
+                      r"stretch)\b", decisions)
+    assert said and set(said) == {sampler}, said
