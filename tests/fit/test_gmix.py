@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from gmix_reference import model_image_reference  # tests/fit/
 
 from shapecube.fit.gmix.mixture import CHI2_CUT
 from shapecube.fit.gmix.models import (
@@ -11,7 +12,6 @@ from shapecube.fit.gmix.models import (
     EXP_P,
     get_model,
     mixture_T_over_rhalf2,
-    model_image_reference,
     moments_from_e,
     pixel_coords,
     psf_variance,

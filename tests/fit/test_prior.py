@@ -6,12 +6,12 @@ import math
 
 import numpy as np
 import pytest
+from gmix_reference import model_image_reference  # tests/fit/
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from shapecube.fit.config import E_MAX_LM, LM_PENALTY
 from shapecube.fit.gmix.likelihood import logpost_batch
-from shapecube.fit.gmix.models import model_image_reference
 from shapecube.fit.gmix.prior import F_MAX, PACKED, T_MAX, Prior, log_prior_nb
 from shapecube.fit.gmix.stamps import StampSet
 from shapecube.sim.survey import EUCLID, LSST

@@ -1,5 +1,7 @@
 """The opt-in 512-bit vector setting and its fallbacks (no timing)."""
 
+from pathlib import Path
+
 import pytest
 
 from shapecube.simd import numba_cpu_features
@@ -32,7 +34,10 @@ import hashlib
 import numpy as np
 import shapecube  # noqa: F401  (applies SHAPECUBE_SIMD_WIDTH before numba is imported)
 from shapecube.fit.gmix.stamps import StampSet
-from shapecube.fit.gmix.models import model_image_reference, psf_variance
+import sys
+sys.path.insert(0, sys.argv[1])  # tests/fit/: the numpy reference renderer
+from gmix_reference import model_image_reference
+from shapecube.fit.gmix.models import psf_variance
 
 rng = np.random.default_rng(7)
 truth = np.array([0.05, -0.03, 0.25, -0.15, 0.6, 8.0])
@@ -84,7 +89,7 @@ def test_kernels_bit_identical_across_vector_widths(tmp_path):
         env = {k: v for k, v in os.environ.items()
                if k not in ("SHAPECUBE_SIMD_WIDTH", "NUMBA_CPU_NAME", "NUMBA_CPU_FEATURES")}
         env.update(extra, NUMBA_CACHE_DIR=str(tmp_path / name), NUMBA_NUM_THREADS="1")
-        procs[name] = subprocess.Popen([sys.executable, "-c", _FIXED], env=env, stdout=subprocess.PIPE,
+        procs[name] = subprocess.Popen([sys.executable, "-c", _FIXED, str(Path(__file__).parent)], env=env, stdout=subprocess.PIPE,
                                        stderr=subprocess.PIPE, text=True)
     out = {}
     for name, p in procs.items():

@@ -198,23 +198,47 @@ def test_killed_creation_leaves_nothing_or_a_resumable_store(tmp_path, reference
     assert_stores_equal(path, reference)
 
 
+def _wait_for(pred, proc, timeout=120.0):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if pred():
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.02)
+    return False
+
+
 def test_sigkill_at_any_moment_of_a_run(tmp_path, reference):
-    """Real SIGKILLs at several moments of a run's start: each time the store is absent or
-    resumable; the same command finishes it, equal to an uninterrupted run."""
+    """Real SIGKILLs at three moments of a run: before the store exists (it stays absent), as
+    soon as it exists (complete and resumable, nothing done), after a chunk is done (resumable,
+    that chunk kept); the same command then finishes it, equal to an uninterrupted run. Each
+    moment is waited for, not guessed with a delay, so every branch is exercised."""
     path = tmp_path / "run.zarr"
     args = ["run", "--galaxies", str(N), "--chunk", str(CHUNK), "--walkers", "12", "--burn", "10", "--steps", "10",
             "--seed", str(SEED), "--scheduler", "synchronous", "--no-progress", "--store", str(path)]
-    for delay in (1.5, 3.0, 4.5, 6.0):
+
+    def done():
+        try:
+            return store_status(path)["chunks_done"] >= 1
+        except Exception:  # noqa: BLE001 - being created
+            return False
+
+    moments = {"before the store exists": lambda: True, "once the store exists": path.exists, "after a chunk": done}
+    seen = {}
+    for moment, ready in moments.items():
         proc = subprocess.Popen([sys.executable, "-m", "shapecube.cli", *args], stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
-        time.sleep(delay)
+        assert _wait_for(ready, proc), f"the run ended before the moment {moment!r}"
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-        if path.exists():
-            st = store_status(path)  # resumable: a complete store, whatever its progress
-            assert 0 <= st["chunks_done"] <= st["chunks_total"] == N // CHUNK
+        seen[moment] = store_status(path)["chunks_done"] if path.exists() else None
+    assert seen["before the store exists"] is None  # killed during its imports: nothing made
+    assert 0 <= seen["once the store exists"] < N // CHUNK  # complete and resumable
+    assert 1 <= seen["after a chunk"] < N // CHUNK  # the finished chunk kept
     r = _cli(*args)
     assert r.returncode == 0, r.stderr
+    assert "resuming:" in r.stdout
     assert_stores_equal(path, reference)
 
 

@@ -1,4 +1,4 @@
-"""Gaussian-mixture galaxy models, their geometry, and a plain-numpy reference renderer.
+"""Gaussian-mixture galaxy models and their geometry.
 
 Model "exp": the exponential profile as a fixed mixture of 6 concentric, co-elliptical Gaussians,
 Hogg & Lang (2013, PASP 125, 719), Table 1 (exp, M = 6). The published amplitudes and variances
@@ -21,8 +21,6 @@ brightness F * sum_k p_k N(x; c, Sigma_k + s^2 I) (N normalised per arcsec^2).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from shapecube.schema import pixel_centres
@@ -34,7 +32,6 @@ __all__ = [
     "distortion_from_e",
     "get_model",
     "mixture_T_over_rhalf2",
-    "model_image_reference",
     "moments_from_e",
     "pixel_coords",
     "psf_variance",
@@ -110,21 +107,3 @@ def psf_variance(psf_sigma: float, pixel_scale: float, pixel_response: bool = Fa
     return var
 
 
-def model_image_reference(params, shape, pixel_scale, psf_var, model="exp"):
-    """Direct (one exp per pixel per component) numpy evaluation of the model image: the slow,
-    obviously-correct reference for the numba kernels. ``params`` = (c1, c2, e1, e2, T, F)."""
-    c1, c2, e1, e2, T, F = (float(v) for v in params)
-    ny, nx = shape
-    p, f = get_model(model)
-    x = pixel_coords(nx, pixel_scale)[None, :] - c1
-    y = pixel_coords(ny, pixel_scale)[:, None] - c2
-    ixx, ixy, iyy = moments_from_e(e1, e2, T)
-    img = np.zeros((ny, nx))
-    for pk, fk in zip(p, f):
-        sxx = float(ixx) * fk + psf_var
-        syy = float(iyy) * fk + psf_var
-        sxy = float(ixy) * fk
-        det = sxx * syy - sxy * sxy
-        chi2 = (syy * x * x - 2.0 * sxy * x * y + sxx * y * y) / det
-        img += F * pk / (2.0 * math.pi * math.sqrt(det)) * np.exp(-0.5 * chi2)
-    return img

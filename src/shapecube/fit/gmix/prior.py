@@ -47,15 +47,19 @@ F_MAX = 1e7
 PACKED = ("sigma_c", "T_max", "F_max", "e_max")
 
 
+#: the columns of ``Prior.packed()``, the prior as the kernels read it
+P_SIGMA_C, P_T_MAX, P_F_MAX, P_E_MAX = 0, 1, 2, 3
+
+
 @njit(**_JIT)
 def log_prior_nb(c1, c2, e1, e2, T, F, prior):
     """log prior (up to a constant) of one parameter vector; ``prior``: ``Prior.packed()``."""
     if not (
-        T >= 0.0 and T <= prior[1] and F >= 0.0 and F <= prior[2]
-        and e1 * e1 + e2 * e2 < prior[3] * prior[3] and math.isfinite(c1) and math.isfinite(c2)
+        T >= 0.0 and T <= prior[P_T_MAX] and F >= 0.0 and F <= prior[P_F_MAX]
+        and e1 * e1 + e2 * e2 < prior[P_E_MAX] * prior[P_E_MAX] and math.isfinite(c1) and math.isfinite(c2)
     ):
         return -np.inf
-    isc2 = 1.0 / (prior[0] * prior[0])
+    isc2 = 1.0 / (prior[P_SIGMA_C] * prior[P_SIGMA_C])
     return -0.5 * (c1 * c1 + c2 * c2) * isc2
 
 
