@@ -100,8 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("path", type=Path)
     report.add_argument("--out", type=Path, help="output folder (default: PATH without .zarr + '_report')")
     report.add_argument("--precision-grid", nargs=2, type=_positive_int, metavar=("NMAG", "NSIZE"),
-                        help="precision grid size (paper: 30 12; default: the paper's when the cube has >= "
-                        f"{MIN_PER_CELL} galaxies per cell, else coarser)")
+                        help="precision grid size (paper: 30 12; default: the grid policy's, the paper's on a cube that fills it, else coarser)")
     report.add_argument("--gelman-rubin", nargs=2, type=_positive_int, metavar=("GALAXIES", "REPEATS"),
                         help="also refit the first GALAXIES galaxies REPEATS times from different walker starts "
                         "(the run's chain settings) and report Gelman-Rubin R (paper: 1024 x 32)")
@@ -221,14 +220,14 @@ def cmd_status(args) -> int:
 
 def cmd_report(args) -> int:
     from shapecube.analysis.pending import PARTIAL_ATTR, finished_only
-    from shapecube.errors import StoreError
+    from shapecube.errors import ConfigError, StoreError
     from shapecube.report.markdown import write_report
     from shapecube.store.group import open_cube, store_status
     from shapecube.store.verify import verify_store
 
     out = args.out or args.path.with_name(args.path.stem + "_report")
     cube = open_cube(args.path)
-    cube = finished_only(cube, args.partial, "shapecube report")
+    cube = finished_only(cube, args.partial, str(args.path), option="--partial")
     used = ["mag", "size", "e_true", "g_true", "e", "e_err", "s2n", "fit_flags", "T", "F", "status"]
     damage = verify_store(args.path, variables=used)
     if damage:
@@ -237,6 +236,12 @@ def cmd_report(args) -> int:
                          "recomputes them")
     if PARTIAL_ATTR in cube.attrs:
         print(cube.attrs[PARTIAL_ATTR])
+    choice, cal, cal_acc = _grids_for(cube, args.precision_grid, residuals=args.residuals)
+    if args.precision_grid and not choice.available("precision"):
+        raise ConfigError(f"--precision-grid {' '.join(map(str, args.precision_grid))}: {choice.note}; ask for a "
+                          "smaller grid")
+    if choice.note:
+        print(f"note: {choice.note}")
     gr = None
     if args.gelman_rubin:
         from shapecube.analysis.convergence import gelman_rubin
@@ -247,67 +252,41 @@ def cmd_report(args) -> int:
         galaxies, repeats = args.gelman_rubin
         print(f"Gelman-Rubin: {galaxies} galaxies x {repeats} repeats ...", flush=True)
         gr = gelman_rubin(cube, galaxies=galaxies, repeats=repeats, config=config)
-    cal, cal_acc, note = _grids_for(cube, args.precision_grid, residuals=args.residuals)
-    if note:
-        print(note)
-    from shapecube.analysis.headline import bootstrap, edges_of
+    errors = None
+    if cal is not None:
+        from shapecube.analysis.headline import bootstrap, edges_of
 
-    print(f"bootstrap: {args.bootstrap} resamplings of the galaxies for the errors ...", flush=True)
-    errors = bootstrap(cube, edges=None if cal is None else edges_of(cal), n_resamples=args.bootstrap, seed=args.seed,
-                       residuals=args.residuals)
-    path = write_report(cube, out, cal=cal, cal_acc=cal_acc, gr=gr, errors=errors)
+        print(f"bootstrap: {args.bootstrap} resamplings of the galaxies for the errors ...", flush=True)
+        errors = bootstrap(cube, edges=edges_of(cal), n_resamples=args.bootstrap, seed=args.seed,
+                           residuals=args.residuals)
+    path = write_report(cube, out, cal=cal, cal_acc=cal_acc, gr=gr, errors=errors, grids=choice)
     st = store_status(args.path)
     secs = st["compute_seconds"]
     with open(path, "a") as fh:
         fh.write("\n## Cost\n\n")
         fh.write(f"{st['galaxies_done']:,} of {st['galaxies_total']:,} galaxies done; compute {secs / 3600:.2f} "
                  f"core-hours ({secs / max(st['galaxies_done'], 1):.3f} core-seconds per galaxy: simulation, three "
-                 "fits, catalogue combination and writing)")
-        if note:
-            fh.write(f"\n\n{note}")
-        fh.write("\n")
+                 "fits, catalogue combination and writing)\n")
     print(f"wrote {path}")
     return 0
 
 
-#: galaxies per cell below which the report coarsens the grids (20 shear bins x ~10 galaxies);
-#: the value of shapecube.analysis.MIN_PER_CELL, repeated so that --help imports nothing
-MIN_PER_CELL = 200
-
-
 def _grids_for(cube, precision_grid=None, residuals="observed"):
-    """The paper's grids when the cube is big enough; otherwise coarser grids (with a note) so
-    that a quick run still gets a report: precision n_mag x n_size with >= MIN_PER_CELL
-    galaxies per cell, accuracy 2 x 2 (edges 20, 24, 25.2 and 0.05", 0.4", 3"). residuals: the
+    """``(choice, cal, cal_acc)``: the grid policy's choice for the cube
+    (``shapecube.analysis.grids.grid_policy``) and the precision and accuracy (robust weights)
+    calibrations on its grids; None for a calibration the cube is too small for. residuals: the
     unit of delta_e (``shapecube.analysis.calibration``), applied to both grids."""
-
     from shapecube.analysis.calibration import calibrate, with_delta_e
-    from shapecube.analysis.grids import COARSE_ACCURACY_EDGES, grid_edges
+    from shapecube.analysis.grids import grid_policy
 
-    n = cube.sizes["galaxy"]
-    if precision_grid is None and n >= 360 * MIN_PER_CELL and residuals == "observed":
-        return None, None, ""
-    from shapecube.analysis.grids import grid_shape
-
-    n_mag, n_size = grid_shape(n, precision_grid)
-    truth = cube[["mag", "size"]].compute()
-    cal = calibrate(cube, edges=grid_edges("precision", truth.mag.values, truth["size"].values, n_mag, n_size),
-                    residuals=residuals)
-    cal_acc = None
-    small_acc = n < 24 * MIN_PER_CELL
-    if small_acc or residuals != "observed":
-        cal_acc = calibrate(with_delta_e(cube, cal), grid="accuracy", weights="robust", residuals=residuals,
-                            edges=COARSE_ACCURACY_EDGES if small_acc else None)
-    notes = []
-    if precision_grid is not None:
-        notes.append(f"precision grid {n_mag} x {n_size} as asked ({n / (n_mag * n_size):.0f} galaxies per cell)")
-    elif n < 360 * MIN_PER_CELL:
-        notes.append(f"{n} galaxies are too few for the paper's 30 x 12 precision grid; using {n_mag} x {n_size}")
-    if small_acc:
-        notes.append("a 2 x 2 accuracy grid (too few galaxies for the paper's 4 x 6)")
-    if residuals != "observed":
-        notes.append(f"delta_e with residuals={residuals!r} (see shapecube.analysis.calibration)")
-    return cal, cal_acc, ("note: " + " and ".join(notes)) if notes else ""
+    choice = grid_policy(cube, precision_grid=precision_grid, residuals=residuals)
+    cal = cal_acc = None
+    if choice.available("precision"):
+        cal = calibrate(cube, grids=choice, residuals=residuals)
+        if choice.available("accuracy"):
+            cal_acc = calibrate(with_delta_e(cube, cal), grid="accuracy", weights="robust", grids=choice,
+                                residuals=residuals)
+    return choice, cal, cal_acc
 
 
 def cmd_compare(args) -> int:

@@ -99,8 +99,9 @@ def test_calibrated_residuals_option(injected):
 
 def test_robust_weights_roundtrip():
     ds = synthetic_cube(60_000, seed=5, noise=NOISE, e_err_scale=0.3)
-    prec = cal_mod.calibrate(ds)
-    assert dict(prec.sizes) == {"mag_bin": 30, "size_bin": 12, "method": 4}
+    with pytest.warns(UserWarning, match="precision grid 27 x 11"):  # 27 x 11 x 200 <= 60,000: the grid policy's
+        prec = cal_mod.calibrate(ds)
+    assert dict(prec.sizes) == {"mag_bin": 27, "size_bin": 11, "method": 4}
     with pytest.raises(CubeError, match="'delta_e'"):
         cal_mod.calibrate(ds, grid="accuracy", weights="robust")
     ds2 = cal_mod.with_delta_e(ds, prec)
@@ -238,8 +239,8 @@ def test_bad_input():
         cal_mod.calibrate(ds.drop_vars("e_err"))
     small = ds.isel(galaxy=slice(0, 5000))
     with pytest.raises(CubeError, match="7200"):  # the paper's grid asked for explicitly
-        cal_mod.calibrate(small, edges=cal_mod.grid_edges("precision", small.mag.values, small["size"].values))
-    with pytest.raises(CubeError, match="need at least 20 .* edges="):
+        cal_mod.calibrate(small, edges=grids.grid_edges("precision", small.mag.values, small["size"].values))
+    with pytest.raises(CubeError, match="needs at least 20.*edges="):
         cal_mod.calibrate(ds.isel(galaxy=slice(0, 10)))
     with pytest.raises(ConfigError, match="grid"):
         cal_mod.calibrate(ds, grid="coarse")
@@ -259,27 +260,88 @@ def test_methods_subset_and_edges():
     np.testing.assert_allclose(cal.m.sel({"method": "lsst"}), full.m.sel({"method": "lsst"}))
 
 
-def test_accessor_equals_function():
-    ds = synthetic_cube(20_000, seed=8)
-    xr.testing.assert_identical(ds.shapecube.calibrate(), cal_mod.calibrate(ds))
-    acc = ds.shapecube.calibrate(grid="accuracy", seed=3)
-    xr.testing.assert_identical(acc, cal_mod.calibrate(ds, grid="accuracy", seed=3))
-    xr.testing.assert_identical(ds.shapecube.with_delta_e(acc), cal_mod.with_delta_e(ds, acc))
+def test_accessor_against_the_reference_estimator():
+    """ds.shapecube.calibrate / with_delta_e against an independent reference: the frozen
+    estimator of tests/analysis/calibrate_reference.py (given the bootstrap's sigma_g, the one
+    input it cannot share: its resampling differs) and a plain numpy lookup of each galaxy's cell."""
+    import calibrate_reference as ref  # tests/ is on sys.path (rootdir conftest)
+
+    ds = synthetic_cube(6000, seed=8, flag_fraction=0.05)
+    me, se = np.array([20.0, 23.5, 25.2]), np.array([0.05, 0.4, 3.0])
+    cal = ds.shapecube.calibrate(edges=(me, se), seed=3)
+    cell = grids.cell_index(ds.mag.values, ds["size"].values, me, se)
+    e, err, g, et = ds.e.values, ds.e_err.values, ds.g_true.values, ds.e_true.values
+    good = np.isfinite(e).all(-1) & np.isfinite(err) & (ds.fit_flags.values == 0) & (cell >= 0)[:, None]
+    sb = core.shear_bins(cell, g, 4, 20)
+    label = np.where(sb >= 0, cell[:, None] * 20 + sb, -1)
+    sums = core.bin_sums(label, core.entry_terms(g, et, e, err, good, None), 80).reshape(4, 20, e.shape[1], -1)
+    boot = core.bootstrap_sums(label, core.bootstrap_columns(e, et, err, good, None), 80, 50, 3)
+    sigma_g = core.bootstrap_sigma(boot.reshape(50, 4, 20, -1), core.shear_bin_means(sums)[3])
+    want = ref.calibrate_arrays(cell, g, et, e, err, good, 4, seed=3, sigma_g=sigma_g)
+    for key in ("m", "m_err", "c", "c_err", "delta_e", "delta_e_direct", "n_galaxies"):
+        got = cal[key].transpose("mag_bin", "size_bin", "method").values.reshape(4, -1)
+        assert np.isfinite(got).all(), key
+        np.testing.assert_allclose(got, want[key], rtol=1e-12, atol=1e-14, err_msg=key)
+    # each galaxy's delta_e is its cell's; NaN outside the grid
+    de = ds.shapecube.with_delta_e(cal)["delta_e"].transpose("galaxy", "method").values
+    lookup = np.where((cell >= 0)[:, None], want["delta_e"][np.maximum(cell, 0)], np.nan)
+    np.testing.assert_allclose(de, lookup, rtol=1e-12, atol=1e-14)
+    assert (cell < 0).any() and np.isnan(de[cell < 0]).all()
 
 
-def test_small_cube_gets_a_grid_it_can_fill_and_says_so():
-    """calibrate() on a cube too small for the named grid picks a coarser one, as the CLI does
-    (cal_mod.grid_shape), and says so in attrs and a warning."""
+def test_small_cube_gets_the_grid_policys_grid_and_says_so():
+    """calibrate() on a cube too small for the paper's grids takes the grid policy's
+    (grids.grid_policy, as `shapecube report` does), says so in attrs and a warning pointing at
+    the caller; >= 200 galaxies per cell (grids.MIN_PER_CELL) decide the shape."""
     ds = synthetic_cube(5000, seed=1)
-    with pytest.warns(UserWarning, match="5000 galaxies are too few for the precision grid's 30 x 12 cells"):
-        cal = cal_mod.calibrate(ds)
-    assert (cal.sizes["mag_bin"], cal.sizes["size_bin"]) == cal_mod.grid_shape(5000) == (7, 3)
-    assert cal.attrs["grid"] == "coarse" and "using 7 x 3" in cal.attrs["grid_note"]
-    with pytest.warns(UserWarning, match="accuracy grid's 4 x 6"):
-        acc = cal_mod.calibrate(ds.isel(galaxy=slice(0, 400)), grid="accuracy")
-    assert (acc.sizes["mag_bin"], acc.sizes["size_bin"]) == (2, 2)
-    big = cal_mod.calibrate(synthetic_cube(8000, seed=2))  # enough for 30 x 12: unchanged
-    assert (big.sizes["mag_bin"], big.sizes["size_bin"]) == (30, 12) and big.attrs["grid"] == "precision"
+    with pytest.warns(UserWarning, match="coarse grids for 5,000 galaxies: precision grid 7 x 3") as rec:
+        cal = ds.shapecube.calibrate()
+    assert all(w.filename == __file__ for w in rec), [w.filename for w in rec]  # the caller, not accessor.py
+    assert (cal.sizes["mag_bin"], cal.sizes["size_bin"]) == (7, 3)  # 7 x 3 x 200 <= 5000 < 8 x 3 x 200
+    assert cal.attrs["grid"] == "coarse" and cal.attrs["grid_shape"] == "7 x 3"
+    assert "72,000" in cal.attrs["grid_note"]
+    # 8,000 galaxies: 10 x 4 (40 cells x 200), as the report chooses, not the paper's 30 x 12
+    with pytest.warns(UserWarning, match="precision grid 10 x 4"):
+        mid = cal_mod.calibrate(synthetic_cube(8000, seed=2))
+    assert (mid.sizes["mag_bin"], mid.sizes["size_bin"]) == (10, 4)
+    # accuracy: 4 x 6 from 24 x 200 galaxies inside its range, 2 x 2 from 800, one cell below
+    inside = lambda c: int((grids.cell_index(c.mag.values, c["size"].values, grids.ACCURACY_MAG_EDGES,  # noqa: E731
+                                             grids.ACCURACY_SIZE_EDGES) >= 0).sum())
+    small = ds.isel(galaxy=slice(0, 400))
+    assert 20 <= inside(small) < 800
+    with pytest.warns(UserWarning, match="accuracy grid 1 x 1"):
+        acc = cal_mod.calibrate(small, grid="accuracy")
+    assert (acc.sizes["mag_bin"], acc.sizes["size_bin"]) == (1, 1)
+    assert inside(ds) >= 800
+    acc = cal_mod.calibrate(ds, grid="accuracy")
+    assert (acc.sizes["mag_bin"], acc.sizes["size_bin"]) == ((4, 6) if inside(ds) >= 4800 else (2, 2))
+
+
+def test_grid_policy_rule_and_its_limits():
+    """The rule by hand: the largest ~30:12 precision grid with >= 200 galaxies per cell; one
+    cell down to 20 galaxies (20 shear bins); below that the product is left out, and the note
+    says how many galaxies it needs."""
+    rng = np.random.default_rng(0)
+
+    def truth(n):
+        return rng.uniform(20.5, 25.0, n), 10 ** rng.uniform(np.log10(0.1), np.log10(2.0), n)
+
+    assert grids.grid_policy(*truth(72_000)).labels == {"precision": "precision", "accuracy": "accuracy"}
+    assert grids.grid_policy(*truth(72_000)).note == ""
+    for n, shape in ((71_999, (29, 12)), (8000, (10, 4)), (400, (2, 1)), (199, (1, 1)), (20, (1, 1))):
+        choice = grids.grid_policy(*truth(n))
+        assert choice.shape("precision") == shape, n
+        n_mag, n_size = shape
+        assert n >= 200 * n_mag * n_size or shape == (1, 1), n  # every cell can hold 200
+    tiny = grids.grid_policy(*truth(19))
+    assert not tiny.available("precision") and not tiny.available("accuracy")
+    assert tiny.needs == {"precision": 20, "accuracy": 20}
+    assert "needs at least 20 galaxies" in tiny.note and "\n" not in tiny.note
+    with pytest.raises(CubeError, match="too few for any precision grid"):
+        tiny.edges_of("precision")
+    asked = grids.grid_policy(*truth(30), precision_grid=(1, 1))
+    assert asked.shape("precision") == (1, 1) and asked.labels["precision"] == "asked"
+    assert not grids.grid_policy(*truth(30), precision_grid=(2, 1)).available("precision")  # 40 needed
 
 
 def test_bootstrap_weight_of_a_counted_entry_is_poisson_of_its_count():

@@ -39,10 +39,12 @@ def test_statistic_formula_by_hand():
 
 
 def test_driver_tiny():
-    fit = pytest.importorskip("shapecube.fit", reason="shapecube.fit (the fitting engine) is not importable yet")
-    simulate = pytest.importorskip("shapecube.sim.stamps", reason="shapecube.sim.stamps is not importable yet")
-    cube = simulate.simulate(n_galaxies=3, seed=1, chunk=3)
-    config = fit.FitConfig(nwalkers=12, nburn=20, nsteps=20, thin=2)
+    # hard dependencies: a failed import fails the test (no importorskip)
+    from shapecube.fit.config import FitConfig
+    from shapecube.sim.stamps import simulate
+
+    cube = simulate(n_galaxies=3, seed=1, chunk=3)
+    config = FitConfig(nwalkers=12, nburn=20, nsteps=20, thin=2)
     gr = validate.gelman_rubin(cube, galaxies=3, repeats=3, config=config)
     assert gr.R.dims == ("galaxy", "method") and gr.R.shape == (3, 3)
     assert list(gr.method.values) == ["lsst", "euclid", "jointpix"]

@@ -117,8 +117,8 @@ def test_residuals_reading_reaches_the_numbers():
     cal = analysis.headline_values(ds, edges, residuals="calibrated")
     q = "N_eff gain jointpix vs lsst, 24.5-25.2"
     assert np.isfinite(cal[q][1]) and cal[q][1] != obs[q][1]
-    precision, accuracy, note = _grids_for(ds, (2, 2), residuals="calibrated")
+    choice, precision, accuracy = _grids_for(ds, (2, 2), residuals="calibrated")
     assert precision.attrs["residuals"] == accuracy.attrs["residuals"] == "calibrated"
-    assert "residuals='calibrated'" in note
+    assert "residuals='calibrated'" in choice.note
     boot = analysis.bootstrap(ds, edges=edges, n_resamples=2, residuals="calibrated")
     assert boot.loc[q, "value"] == cal[q][1] and "'calibrated'" in report.error_note(boot)

@@ -2,6 +2,7 @@
 
 import math
 
+import galsim  # a hard dependency: a failed import fails the suite
 import numpy as np
 import pytest
 
@@ -18,8 +19,6 @@ from shapecube.fit.gmix.models import (
 )
 from shapecube.fit.gmix.stamps import StampSet, model_image
 from shapecube.sim.survey import EUCLID, LSST
-
-galsim = pytest.importorskip("galsim")
 
 TIGHT = galsim.GSParams(kvalue_accuracy=1e-12, folding_threshold=1e-7, maxk_threshold=1e-12,
                         xvalue_accuracy=1e-12, maximum_fft_size=16384)

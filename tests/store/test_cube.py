@@ -226,7 +226,7 @@ def test_report_command(tmp_path):
     out = tmp_path / "rep"
     r = _cli("report", str(store), "--out", str(out), "--bootstrap", "5")
     assert r.returncode == 0, r.stderr
-    assert "too few for the paper's 30 x 12" in r.stdout
+    assert "coarse grids for 3,000 galaxies: precision grid 6 x 2" in r.stdout, r.stdout
     text = (out / "report.md").read_text()
     assert "mean shrinkage delta_e^lsst / delta_e^jointpix" in text and "core-hours" in text
     assert "| quantity | ours | error | paper | note |" in text and "5 bootstrap resamplings" in text
@@ -235,15 +235,17 @@ def test_report_command(tmp_path):
 
 def test_report_gelman_rubin_option_refits_with_the_stores_chain_settings(tmp_path, reference_store):
     """`shapecube report --gelman-rubin G R` reads the run's chain settings from the store and
-    refits (it once failed on a misnamed argument before any refit)."""
+    refits (it once failed on a misnamed argument before any refit); on the 24-galaxy store a
+    1 x 1 precision grid (24 >= its 20 shear bins) lets the whole report run, so the R rows must
+    be in report.md."""
     r = _cli("report", str(reference_store), "--out", str(tmp_path / "rep"), "--gelman-rubin", "2", "2",
-             "--bootstrap", "2")
+             "--bootstrap", "2", "--precision-grid", "1", "1")
+    assert r.returncode == 0, r.stderr
     assert "Gelman-Rubin: 2 galaxies x 2 repeats" in r.stdout, r.stderr
     assert "Traceback" not in r.stderr and "AttributeError" not in r.stderr, r.stderr
-    if r.returncode == 0:  # 24 galaxies may be too few for any calibration grid: then a clear refusal
-        assert "Gelman-Rubin R" in (tmp_path / "rep" / "report.md").read_text()
-    else:
-        assert r.returncode == 2 and "too few" in r.stderr, r.stderr
+    text = (tmp_path / "rep" / "report.md").read_text()
+    assert "precision grid 1 x 1 (as asked)" in text
+    assert "Gelman-Rubin R jointpix" in text, text
 
 
 def test_local_scheduler_from_a_script_without_main_guard(tmp_path):

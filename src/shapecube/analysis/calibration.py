@@ -90,13 +90,26 @@ from shapecube.analysis.calibration_kernels import (
     estimate,
     shear_bins,
 )
-from shapecube.analysis.grids import COARSE_ACCURACY_EDGES, GRIDS, bin_grouper, cell_index, grid_edges, grid_shape
+from shapecube.analysis.grids import GRIDS, bin_grouper, cell_index, grid_policy, min_galaxies
 from shapecube.analysis.pending import PARTIAL_ATTR, finished_only
 from shapecube.analysis.replicates import bootstrap_group_sums
 from shapecube.errors import ConfigError, CubeError
 from shapecube.schema import SIGMA_SN, require
 
 __all__ = ["binned_sums", "calibrate", "with_delta_e"]
+
+def _caller_stacklevel() -> int:
+    """The ``stacklevel`` of ``warnings.warn`` that names the first frame outside the shapecube
+    package (the user's call, not ``accessor.py``)."""
+    import os
+    import sys
+
+    package = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    frame, level = sys._getframe(1), 1
+    while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(package + os.sep):
+        frame, level = frame.f_back, level + 1
+    return level
+
 
 # ------------------------------------------------------------------------------------------
 # xarray layer
@@ -258,6 +271,7 @@ def calibrate(
     residuals: str = "observed",
     partial: bool = False,
     counts=None,
+    grids=None,
 ) -> xr.Dataset:
     """Shear calibration of a cube: m, c and the robust error delta_e per cell and method.
 
@@ -267,7 +281,10 @@ def calibrate(
     chunk in one pass (:func:`binned_sums`); stamps never are.
     grid: ``"precision"`` (30 x 12) or ``"accuracy"`` (4 x 6). weights: ``"fitter"`` (Delta_e =
     ``e_err``) or ``"robust"`` (Delta_e = ``delta_e``, see :func:`with_delta_e`).
-    edges: optional ``(mag_edges, size_edges)`` (mag, arcsec) replacing the grid's edges.
+    edges: optional ``(mag_edges, size_edges)`` (mag, arcsec) replacing the grid's edges; without
+    them the grid is the grid policy's (``shapecube.analysis.grids.grid_policy``: the paper's on a
+    cube that fills it, else coarser, with a warning and ``attrs["grid_note"]``, as `shapecube
+    report` chooses it). grids: a ``GridChoice`` of that policy computed already (no warning).
     residuals: ``"observed"`` (default: delta_e = std(eta)) or ``"calibrated"`` (std(eta)/|1+m|).
     partial: a cube from an unfinished store (pending galaxies) is refused unless True; then the
     finished galaxies only are used and ``attrs["partial"]`` says so.
@@ -302,37 +319,34 @@ def calibrate(
 
     mag = truth["mag"].values.astype(float)
     size = truth["size"].values.astype(float)
-    grid_note = ""
-    if edges is None:
-        n_mag, n_size = (30, 12) if grid == "precision" else (4, 6)
-        mag_edges, size_edges = grid_edges(grid, mag, size, n_mag, n_size)
-        cell = cell_index(mag, size, mag_edges, size_edges)
-        n_in = int((cell >= 0).sum())
-        if n_in < n_mag * n_size * int(n_shear_bins):  # a grid this cube can fill, as `shapecube report` picks
-            if grid == "precision":
-                mag_edges, size_edges = grid_edges("precision", mag, size, *grid_shape(n_in))
-            else:
-                mag_edges, size_edges = COARSE_ACCURACY_EDGES
-            grid_note = (f"{n_in} galaxies are too few for the {grid} grid's {n_mag} x {n_size} cells; using "
-                         f"{len(mag_edges) - 1} x {len(size_edges) - 1} (pass edges= to choose another)")
-            warnings.warn(grid_note, stacklevel=2)
-            cell = cell_index(mag, size, mag_edges, size_edges)
+    if edges is None:  # the grid policy's (shapecube.analysis.grids.grid_policy), as `shapecube report` has it
+        choice = grids if grids is not None else grid_policy(mag, size, n_shear_bins=int(n_shear_bins),
+                                                            residuals=residuals)
+        try:
+            mag_edges, size_edges = choice.edges_of(grid)
+        except CubeError as err:
+            raise CubeError(f"calibrate(): {err}; pass edges=(mag_edges, size_edges) to choose a grid, or simulate "
+                            "more galaxies") from None
+        grid_attrs = choice.attrs(grid)
+        if grids is None and (choice.coarsened(grid) or grid in choice.sparse):
+            warnings.warn(f"calibrate(): {choice.note}", stacklevel=_caller_stacklevel())
     else:
         mag_edges, size_edges = (np.asarray(a, dtype=float) for a in edges)
         if mag_edges.ndim != 1 or size_edges.ndim != 1 or len(mag_edges) < 2 or len(size_edges) < 2 \
                 or np.any(np.diff(mag_edges) <= 0) or np.any(np.diff(size_edges) <= 0):
             raise ConfigError("edges must be two increasing 1-D arrays (mag_edges, size_edges)")
-        cell = cell_index(mag, size, mag_edges, size_edges)
+        grid_attrs = {"grid": "custom", "grid_shape": f"{len(mag_edges) - 1} x {len(size_edges) - 1}"}
+    cell = cell_index(mag, size, mag_edges, size_edges)
     n_mag, n_size = len(mag_edges) - 1, len(size_edges) - 1
     n_cells = n_mag * n_size
     n_inside = int((cell >= 0).sum())
-    minimum = n_cells * int(n_shear_bins)
+    minimum = min_galaxies(n_cells, n_shear_bins)
     if n_inside < minimum:
         raise CubeError(
             f"too few galaxies for the {grid} grid: {n_inside} inside it, need at least "
             f"{minimum} ({n_cells} cells x {n_shear_bins} shear bins); pass a coarser grid with "
-            f"edges=shapecube.analysis.calibration.grid_edges({grid!r}, mag, size, n_mag, n_size) (`shapecube report` "
-            "picks one with >= 200 galaxies per cell), or simulate more galaxies"
+            f"edges=shapecube.analysis.grids.grid_edges({grid!r}, mag, size, n_mag, n_size) (or leave edges out: "
+            "the grid policy picks one the cube can fill), or simulate more galaxies"
         )
     g_true = truth["g_true"].transpose("galaxy", "component").values.astype(float)
     sb = shear_bins(cell, g_true, n_cells, int(n_shear_bins))
@@ -355,8 +369,7 @@ def calibrate(
         data_vars,
         coords=_bin_coords(mag_edges, size_edges, methods),
         attrs={
-            "grid": ("coarse" if grid_note else grid) if edges is None else "custom",
-            **({"grid_note": grid_note} if grid_note else {}),
+            **grid_attrs,
             "grid_base": grid,
             "weights": weights,
             "sigma_sn": float(sigma_sn),
@@ -396,7 +409,7 @@ def with_delta_e(ds: xr.Dataset, cal: xr.Dataset) -> xr.Dataset:
         raise CubeError("the calibration result lacks 'delta_e'")
     mag_edges, size_edges = _edges_of(cal, "mag_bin"), _edges_of(cal, "size_bin")
     methods = [str(v) for v in ds["method"].values] if "method" in ds.dims else list(cal.method.values)
-    de = cal["delta_e"].reindex(method=methods).transpose("mag_bin", "size_bin", "method")
+    de = cal["delta_e"].reindex(indexers={"method": methods}).transpose("mag_bin", "size_bin", "method")
     table = de.values.reshape(-1, len(methods))
     delta_e = xr.apply_ufunc(
         _lookup,

@@ -41,7 +41,7 @@ import xarray as xr
 
 from shapecube.analysis import neff as _neff
 from shapecube.analysis.calibration import _edges_of, calibrate, with_delta_e
-from shapecube.analysis.grids import grid_edges, grid_shape
+from shapecube.analysis.grids import grid_policy
 from shapecube.errors import ConfigError, CubeError
 
 __all__ = ["PAPER", "bootstrap", "edges_of", "headline_rows", "headline_values", "precision_edges", "products"]
@@ -159,10 +159,9 @@ _NEEDED = ("mag", "size", "g_true", "e_true", "e", "e_err", "s2n", "fit_flags")
 
 
 def precision_edges(ds: xr.Dataset, precision_grid=None):
-    """(mag_edges, size_edges) of the precision grid of :func:`grid_shape` for this cube."""
-    truth = ds[["mag", "size"]].compute()
-    n_mag, n_size = grid_shape(ds.sizes["galaxy"], precision_grid)
-    return grid_edges("precision", truth["mag"].values, truth["size"].values, n_mag, n_size)
+    """(mag_edges, size_edges) of this cube's precision grid, as the grid policy chooses it
+    (``shapecube.analysis.grids.grid_policy``); CubeError if the cube is too small for any."""
+    return grid_policy(ds, precision_grid=precision_grid).edges_of("precision")
 
 
 def edges_of(cal: xr.Dataset):

@@ -105,7 +105,7 @@ def neff(
         mag_bin_lo=("mag_bin", edges[:-1], {"units": "mag", "long_name": "true magnitude bin lower edge"}),
         mag_bin_hi=("mag_bin", edges[1:], {"units": "mag", "long_name": "true magnitude bin upper edge"}),
     )
-    out["ntot"] = out["ntot"].isel(method=0, drop=True) if "method" in out["ntot"].dims else out["ntot"]
+    out["ntot"] = out["ntot"].isel({"method": 0}, drop=True) if "method" in out["ntot"].dims else out["ntot"]
     out["ntot"] = out["ntot"].broadcast_like(out["neff"])
     out["neff_fraction"] = out["neff"] / out["ntot"].where(out["ntot"] > 0)
     out = out.transpose("mag_bin", "method")

@@ -28,10 +28,13 @@ def pending_count(ds: xr.Dataset) -> tuple[int, int]:
     return int((~done).sum()), n
 
 
-def finished_only(ds: xr.Dataset, partial: bool = False, what: str = "this analysis") -> xr.Dataset:
+def finished_only(ds: xr.Dataset, partial: bool = False, what: str = "this analysis",
+                  option: str = "partial=True") -> xr.Dataset:
     """The cube itself if every galaxy is finished; else a StoreError-free refusal (CubeError)
     naming how many are pending, or with ``partial=True`` the finished galaxies only, marked in
-    ``attrs["partial"]``."""
+    ``attrs["partial"]``. what: the refusal's subject (``"calibrate()"``, a store's path);
+    option: how the caller asks for a partial result (``"partial=True"``, or ``"--partial"`` on
+    the command line)."""
     if PARTIAL_ATTR in ds.attrs or "status" not in ds.variables:
         return ds
     pending, n = pending_count(ds)
@@ -40,7 +43,7 @@ def finished_only(ds: xr.Dataset, partial: bool = False, what: str = "this analy
     if not partial:
         raise CubeError(f"{what}: {pending:,} of {n:,} galaxies are still pending (the run is unfinished); finish it "
                         "(run `shapecube run` again with the same arguments), or ask for a partial result on the "
-                        f"{n - pending:,} finished galaxies (partial=True; `shapecube report --partial`)")
+                        f"{n - pending:,} finished galaxies ({option})")
     done = np.flatnonzero(np.asarray(ds["status"].values).astype(bool))
     out = ds.isel(galaxy=done)
     out.attrs = dict(ds.attrs)

@@ -144,6 +144,8 @@ def _fig5(cal_acc, figsize=None, **_):
                         color=color, marker=marker, ms=4, lw=1, capsize=2, label=METHOD_LABELS.get(d, d))
         ax.axhline(0.0, color="k", lw=0.7)
         ax.set_xscale("log")
+        # the grid's size range: a log axis needs limits where every m is NaN (every fit flagged)
+        ax.set_xlim(float(cal_acc["size_bin_lo"].min()), float(cal_acc["size_bin_hi"].max()))
         # ticks at the bin midpoints only: log axes' automatic minor labels collide when the
         # grid has few size bins
         ax.set_xticks(x)
@@ -168,7 +170,7 @@ def _fig6(ne, figsize=(6, 6), **_):
     top.set_ylabel(r"$N_{\rm eff} / N_{\rm tot}$")
     top.set_xlabel("true magnitude (AB mag)")
     top.legend(fontsize=8)
-    ntot = ne["ntot"].isel(method=0).values
+    ntot = ne["ntot"].isel({"method": 0}).values
     width = (ne["mag_bin_hi"] - ne["mag_bin_lo"]).values
     bottom.bar(ne["mag_bin_lo"].values, ntot, width=width, align="edge", color="0.5")
     bottom.set_ylabel(r"$N_{\rm tot}$ per bin")
@@ -225,7 +227,7 @@ def compare_fig6(nes, labels, figsize=(7, 6.5)):
             if d not in methods:
                 methods.append(d)
         edges = np.append(ne["mag_bin_lo"].values, ne["mag_bin_hi"].values[-1])
-        ntot = ne["ntot"].isel(method=0).values
+        ntot = ne["ntot"].isel({"method": 0}).values
         bottom.stairs(ntot, edges, color="0.3", ls=ls, label=label)
     handles = [Line2D([], [], color=_STYLE.get(d, ("k", "o"))[0], marker=_STYLE.get(d, ("k", "o"))[1],
                       label=METHOD_LABELS.get(d, d)) for d in methods]

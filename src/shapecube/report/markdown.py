@@ -14,27 +14,29 @@ import xarray as xr
 
 from shapecube import settings as config
 from shapecube.analysis.calibration import calibrate, with_delta_e
-from shapecube.analysis.grids import grid_edges, grid_shape
+from shapecube.analysis.grids import grid_policy
 from shapecube.analysis.headline import PAPER, _in_memory, bootstrap, headline_rows, products
 from shapecube.analysis.neff import neff
-from shapecube.errors import ConfigError
+from shapecube.errors import ConfigError, CubeError
 from shapecube.report import figures as plots
 from shapecube.schema import decoded_attrs
 
-__all__ = ["compare_table", "error_note", "store_labels", "summary_table", "table_markdown", "write_compare",
-           "write_report"]
+__all__ = ["compare_table", "error_note", "fit_table", "store_labels", "summary_table", "table_markdown",
+           "write_compare", "write_report"]
 
 
-def summary_table(ds=None, cal=None, cal_acc=None, ne=None, gr=None, errors=None) -> pd.DataFrame:
+def summary_table(ds=None, cal=None, cal_acc=None, ne=None, gr=None, errors=None,
+                  need=("cal", "cal_acc", "ne")) -> pd.DataFrame:
     """Tidy table of the headline numbers: columns quantity, ours, paper, note (and ``error``
     after ``ours`` when ``errors`` is given).
 
     ds: the cube (used for N_eff windows and to compute missing products); cal: precision
     calibration; cal_acc: accuracy calibration; ne: N_eff; gr: a Gelman-Rubin result
     (``shapecube.analysis.convergence.gelman_rubin``); errors: {quantity: statistical error}, e.g. from
-    ``shapecube.analysis.headline.bootstrap``. Rows whose inputs are missing are left out.
+    ``shapecube.analysis.headline.bootstrap``. need: the missing products to compute
+    (``products``); rows whose inputs are missing are left out.
     """
-    ds, cal, cal_acc, ne = products(ds, cal, cal_acc, ne)
+    ds, cal, cal_acc, ne = products(ds, cal, cal_acc, ne, need=need)
     rows = []
 
     def add(key, quantity, ours, note=""):
@@ -85,51 +87,95 @@ def table_markdown(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=None, dpi: int = 120, errors=None):
-    """Write ``fig1.png`` .. ``fig6.png`` and ``report.md`` (summary table + run configuration)
-    into ``outdir`` (created); returns the path of ``report.md``. errors: a
-    ``shapecube.analysis.headline.bootstrap`` result, giving the table an ``error`` column."""
+def fit_table(ds: xr.Dataset) -> pd.DataFrame:
+    """Per method: galaxies, usable fits (``fit_flags == 0``, finite e and error), median fitter
+    error ``e_err`` and median S/N of the usable ones; needs no calibration."""
+    v = ds[[x for x in ("e", "e_err", "s2n", "fit_flags") if x in ds.variables]].compute()
+    rows = []
+    for method in [str(m) for m in v["method"].values]:
+        one = v.sel({"method": method})
+        good = np.isfinite(one["e"]).all("component") & np.isfinite(one["e_err"])
+        if "fit_flags" in one:
+            good = good & (one["fit_flags"] == 0)
+        good = good.values
+        rows.append({"method": method, "galaxies": int(good.size), "usable fits": int(good.sum()),
+                     "median e_err": float(np.median(one["e_err"].values[good])) if good.any() else np.nan,
+                     "median S/N": float(np.median(one["s2n"].values[good])) if good.any() and "s2n" in one
+                     else np.nan})
+    return pd.DataFrame(rows, columns=["method", "galaxies", "usable fits", "median e_err", "median S/N"])
+
+
+CAPTIONS = {1: "input size vs magnitude", 2: "delta_e over magnitude x size",
+            3: "shrinkage delta_e^D / delta_e^jointpix", 4: "fractional improvement of jointpix",
+            5: "multiplicative bias m (accuracy grid)", 6: "N_eff / N_tot and N_tot per magnitude bin"}
+
+
+def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=None, dpi: int = 120, errors=None,
+                 grids=None):
+    """Write ``report.md`` (the fits per method, the summary table, the grids, the run
+    configuration) and the figures its products allow, ``fig1.png`` .. ``fig6.png``, into
+    ``outdir`` (created); returns the path of ``report.md``. errors: a
+    ``shapecube.analysis.headline.bootstrap`` result, giving the table an ``error`` column.
+    grids: the grid policy's choice (``shapecube.analysis.grids.grid_policy``, computed if not
+    given); the products the cube is too small for are left out, and report.md says which and
+    how many galaxies they need (Figure 1 needs only the cube)."""
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
-    ds2, cal, cal_acc, ne = products(ds, cal, cal_acc, ne)
-    figures = []
+    if grids is None:
+        grids = grid_policy(ds)
+    need = ("cal", "ne") if grids.available("precision") else ()
+    if need and grids.available("accuracy"):
+        need += ("cal_acc",)
+    ds2, cal, cal_acc, ne = products(ds, cal, cal_acc, ne, need=need, grids=grids) if need else (ds, cal, cal_acc, ne)
+    given = {"ds": ds2, "cal": cal, "cal_acc": cal_acc, "ne": ne}
+    drawn, missing = [], []
     for n in range(1, 7):
+        if given[plots.FIGURE_INPUTS[n]] is None:
+            missing.append(n)
+            continue
         fig = plots.figure(ds2, n, cal=cal, cal_acc=cal_acc, ne=ne)
         path = outdir / f"fig{n}.png"
         fig.savefig(path, dpi=dpi, bbox_inches="tight")  # a pyplot-free Figure: the session's backend stays
-        figures.append(path.name)
-    table = summary_table(ds2, cal=cal, cal_acc=cal_acc, ne=ne, gr=gr,
-                          errors=None if errors is None else errors["error"].to_dict())
+        drawn.append(n)
+    table = summary_table(ds2 if cal is not None else None, cal=cal, cal_acc=cal_acc, ne=ne, gr=gr,
+                          errors=None if errors is None else errors["error"].to_dict(), need=())
     config = decoded_attrs({k: (v if isinstance(v, (str, int, float, bool)) else str(v)) for k, v in ds.attrs.items()})
-    captions = [
-        "input size vs magnitude", "delta_e over magnitude x size",
-        "shrinkage delta_e^D / delta_e^jointpix", "fractional improvement of jointpix",
-        "multiplicative bias m (accuracy grid)", "N_eff / N_tot and N_tot per magnitude bin",
-    ]
     partial = ds.attrs.get("partial")
+    used = ", ".join(f"{g} grid {' x '.join(map(str, grids.shape(g)))}" for g in ("precision", "accuracy")
+                     if grids.available(g))
     text = [
         "# shapecube report" + (f" — {partial}" if partial else ""),
         "",
         f"{ds.sizes.get('galaxy', 0)} galaxies; methods: {', '.join(map(str, ds['method'].values))}.",
         "",
+        "## Fits",
+        "",
+        table_markdown(fit_table(ds)),
+        "",
+        "## Grids",
+        "",
+        f"Calibration grids: {used or 'none'}." + (f" {grids.note[0].upper()}{grids.note[1:]}." if grids.note else ""),
+        "",
         "## Summary (ours vs Schuhmann, Heymans & Zuntz 2019)" + (f" — {partial}" if partial else ""),
         "",
-        table_markdown(table),
+        table_markdown(table) if len(table) else "No headline numbers: the cube is too small for the calibration.",
         "",
     ]
     if errors is not None:
         text += [f"Statistical {error_note(errors)}.", ""]
-    text += [
-        "## Figures",
-        "",
-    ]
-    text += [f"- Figure {i + 1}: {cap} — ![fig{i + 1}]({name})" for i, (cap, name) in enumerate(zip(captions, figures))]
+    text += ["## Figures", ""]
+    text += [f"- Figure {n}: {CAPTIONS[n]} — ![fig{n}](fig{n}.png)" for n in drawn]
+    if missing:
+        text += [f"- Not drawn (too few galaxies for its calibration, see Grids): Figure "
+                 f"{', '.join(map(str, missing))}"]
+    settings = {"precision": None if cal is None else cal.attrs, "accuracy": None if cal_acc is None else cal_acc.attrs,
+                "neff": None if ne is None else ne.attrs}
     text += [
         "",
         "## Calibration settings",
         "",
         "```json",
-        json.dumps({"precision": cal.attrs, "accuracy": cal_acc.attrs, "neff": ne.attrs}, indent=2, default=str),
+        json.dumps(settings, indent=2, default=str),
         "```",
         "",
         "## Run configuration (cube attrs)",
@@ -173,12 +219,28 @@ def store_labels(attrs_list, names) -> list[str]:
         labels.append(", ".join(parts) if parts else str(name))
     if len(set(labels)) < len(labels):  # identical settings: tell the runs apart by name
         labels = [f"{name}: {lab}" if lab != str(name) else lab for name, lab in zip(names, labels)]
-    return labels
+    return _numbered(labels)
+
+
+def _numbered(labels) -> list[str]:
+    """``labels`` with every repeated one numbered in order, "A (1)", "A (2)" (the same store
+    given twice): a table needs unique column labels."""
+    counts = {lab: labels.count(lab) for lab in labels}
+    seen = {}
+    out = []
+    for lab in labels:
+        if counts[lab] > 1:
+            seen[lab] = seen.get(lab, 0) + 1
+            lab = f"{lab} ({seen[lab]})"
+        out.append(lab)
+    return out
 
 
 def compare_table(boots, labels) -> pd.DataFrame:
     """The headline numbers of several runs side by side: one row per quantity, one column per
-    run with "value ± error" text, plus the paper's number."""
+    run with "value ± error" text, plus the paper's number. labels: unique (:func:`store_labels`)."""
+    if len(set(labels)) < len(labels):
+        raise ConfigError(f"compare_table needs unique run labels, got {list(labels)}")
     quantities, paper = [], {}
     for b in boots:
         quantities += [q for q in b.index if q not in quantities]
@@ -203,23 +265,31 @@ def write_compare(cubes, names, outdir, precision_grid=None, n_resamples: int = 
     errors (``compare.md``, ``compare.csv``), Figure 6 overlaid (``compare_fig6.png``) and
     Figure 3 side by side (``compare_fig3.png``) in ``outdir``; returns the path of compare.md.
 
-    The precision grid has the same shape for every cube (``precision_grid``, else
-    :func:`grid_shape` of the smallest cube), its edges from each cube's own truth as in
-    ``shapecube report``; columns are labelled by the settings that differ (:func:`store_labels`).
+    The precision grid has the same shape for every cube (``precision_grid``, else the grid
+    policy's for the smallest cube, ``shapecube.analysis.grids.grid_policy``), its edges from each
+    cube's own truth as in ``shapecube report``; columns are labelled by the settings that differ
+    (:func:`store_labels`, numbered where the same store is given twice).
     residuals: the unit of delta_e (``calibrate``), the same for every cube.
     """
     if not cubes:
         raise ConfigError("compare needs at least one store")
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
-    shape = grid_shape(min(c.sizes["galaxy"] for c in cubes), precision_grid)
+    subs = [_in_memory(c) for c in cubes]
+    choices = [grid_policy(sub, precision_grid=precision_grid, residuals=residuals) for sub in subs]
+    smallest = min(range(len(subs)), key=lambda i: choices[i].n_galaxies)
+    if not choices[smallest].available("precision"):
+        raise CubeError(f"{names[smallest]}: {choices[smallest].note}")
+    shape = choices[smallest].shape("precision")
     labels = store_labels([c.attrs for c in cubes], names)
     boots, cals, nes = [], [], []
-    for cube in cubes:
-        sub = _in_memory(cube)
-        edges = grid_edges("precision", sub["mag"].values, sub["size"].values, *shape)
+    for sub, name in zip(subs, names):
+        choice = grid_policy(sub, precision_grid=shape, residuals=residuals)
+        if not choice.available("precision"):
+            raise CubeError(f"{name}: {choice.note}")
+        edges = choice.edges_of("precision")
         boots.append(bootstrap(sub, edges=edges, n_resamples=n_resamples, seed=seed, residuals=residuals))
-        cal = calibrate(sub, edges=edges, residuals=residuals)
+        cal = calibrate(sub, grids=choice, residuals=residuals)
         cals.append(cal)
         nes.append(neff(with_delta_e(sub, cal)).compute())
     table = compare_table(boots, labels)
@@ -235,8 +305,11 @@ def write_compare(cubes, names, outdir, precision_grid=None, n_resamples: int = 
         "",
         *[f"- `{lab}`: {name} ({c.sizes['galaxy']} galaxies)" for lab, name, c in zip(labels, names, cubes)],
         "",
-        f"Precision grid {shape[0]} x {shape[1]} for every run (equal-percentile magnitude x equal-width "
-        "log-size bins of each run's truth). Value ± error: the error is the standard deviation over "
+        f"Precision grid {shape[0]} x {shape[1]} for every run "
+        f"({'as asked' if precision_grid is not None else 'the grid policy of the smallest run'}; equal-percentile "
+        "magnitude x equal-width "
+        "log-size bins of each run's truth)" + (f"; {choices[smallest].note}" if choices[smallest].note else "")
+        + ". Value ± error: the error is the standard deviation over "
         f"{int(n_resamples)} bootstrap resamplings of the galaxies (seed {int(seed)}; see shapecube.analysis). "
         f"delta_e residuals: {residuals!r}.",
         "",
