@@ -42,7 +42,9 @@ def test_write_report(tmp_path):
     text = path.read_text()
     assert "| quantity | ours | paper | note |" in text
     assert "mean shrinkage delta_e^lsst / delta_e^jointpix" in text
-    assert '"grid": "precision"' in text and '"seed": 5' in text
+    # 12,000 galaxies: the grid policy's 12 x 5 (>= 200 per cell), said in the text and the attrs
+    assert "precision grid 12 x 5" in text and '"grid": "coarse"' in text and '"grid_shape": "12 x 5"' in text
+    assert '"seed": 5' in text
     for n in range(1, 7):
         png = tmp_path / "rep" / f"fig{n}.png"
         assert png.exists() and png.stat().st_size > 1000
