@@ -1,6 +1,7 @@
 """Store shapes as properties (review defect 9): for galaxy counts around the chunk size and
 equal to other dimension sizes (component 2, method 4, LSST stamp 32, Euclid stamp 64), a
-finished store verifies and a `run --verify` of it recomputes nothing.
+finished store verifies, a `run --verify` of it recomputes nothing, and `shapecube report`
+gives its report (exit 0, with what the cube can support).
 
 Real runs are the cheapest chains (12 walkers x (2 + 2) steps, chunk 4); a run of a few
 galaxies costs ~2-5 s here, the 32-galaxy one ~15 s and the 64-galaxy one ~30 s (slow).
@@ -37,6 +38,17 @@ def test_run_then_verify(tmp_path_factory, tmp_path, capsys, n, chunk):
     assert main([*run_args(n, chunk), "--store", str(copy), "--verify"]) == 0
     np.testing.assert_array_equal(sc.open_cube(copy)["done_at"].values, before,
                                   err_msg="run --verify recomputed chunks of a healthy store")
+
+
+@pytest.mark.parametrize(("n", "chunk"), SHAPES, ids=lambda v: str(v))
+def test_report_of_any_finished_store(tmp_path_factory, tmp_path, capsys, n, chunk):
+    store = built_store(tmp_path_factory, n, chunk)
+    capsys.readouterr()
+    rc = main(["report", str(store), "--out", str(tmp_path / "rep"), "--bootstrap", "2"])
+    cap = capsys.readouterr()
+    assert "Traceback" not in cap.err and "edges=" not in cap.out + cap.err, cap.err
+    assert rc == 0, cap.err
+    assert (tmp_path / "rep" / "report.md").is_file()
 
 
 shapes = st.integers(1, 40).flatmap(lambda n: st.tuples(st.just(n), st.integers(1, n)))
