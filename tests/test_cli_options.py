@@ -35,16 +35,23 @@ def _subparsers(parser):
 
 # --- from branch regress: defect 7, no dashboard asked for, no port message ----------------------
 
-def test_local_run_says_nothing_about_dashboard_port(tmp_path):
-    """A local run while port 8787 is taken (by this test, or by anyone): no 'Port 8787 is
-    already in use' (no dashboard was asked for). ~20 s: a LocalCluster of one worker."""
+def _occupy_8787():
+    """A socket listening on distributed's default dashboard port (or a closed one where someone
+    else holds it already: the situation under test either way)."""
     sock = socket.socket()
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind(("", 8787))
         sock.listen(1)
     except OSError:
-        pass  # taken already: the situation under test
+        pass
+    return sock
+
+
+def test_local_run_says_nothing_about_dashboard_port(tmp_path):
+    """A local run while port 8787 is taken (by this test, or by anyone): no 'Port 8787 is
+    already in use' (no dashboard was asked for). ~20 s: a LocalCluster of one worker."""
+    sock = _occupy_8787()
     try:
         args = [a for a in TINY if a not in ("--scheduler", "synchronous")]
         r = subprocess.run([sys.executable, "-m", "shapecube.cli", "run", "--galaxies", "2", "--chunk", "2", *args,
@@ -219,13 +226,7 @@ def test_local_cluster_serves_the_dashboard_only_when_asked():
 
     from shapecube.store.runner import local_cluster
 
-    sock = socket.socket()
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    try:
-        sock.bind(("", 8787))
-        sock.listen(1)
-    except OSError:
-        pass
+    sock = _occupy_8787()
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
