@@ -116,6 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="before resuming, rebuild unreadable variable metadata from the run's definition, check "
                      "every variable of every finished chunk (checksums, presence, finite values) and recompute "
                      "exactly the damaged chunks")
+    run.add_argument("--allow-mixed-builds", action="store_true",
+                     help="proceed where the workers run different builds (CPU model, vector width, numba/llvmlite "
+                     "versions), or another build than the store's finished chunks, whose results differ in the "
+                     "last bits; each chunk's build stays recorded and `shapecube status` shows the mix (default: "
+                     "refused, naming the builds)")
 
     status = sub.add_parser("status", help="progress of a store: chunks done, rate, time left",
                             description="Chunks done / total, galaxies per hour so far and the estimated time left.")
@@ -230,7 +235,7 @@ def cmd_run(args) -> int:
                                             if scheduler == "local" else connect(scheduler))
             print(f"dashboard: {scheduler.dashboard_link}", flush=True)
         # the one pre-flight: another run's store, a live writer or an unreachable cluster is refused before any work
-        plan = preflight(cube, args.store, scheduler)
+        plan = preflight(cube, args.store, scheduler, allow_mixed_builds=args.allow_mixed_builds)
         if plan.state == "resume":
             print(f"resuming: {plan.chunks_done}/{plan.chunks_total} chunks already done"
                   if plan.chunks_total is not None
@@ -238,7 +243,7 @@ def cmd_run(args) -> int:
                   flush=True)
         t0 = time.time()
         to_store(cube, args.store, scheduler=scheduler, progress=not args.no_progress, verify=args.verify,
-                 workers=args.workers, plan=plan)
+                 workers=args.workers, plan=plan, allow_mixed_builds=args.allow_mixed_builds)
     st = store_status(args.store)
     print(f"done: {st['chunks_done']}/{st['chunks_total']} chunks, {st['galaxies_done']} galaxies, "
           f"{time.time() - t0:.1f} s this session")
@@ -270,6 +275,7 @@ def cmd_status(args) -> int:
         print(f"{args.path}: every variable of every finished chunk verified (checksums, presence, finite values)")
     print(f"{st['path']}: {st['chunks_done']}/{st['chunks_total']} chunks done "
           f"({st['galaxies_done']}/{st['galaxies_total']} galaxies, chunk {st['chunk']})")
+    _print_builds(st)
     rate = st.get("galaxies_per_hour")
     if rate:
         left = (st["galaxies_total"] - st["galaxies_done"]) / rate
@@ -277,6 +283,35 @@ def cmd_status(args) -> int:
     else:
         print("rate so far: not yet measured (no chunk timed)")
     return 0 if st["chunks_done"] == st["chunks_total"] else 3
+
+
+def _print_builds(st):
+    """The builds of the finished chunks (docs/store.md): one line per build, this machine's marked."""
+    from shapecube.simd import build_fingerprint, build_hex, build_id, describe_build
+
+    builds = st.get("builds")
+    if builds is None:
+        print("builds: not recorded (a store written before shapecube recorded each chunk's build)")
+        return
+    if not builds:
+        return
+    here = build_id(build_fingerprint())
+    total = sum(len(r) for r in builds.values())
+    lines = []
+    for bid, ranges in sorted(builds.items(), key=lambda kv: -len(kv[1])):
+        count = f"all {total} chunks" if len(builds) == 1 else f"{len(ranges)} of {total} chunks"
+        mine = ", this machine's build" if bid == here else ""
+        if bid == 0:
+            lines.append(f"no build recorded ({count})")
+        else:
+            lines.append(f"build {build_hex(bid)}: {describe_build(st['build_fingerprints'].get(bid))} "
+                         f"({count}{mine})")
+    if len(lines) == 1:
+        print(f"computed with {lines[0]}")
+    else:
+        print(f"computed with {len(lines)} builds (mixed: their results differ in the last bits):")
+        for line in lines:
+            print(f"  {line}")
 
 
 def cmd_report(args) -> int:

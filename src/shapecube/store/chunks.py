@@ -13,9 +13,11 @@ from shapecube.errors import StoreError
 from shapecube.store.lock import describe_holder, lock_holder
 
 
-def write_chunk(path: Path, start: int, stop: int, data: dict, compute_seconds: float, token: str | None = None):
+def write_chunk(path: Path, start: int, stop: int, data: dict, compute_seconds: float, token: str | None = None,
+                build: int | None = None):
     """Write one finished chunk: its variables (``data``: name -> numpy array over the chunk's
-    galaxies), then its timing, then its status flag. If ``token`` is given, refuse unless the
+    galaxies), then its timing and ``build`` (the id of the build that computed it; None: not
+    written, for stores without the variable), then its status flag. If ``token`` is given, refuse unless the
     store's lock still names it (a task orphaned by a dead client must not write after another
     run has taken the store over)."""
     import zarr
@@ -29,8 +31,10 @@ def write_chunk(path: Path, start: int, stop: int, data: dict, compute_seconds: 
     group = zarr.open_group(str(path), mode="r+", zarr_format=3)
     n = stop - start
     now = time.time()
-    items = list(data.items()) + [("compute_seconds", np.full(n, compute_seconds)), ("done_at", np.full(n, now)),
-                                  ("status", np.ones(n, dtype=np.uint8))]
+    items = list(data.items()) + [("compute_seconds", np.full(n, compute_seconds)), ("done_at", np.full(n, now))]
+    if build is not None:
+        items.append(("build", np.full(n, build, dtype=np.int64)))
+    items.append(("status", np.ones(n, dtype=np.uint8)))
     for name, values in items:
         try:
             arr = group[name].with_config({"write_empty_chunks": True})

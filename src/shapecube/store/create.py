@@ -56,6 +56,10 @@ def store_template(ds: xr.Dataset) -> xr.Dataset:
         "long_name": "wall time to compute and write this galaxy's chunk", "units": "s"})
     template["done_at"] = xr.DataArray(np.full(n, np.nan), dims="galaxy", attrs={
         "long_name": "time this galaxy's chunk was written (Unix epoch)", "units": "s"})
+    template["build"] = xr.DataArray(np.zeros(n, dtype=np.int64), dims="galaxy", attrs={
+        "long_name": "id of the build (CPU, vector width, numba/llvmlite) that computed this galaxy's chunk "
+        "(shapecube.simd.build_id; the store's 'builds' attribute holds each id's fingerprint; 0: not computed)",
+        "units": "1"})
     attrs = store_attrs(ds)
     attrs["shapecube_variables"] = sorted(template.variables)
     template.attrs = attrs

@@ -20,8 +20,12 @@ STORE_FORMAT = 2
 READABLE_FORMATS = (1, 2)
 
 
-#: written per chunk by ``write_chunk`` besides the cube's own variables
-BOOKKEEPING = ("status", "compute_seconds", "done_at")
+#: written per chunk by ``write_chunk`` besides the cube's own variables (``build``: the id of the
+#: build that computed the chunk, ``shapecube.simd.build_id``; absent from stores written before it)
+BOOKKEEPING = ("status", "compute_seconds", "done_at", "build")
+
+#: the root attribute holding the fingerprints of the builds of a store's chunks: JSON {hex id: fingerprint}
+BUILDS_ATTR = "builds"
 
 
 def compressors():
@@ -106,6 +110,47 @@ def _read_status(arrays, path) -> np.ndarray:
                          f"{_what_to_do(path)}") from err
 
 
+def recorded_builds(attrs: dict) -> dict:
+    """The fingerprints of a store's ``builds`` attribute: {int id: fingerprint}."""
+    import json
+
+    raw = attrs.get(BUILDS_ATTR)
+    if not raw:
+        return {}
+    try:
+        table = json.loads(raw) if isinstance(raw, str) else dict(raw)
+        return {int(k, 16): v for k, v in table.items()}
+    except (ValueError, TypeError, AttributeError):
+        return {}
+
+
+def chunk_builds(arrays, status: np.ndarray, chunk: int) -> dict | None:
+    """{build id: [(start, stop) of each finished chunk holding it]} of a store, or None where the
+    store does not record builds (written before the ``build`` variable; 0: a finished chunk
+    without a recorded build)."""
+    if "build" not in arrays:
+        return None
+    arr = arrays["build"]
+    try:
+        build = np.asarray(arr[:])
+    except Exception:  # a damaged chunk (verify reports it): read chunk by chunk, 0 where undecodable
+        build = None
+    n = status.size
+    out: dict = {}
+    for s in _chunk_starts(n, chunk):
+        stop = min(s + chunk, n)
+        if status[s:stop].all():
+            if build is not None:
+                bid = int(build[s])
+            else:
+                try:
+                    bid = int(arr[s])
+                except Exception:
+                    bid = 0
+            out.setdefault(bid, []).append((s, stop))
+    return out
+
+
 def store_status(path) -> dict:
     """Progress of a store: chunks done/total, galaxies done/total, timing so far."""
     path = Path(path)
@@ -118,7 +163,9 @@ def store_status(path) -> dict:
     done_chunks = int(sum(done[s : s + chunk].all() for s in starts))
     out = {"path": str(path), "chunks_done": done_chunks, "chunks_total": len(starts), "galaxies_done": int(done.sum()),
            "galaxies_total": int(n), "chunk": chunk, "attrs": attrs, "galaxies_per_hour": None,
-           "galaxies_per_core_hour": None, "compute_seconds": 0.0}
+           "galaxies_per_core_hour": None, "compute_seconds": 0.0, "builds": None,
+           "build_fingerprints": recorded_builds(attrs)}
+    out["builds"] = chunk_builds(arrays, status, chunk)  # None: not recorded by this store
     if done.any() and "done_at" in arrays:
         firsts = np.array([s for s in starts if done[s]])
         try:

@@ -107,9 +107,9 @@ def local_cluster(workers: int | None = None, dashboard_address: str | None = No
 
 
 @contextlib.contextmanager
-def executor(scheduler, workers: int | None = None):
-    """(executor, slots): a concurrent.futures executor for ``scheduler`` and how many tasks to
-    keep in flight (two per worker thread)."""
+def _executor(scheduler, workers: int | None = None):
+    """(executor, slots, client): as ``executor``, plus the distributed Client of the temporary
+    LocalCluster for "local" (None otherwise), to ask its workers for their build."""
     import dask
 
     scheduler = validate_scheduler(scheduler)
@@ -118,23 +118,31 @@ def executor(scheduler, workers: int | None = None):
                      "single-threaded": "synchronous"}.get(dask.config.get("scheduler", None), "threads")
     n = workers or os.cpu_count() or 1
     if scheduler == "synchronous":
-        yield _Synchronous(), 1
+        yield _Synchronous(), 1, None
     elif scheduler == "threads":
         with cf.ThreadPoolExecutor(n) as pool:
-            yield pool, 2 * n
+            yield pool, 2 * n, None
     elif scheduler == "local":
         with local_cluster(n) as client:
-            yield client.get_executor(pure=False), 2 * n
+            yield client.get_executor(pure=False), 2 * n, client
     else:
         from distributed import Client
 
         own = not isinstance(scheduler, Client)
         client = connect(scheduler) if own else scheduler
         try:
-            yield client.get_executor(pure=False), 2 * max(1, sum(client.nthreads().values()))
+            yield client.get_executor(pure=False), 2 * max(1, sum(client.nthreads().values())), None
         finally:
             if own:
                 client.close()
+
+
+@contextlib.contextmanager
+def executor(scheduler, workers: int | None = None):
+    """(executor, slots): a concurrent.futures executor for ``scheduler`` and how many tasks to
+    keep in flight (two per worker thread)."""
+    with _executor(scheduler, workers) as (pool, slots, _):
+        yield pool, slots
 
 
 def _take(it, n: int) -> list:
@@ -164,36 +172,69 @@ def prepared_chunk(ds, sl: slice) -> LazyChunk:
     return LazyChunk(chunk)
 
 
-def compute_and_write(lazy: LazyChunk, path: str, start: int, stop: int, token: str | None = None) -> int:
-    """The task: compute one chunk, then write it (data, timing, status last)."""
+def compute_and_write(lazy: LazyChunk, path: str, start: int, stop: int, token: str | None = None,
+                      record_build: bool = True) -> tuple:
+    """The task: compute one chunk, then write it (data, timing and build, status last).
+    Returns (galaxies, build id, build fingerprint) of the worker that ran it: the build is this
+    process's (``shapecube.simd.build_fingerprint``), computed here, on the worker, not on the
+    client. record_build: False for stores written before the ``build`` variable."""
+    from shapecube.simd import build_fingerprint, build_id
     from shapecube.store.chunks import write_chunk
     from shapecube.store.group import BOOKKEEPING
 
+    fp = build_fingerprint()
+    bid = build_id(fp)
     t0 = time.time()
     block = lazy.ds.compute(scheduler="synchronous")
     data = {name: var.values for name, var in block.data_vars.items() if name not in BOOKKEEPING}
-    return write_chunk(Path(path), start, stop, data, time.time() - t0, token=token)
+    n = write_chunk(Path(path), start, stop, data, time.time() - t0, token=token,
+                    build=bid if record_build else None)
+    return n, bid, fp
 
 
 def run_chunks(ds, path: Path, pending: list, scheduler=None, progress: bool = True, workers: int | None = None,
-               token: str | None = None):
-    """Compute and write the pending chunks (slices), keeping a bounded number in flight."""
+               token: str | None = None, record_build: bool = True, on_workers=None, on_chunk=None):
+    """Compute and write the pending chunks (slices), keeping a bounded number in flight.
+
+    on_workers(fingerprints): called with {worker: build fingerprint} of the temporary
+    LocalCluster ("local") once it runs, before any chunk is submitted (it may raise to refuse).
+    on_chunk(slice, build id, fingerprint): called as each chunk is written; a string returned
+    refuses that chunk's build: nothing more is submitted, the chunks in flight are finished
+    (and passed to on_chunk too), then ClusterError with that string."""
     from tqdm.auto import tqdm
+
+    from shapecube.simd import build_fingerprint
 
     bar = tqdm(total=sum(s.stop - s.start for s in pending), unit="gal", desc="shapecube", disable=not progress,
                smoothing=0.05)
     todo = iter(pending)
     path = Path(path).absolute()  # workers may run elsewhere (another cwd, another node)
+    refused: list[str] = []
     try:
-        with executor(scheduler, workers) as (pool, slots):
-            def submit(sl):
-                return pool.submit(compute_and_write, prepared_chunk(ds, sl), str(path), sl.start, sl.stop, token)
+        with _executor(scheduler, workers) as (pool, slots, client):
+            if client is not None and on_workers is not None:
+                on_workers(client.run(build_fingerprint))
 
+            def submit(sl):
+                fut = pool.submit(compute_and_write, prepared_chunk(ds, sl), str(path), sl.start, sl.stop, token,
+                                  record_build)
+                chunks[fut] = sl
+                return fut
+
+            chunks = {}
             running = {submit(sl) for sl in _take(todo, slots)}
             while running:
                 finished, running = cf.wait(running, return_when=cf.FIRST_COMPLETED)
                 for fut in finished:
-                    bar.update(fut.result())
-                    running |= {submit(sl) for sl in _take(todo, 1)}
+                    n, bid, fp = fut.result()
+                    bar.update(n)
+                    problem = on_chunk(chunks.pop(fut), bid, fp) if on_chunk is not None else None
+                    if problem:
+                        refused.append(problem)
+                    if not refused:
+                        running |= {submit(sl) for sl in _take(todo, 1)}
+        if refused:
+            more = f" (and {len(refused) - 1} more chunk(s) like it)" if len(refused) > 1 else ""
+            raise ClusterError(refused[0] + more)
     finally:
         bar.close()
