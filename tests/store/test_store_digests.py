@@ -18,8 +18,13 @@ DIGESTS = Path(__file__).parent / "data" / "store_digests.json"
 #: the run: small, two chunks, every method, short chains
 RUN = ["--galaxies", "6", "--chunk", "3", "--walkers", "12", "--burn", "10", "--steps", "10", "--seed", "3",
        "--scheduler", "synchronous", "--no-progress"]
-#: written per session, not part of the run's result
-VOLATILE = {"compute_seconds", "done_at"}
+#: written per session, not part of the run's result; ``build`` (the id of the build that computed
+#: each chunk) depends on the machine (CPU, vector width, numba/llvmlite versions), not on the run
+VOLATILE = {"compute_seconds", "done_at", "build"}
+#: root attributes that depend on the machine: ``builds`` (the fingerprints of the chunks' builds)
+VOLATILE_ATTRS = {"builds"}
+#: volatile variables added to the store after the digests were recorded: left out of its variable list too
+ADDED_SINCE_RECORDING = {"build"}
 
 
 def store_digests(path) -> dict:
@@ -33,7 +38,13 @@ def store_digests(path) -> dict:
         h = hashlib.sha256(f"{values.dtype.str}|{v.dims}|{values.shape}".encode())
         h.update("\x00".join(map(str, values.ravel().tolist())).encode() if values.dtype.kind in "TUO" else values.tobytes())
         out[name] = h.hexdigest()
-    out["attrs"] = hashlib.sha256(json.dumps(ds.attrs, sort_keys=True, default=str).encode()).hexdigest()
+    # the machine-dependent record is left out of the attrs digest the same way as the variables:
+    # the ``builds`` attribute, and ``build`` in the list of the store's variables (recorded before
+    # stores had it); every other attribute must be unchanged
+    attrs = {k: v for k, v in ds.attrs.items() if k not in VOLATILE_ATTRS}
+    if "shapecube_variables" in attrs:
+        attrs["shapecube_variables"] = [v for v in attrs["shapecube_variables"] if v not in ADDED_SINCE_RECORDING]
+    out["attrs"] = hashlib.sha256(json.dumps(attrs, sort_keys=True, default=str).encode()).hexdigest()
     return out
 
 
