@@ -18,8 +18,15 @@ from shapecube.errors import ClusterError, StoreError
 from shapecube.settings import attrs_diff
 from shapecube.simd import build_fingerprint, build_hex, build_id, describe_build
 from shapecube.store.create import store_attrs
-from shapecube.store.group import (STORE_FORMAT, STORE_MARKER, _read_status, check_shapecube_store, chunk_builds,
-                                   recorded_builds, store_status)
+from shapecube.store.group import (
+    STORE_FORMAT,
+    STORE_MARKER,
+    _read_status,
+    check_shapecube_store,
+    chunk_builds,
+    recorded_builds,
+    store_status,
+)
 from shapecube.store.lock import check_unlocked
 from shapecube.store.runner import SCHEDULERS, connect, validate_scheduler
 
