@@ -12,10 +12,9 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import nbclient  # noqa: E402
+import nbformat  # noqa: E402  (dev extra: a missing one fails the suite, never skips it)
 import pytest
-
-nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 FIT = {"SHAPECUBE_NB_WALKERS": "12", "SHAPECUBE_NB_BURN": "20", "SHAPECUBE_NB_STEPS": "20",

@@ -118,7 +118,7 @@ def test_lm_recovers_noiseless(truth, surveys):
 def test_lm_recovers_galsim_drawn_stamps():
     """Plumbing (orientation, centre, units) with stamps drawn by GalSim: the same Gaussian
     mixture, FFT-convolved, drawn without pixel and divided by the pixel area."""
-    galsim = pytest.importorskip("galsim")
+    import galsim
     gsp = galsim.GSParams(kvalue_accuracy=1e-10, folding_threshold=1e-6, maxk_threshold=1e-10)
     truth = np.array([0.043, -0.021, 0.25, -0.3, 0.4, 3.0])
     p, f = get_model("exp")
@@ -147,7 +147,7 @@ def test_lm_recovers_galsim_drawn_stamps():
 
 def test_lm_on_galsim_exponential():
     """A real GalSim Exponential (with pixel, as the simulations draw it) is fitted sensibly."""
-    galsim = pytest.importorskip("galsim")
+    import galsim
     hlr, flux, g1, g2 = 0.5, 4.0, 0.2, 0.1
     ims, wts = {}, {}
     for name, s in SURVEYS.items():
