@@ -33,6 +33,7 @@ import concurrent.futures
 import json
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -138,14 +139,15 @@ def run_target(target: str, python: str, work: Path, stride=None) -> dict:
     tree = scratch_copy(work, target)
     module = tree / module_rel
     test_cmd = (f"cd {tree} && PYTHONPATH={tree}/src NUMBA_NUM_THREADS=1 {python} -m pytest -x -q "
-                f"-p no:cacheprovider -p no:randomly {' '.join(tests)}")
+                f"-p no:cacheprovider -W ignore::UserWarning {' '.join(tests)}")
+    cr_cmd = f"bash -c {shlex.quote(test_cmd)}"  # cosmic-ray runs the command without a shell
     config = work / f"{target}.toml"
     config.write_text(
         "[cosmic-ray]\n"
         f"module-path = {json.dumps(str(module))}\n"
         f"timeout = {float(timeout)}\n"
         "excluded-modules = []\n"
-        f"test-command = {json.dumps(test_cmd)}\n"
+        f"test-command = {json.dumps(cr_cmd)}\n"
         "[cosmic-ray.distributor]\n"
         'name = "local"\n')
     session = work / f"{target}.sqlite"
@@ -157,7 +159,7 @@ def run_target(target: str, python: str, work: Path, stride=None) -> dict:
     if base.returncode != 0:
         raise SystemExit(f"{target}: the unmutated tests fail:\n{base.stdout[-3000:]}{base.stderr[-3000:]}")
     subprocess.run([cr, "init", str(config), str(session)], check=True, cwd=tree)
-    kept, skipped = skip_filtered(session, module, STRIDE.get(target, 1) if stride is None else stride)
+    kept, skipped = skip_filtered(session, module, (stride or {}).get(target, STRIDE.get(target, 1)))
     subprocess.run([cr, "exec", str(config), str(session)], check=True, cwd=tree)
     return summarise(target, session, work, time.monotonic() - t0, t_base, skipped)
 
@@ -195,11 +197,12 @@ def main(argv=None):
     ap.add_argument("--targets", default=",".join(TARGETS), help="comma-separated, in this order")
     ap.add_argument("--jobs", type=int, default=2, help="targets run at once (one core each)")
     ap.add_argument("--python", default=sys.executable, help="the interpreter with shapecube's dependencies")
-    ap.add_argument("--stride", type=int, default=None, help="run every n-th kept mutant (default: STRIDE)")
+    ap.add_argument("--stride", default="", help="target=n,...: run every n-th kept mutant (default: STRIDE)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/shapecube-mutation"))
     args = ap.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     targets = [t for t in args.targets.split(",") if t]
+    args.stride = {k: int(v) for k, v in (kv.split("=") for kv in args.stride.split(",") if kv)}
     t0 = time.monotonic()
     with concurrent.futures.ThreadPoolExecutor(args.jobs) as ex:
         rows = list(ex.map(lambda t: run_target(t, args.python, args.work, args.stride), targets))
