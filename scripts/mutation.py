@@ -47,12 +47,7 @@ TARGETS = {
     "grids": ("src/shapecube/analysis/grids.py",
               ["tests/analysis/test_grids.py", "tests/analysis/test_calibrate.py::test_grid_policy_rule_and_its_limits"], 120),
     "calibration_kernels": ("src/shapecube/analysis/calibration_kernels.py",
-                            ["tests/analysis/test_calibrate_groupby.py::test_same_numbers_as_before_given_the_same_bootstrap_errors",
-                             "tests/analysis/test_calibrate.py::test_wls_line_matches_polyfit",
-                             "tests/analysis/test_calibrate.py::test_outside_grid_is_nan",
-                             "tests/analysis/test_calibrate.py::test_flags_excluded_and_counted",
-                             "tests/analysis/test_calibrate.py::test_bootstrap_weight_of_a_counted_entry_is_poisson_of_its_count"],
-                            240),
+                            ["tests/analysis/test_calibration_kernels.py"], 180),
     "neff": ("src/shapecube/analysis/neff.py", ["tests/analysis/test_neff.py"], 120),
     "verify": ("src/shapecube/store/verify.py", ["tests/store/test_verify_units.py"], 180),
 }
