@@ -187,6 +187,31 @@ def summarise(target, session, work, wall, t_base, skipped) -> dict:
     return row
 
 
+def recheck(target: str, python: str, work: Path) -> list[tuple[str, str, int, str]]:
+    """Re-run the survivors of ``<work>/<target>.sqlite`` against the current tests (a fresh
+    scratch copy): (job id, operator, line, killed|survived) each."""
+    import attrs
+    from cosmic_ray.mutating import mutate_and_test
+    from cosmic_ray.work_db import WorkDB, use_db
+    from cosmic_ray.work_item import TestOutcome
+
+    module_rel, tests, timeout = TARGETS[target]
+    tree = scratch_copy(work, f"{target}-recheck")
+    test_cmd = (f"cd {tree} && PYTHONPATH={tree}/src NUMBA_NUM_THREADS=1 {python} -m pytest -x -q "
+                f"-p no:cacheprovider -W ignore::UserWarning {' '.join(tests)}")
+    with use_db(str(work / f"{target}.sqlite"), WorkDB.Mode.open) as db:
+        items = {w.job_id: w for w in db.work_items}
+        survivors = [items[j] for j, r in db.results if r.test_outcome == TestOutcome.SURVIVED]
+    out = []
+    for item in survivors:
+        m = attrs.evolve(item.mutations[0], module_path=tree / module_rel)
+        res = mutate_and_test([m], f"bash -c {shlex.quote(test_cmd)}", timeout)
+        fate = "survived" if res.test_outcome == TestOutcome.SURVIVED else "killed"
+        out.append((item.job_id, m.operator_name, m.start_pos[0], fate))
+        print(f"{target} {item.job_id} {m.operator_name} line {m.start_pos[0]}: {fate}", flush=True)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--targets", default=",".join(TARGETS), help="comma-separated, in this order")
@@ -194,11 +219,16 @@ def main(argv=None):
     ap.add_argument("--python", default=sys.executable, help="the interpreter with shapecube's dependencies")
     ap.add_argument("--stride", default="", help="target=n,...: run every n-th kept mutant (default: STRIDE)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/shapecube-mutation"))
+    ap.add_argument("--recheck", action="store_true", help="re-run the survivors of an earlier pass in --work")
     args = ap.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     targets = [t for t in args.targets.split(",") if t]
     args.stride = {k: int(v) for k, v in (kv.split("=") for kv in args.stride.split(",") if kv)}
     t0 = time.monotonic()
+    if args.recheck:
+        for t in targets:
+            recheck(t, args.python, args.work)
+        return 0
     with concurrent.futures.ThreadPoolExecutor(args.jobs) as ex:
         rows = list(ex.map(lambda t: run_target(t, args.python, args.work, args.stride), targets))
     cols = ["target", "mutants", "killed", "survived", "timeouts", "incompetent", "skipped", "baseline_s", "wall_s"]

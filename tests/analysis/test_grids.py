@@ -146,3 +146,10 @@ def test_grid_policy_choice_fields_and_note():
     assert tiny.note.startswith("coarse grids for 19 galaxies (the paper's") and "too few for the precision " \
         "calibration (Figures 2-4 and 6, the headline numbers and their errors), which needs at least 20 " \
         "galaxies and for the accuracy calibration" in tiny.note
+
+
+def test_grid_edges_default_shape_is_the_papers():
+    """Killed mutant: grid_edges' default n_mag 30 -> 31 (tests/MUTATION.md)."""
+    rng = np.random.default_rng(2)
+    me, se = grids.grid_edges("precision", rng.uniform(20, 25, 500), rng.uniform(0.1, 2.0, 500))
+    assert (len(me), len(se)) == (31, 13)

@@ -116,3 +116,22 @@ def test_galaxies_on_interior_edges_bin_as_in_calibrate():
     exp, ntot = brute(ds, edges)
     np.testing.assert_allclose(ne.neff.transpose("mag_bin", "method").values, exp, rtol=1e-12)
     np.testing.assert_array_equal(ne.ntot.isel(method=0).values, np.bincount(_bin_index(mags, edges), minlength=2))
+
+
+def test_mutation_survivors_killed():
+    """Survivors of the mutation pass (tests/MUTATION.md): a cube with pending galaxies is refused
+    by default; a bin of one galaxy has its N_eff fraction; methods without catcomb keep their S/N."""
+    ds = hand_cube()
+    status = np.ones(ds.sizes["galaxy"], dtype=np.uint8)
+    status[0] = 0
+    with pytest.raises(CubeError, match="1 of 7 galaxies are still pending"):
+        neff_mod.neff(ds.assign(status=("galaxy", status)), mag_edges=[20, 22])
+    part = neff_mod.neff(ds.assign(status=("galaxy", status)), mag_edges=[20, 22], partial=True).compute()
+    assert float(part.ntot.isel(mag_bin=0, method=0)) == 6 and "partial" in part.attrs
+    ne = neff_mod.neff(ds, mag_edges=[20.0, 20.5, 22.0]).compute()  # one galaxy (20.1) in the first bin
+    assert float(ne.ntot.isel(mag_bin=0, method=0)) == 1
+    np.testing.assert_allclose(ne.neff_fraction.isel(mag_bin=0).values, ne.neff.isel(mag_bin=0).values)
+    two = ds.s2n.sel({"method": ["lsst", "euclid"]})
+    xr.testing.assert_identical(neff_mod.catcomb_s2n(two), two)
+    sub = neff_mod.neff(ds, mag_edges=[20, 22], methods=["lsst", "euclid"]).compute()
+    assert list(sub.method.values) == ["lsst", "euclid"]
