@@ -160,6 +160,14 @@ def test_shear_bin_means_and_fit():
     np.testing.assert_allclose([s, c], [1.02, 0.003], rtol=1e-10)
     assert vs > 0 and vc > 0 and abs(cov) < 1e-12
     assert np.isnan(core.wls_line(x[:2], x[:2], np.ones(2))[0])  # fewer than 3 points
+    # x off centre (sum w x != 0), unequal errors: the polyfit line and covariance
+    x = np.array([0.0, 0.01, 0.03, 0.04, 0.1])
+    sig = np.array([0.01, 0.02, 0.01, 0.03, 0.02])
+    y = 0.97 * x + 0.01 + np.array([0.002, -0.001, 0.0, 0.003, -0.002])
+    p, pcov = np.polyfit(x, y, 1, w=1 / sig, cov="unscaled")
+    s, c, vs, vc, cov = core.wls_line(x, y, sig)
+    np.testing.assert_allclose([s, c], p, rtol=1e-10)
+    np.testing.assert_allclose([[vs, cov], [cov, vc]], pcov, rtol=1e-10)
 
 
 def test_check_settings():

@@ -133,5 +133,7 @@ def test_mutation_survivors_killed():
     np.testing.assert_allclose(ne.neff_fraction.isel(mag_bin=0).values, ne.neff.isel(mag_bin=0).values)
     two = ds.s2n.sel({"method": ["lsst", "euclid"]})
     xr.testing.assert_identical(neff_mod.catcomb_s2n(two), two)
+    with pytest.raises(ConfigError, match="increasing"):
+        neff_mod.neff(ds, mag_edges=[20, 21, 21, 22])  # a repeated edge
     sub = neff_mod.neff(ds, mag_edges=[20, 22], methods=["lsst", "euclid"]).compute()
     assert list(sub.method.values) == ["lsst", "euclid"]
