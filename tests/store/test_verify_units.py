@@ -163,3 +163,16 @@ def test_repair_through_to_store_verify(store):
     assert V.verify_store(store) == []
     np.testing.assert_array_equal(np.asarray(zarr.open_group(str(store), mode="r")["e"][:]), before)
     assert list(sc.open_cube(store)["method"].values) == list(synthetic_cube(2)["method"].values)
+
+
+def test_unreadable_metadata_is_rebuilt(store):
+    """Killed mutant: repair_metadata's variable list `or []` -> `and []` (tests/MUTATION.md)."""
+    from shapecube.store.create import store_encoding, store_template
+
+    before = np.asarray(zarr.open_group(str(store), mode="r")["e_err"][:])
+    (store / "e_err" / "zarr.json").write_text("{ not json")
+    template = store_template(synthetic_cube(N, seed=3, noise=0.1, chunk=CHUNK))
+    assert V.repair_metadata(store, template, store_encoding(template, CHUNK)) == ["e_err"]
+    np.testing.assert_array_equal(np.asarray(zarr.open_group(str(store), mode="r")["e_err"][:]), before)
+    assert V.verify_store(store) == []
+    assert V.repair_metadata(store, template, store_encoding(template, CHUNK)) == []
