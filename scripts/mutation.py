@@ -3,6 +3,9 @@ the store's verification, each against the fast unit tests that cover it.
 
     pip install -e '.[dev,mutation]'          # cosmic-ray is an optional extra, not in dev
     python scripts/mutation.py [--targets grids,neff] [--jobs 2] [--python PY] [--work DIR]
+                               [--stride grids=1,...]   # every mutant kept of grids
+    python scripts/mutation.py --recheck --targets grids  # re-run its survivors against today's tests
+    python scripts/mutation.py --summary                  # the table of the sessions in --work
 
 Why cosmic-ray: it rewrites the module file in place per mutant and runs a shell command, so
 the numba ``@njit(cache=True)`` kernels are compiled from the mutated source (numba's cache
@@ -19,8 +22,11 @@ To fit within an hour on 2 cores the pass keeps ONE replacement per operator sit
 in <-> not in; deleting a ``not``/unary minus), plus AddNot, the boolean/number replacers,
 break/continue, the exception replacer and the zero-iteration loop; and it SKIPS mutants inside
 message text (f-strings, the arguments of ``raise``/``warn``) and ``RemoveDecorator`` (removing
-``@njit`` runs the same Python code: equivalent up to speed). Targets run ``--jobs`` at a time
-(each sequential, its own scratch copy); each mutant has a timeout (``TIMEOUT_S``, > 3x the
+``@njit`` runs the same Python code: equivalent up to speed), and of each NumberReplacer pair
+(+1, -1) keeps the first; of what is left it runs every ``STRIDE``-th mutant of grids (2), the
+calibration kernels (5) and verify (2), in source order (all of neff): ~300 mutants at ~20 s
+(one pytest start each, numba recompiling the kernels), two lanes: ~55 min. Targets run ``--jobs`` at a time
+(each sequential, its own scratch copy); each mutant has a timeout (the last entry of ``TARGETS``, > 3x the
 target's baseline). Output: a table (target, mutants, killed, survived, timeouts) on stdout and
 the survivors' diffs in ``<work>/<target>.survivors.txt``.
 """
@@ -53,7 +59,7 @@ TARGETS = {
 }
 
 #: every n-th kept mutant only (source order): the kernels' mutants are many and slow (numba recompiles)
-STRIDE = {"calibration_kernels": 2}
+STRIDE = {"grids": 2, "calibration_kernels": 5, "verify": 2}
 
 #: operators kept (everything else is skipped; module docstring)
 KEEP = re.compile(
@@ -212,6 +218,14 @@ def recheck(target: str, python: str, work: Path) -> list[tuple[str, str, int, s
     return out
 
 
+def _n_skipped(session: Path) -> int:
+    from cosmic_ray.work_db import WorkDB, use_db
+    from cosmic_ray.work_item import WorkerOutcome
+
+    with use_db(str(session), WorkDB.Mode.open) as db:
+        return sum(r.worker_outcome == WorkerOutcome.SKIPPED for _, r in db.results)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--targets", default=",".join(TARGETS), help="comma-separated, in this order")
@@ -220,6 +234,7 @@ def main(argv=None):
     ap.add_argument("--stride", default="", help="target=n,...: run every n-th kept mutant (default: STRIDE)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/shapecube-mutation"))
     ap.add_argument("--recheck", action="store_true", help="re-run the survivors of an earlier pass in --work")
+    ap.add_argument("--summary", action="store_true", help="print the table of the sessions already in --work")
     args = ap.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     targets = [t for t in args.targets.split(",") if t]
@@ -229,8 +244,12 @@ def main(argv=None):
         for t in targets:
             recheck(t, args.python, args.work)
         return 0
-    with concurrent.futures.ThreadPoolExecutor(args.jobs) as ex:
-        rows = list(ex.map(lambda t: run_target(t, args.python, args.work, args.stride), targets))
+    if args.summary:
+        rows = [summarise(t, args.work / f"{t}.sqlite", args.work, 0, 0, _n_skipped(args.work / f"{t}.sqlite"))
+                for t in targets if (args.work / f"{t}.sqlite").exists()]
+    else:
+        with concurrent.futures.ThreadPoolExecutor(args.jobs) as ex:
+            rows = list(ex.map(lambda t: run_target(t, args.python, args.work, args.stride), targets))
     cols = ["target", "mutants", "killed", "survived", "timeouts", "incompetent", "skipped", "baseline_s", "wall_s"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
