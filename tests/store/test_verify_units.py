@@ -176,3 +176,14 @@ def test_unreadable_metadata_is_rebuilt(store):
     np.testing.assert_array_equal(np.asarray(zarr.open_group(str(store), mode="r")["e_err"][:]), before)
     assert V.verify_store(store) == []
     assert V.repair_metadata(store, template, store_encoding(template, CHUNK)) == []
+
+
+def test_galaxy_coordinate_missing_and_undecodable_chunks(tmp_path):
+    """Killed mutant: _is_arange's `except Exception` (tests/MUTATION.md): a galaxy coordinate
+    with a missing chunk and an undecodable one is damage, not a crash."""
+    group = zarr.open_group(str(tmp_path / "g.zarr"), mode="w")
+    a = group.create_array("galaxy", shape=(3,), chunks=(1,), dtype=int, fill_value=0, dimension_names=("galaxy",),
+                           config={"write_empty_chunks": False})
+    a[:] = np.arange(3)  # chunk 0 holds the fill value only: not written
+    (tmp_path / "g.zarr" / "galaxy" / "c" / "1").write_bytes(b"\x01garbage" * 5)
+    assert V._coordinate_damage("galaxy", a) == [V.Damage("galaxy", None, None, "chunk 0 missing")]
