@@ -176,3 +176,19 @@ def test_check_settings():
     for args in (("fancy", 2, 3), ("observed", 1, 3), ("observed", 2, 2)):
         with pytest.raises(ConfigError):
             core.check_settings(*args)
+
+
+def test_cell_with_too_few_usable_galaxies_for_one_method_is_not_fitted():
+    """Killed mutant: estimate's `(n_good < nsb) | (n_cell_all < nsb)` -> `&` (tests/MUTATION.md):
+    a cell of 30 galaxies, 15 of them usable for the second method, is fitted for the first only."""
+    rng = np.random.default_rng(4)
+    n = 30
+    g, et = rng.normal(0, 0.03, (n, 2)), rng.normal(0, 0.2, (n, 2))
+    e = et[:, None, :] + 1.01 * g[:, None, :] + rng.normal(0, 0.05, (n, 2, 2))
+    good = np.ones((n, 2), bool)
+    good[15:, 1] = False
+    out = core.calibrate_arrays(np.zeros(n, int), g, et, e, np.full((n, 2), 0.05), good, 1, n_bootstrap=8)
+    assert np.isfinite(out["m"][0, 0]) and np.isnan(out["m"][0, 1]) and np.isnan(out["delta_e"][0, 1])
+    np.testing.assert_array_equal(out["n_galaxies"], [[30, 15]])
+    np.testing.assert_array_equal(out["n_excluded"], [[0, 15]])
+    np.testing.assert_array_equal(out["n_shear_bins_used"], [[20, 0]])

@@ -3,6 +3,7 @@ synthetic cube (no fits: a few seconds, built once per module and copied per tes
 by hand; the expected galaxy ranges follow from n and chunk alone. Fast enough for the
 mutation pass (scripts/mutation.py, tests/MUTATION.md)."""
 
+import dataclasses
 import shutil
 from types import SimpleNamespace
 
@@ -118,6 +119,9 @@ def test_damaged_chunks_sorts_dedups_and_skips_coordinates():
          V.Damage("method", None, None, "w"), V.Damage("e", 4, 8, "x")]
     assert V.damaged_chunks(d) == [(0, 4), (4, 8), (8, 10)]
     assert V.damaged_chunks([]) == []
+    assert len(set(d + d[:1])) == 5  # hashable (killed mutant: Damage's frozen=True -> False)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        d[0].start = 0
 
 
 def test_per_galaxy_by_dimension_names():
