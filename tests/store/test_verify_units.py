@@ -13,7 +13,7 @@ import zarr
 
 import shapecube as sc
 from shapecube.store import verify as V
-from shapecube.testing import synthetic_cube
+from shapecube.testing import raise_if_dask_computes, synthetic_cube
 
 N, CHUNK = 10, 4  # chunks [0, 4), [4, 8), [8, 10)
 
@@ -170,13 +170,15 @@ def test_repair_through_to_store_verify(store):
 
 
 def test_unreadable_metadata_is_rebuilt(store):
-    """Killed mutant: repair_metadata's variable list `or []` -> `and []` (tests/MUTATION.md)."""
+    """Killed mutants (tests/MUTATION.md): repair_metadata's variable list `or []` -> `and []`,
+    _from_definition's `compute=False` -> `True` and its `tmp / name / "zarr.json"`."""
     from shapecube.store.create import store_encoding, store_template
 
     before = np.asarray(zarr.open_group(str(store), mode="r")["e_err"][:])
     (store / "e_err" / "zarr.json").write_text("{ not json")
     template = store_template(synthetic_cube(N, seed=3, noise=0.1, chunk=CHUNK))
-    assert V.repair_metadata(store, template, store_encoding(template, CHUNK)) == ["e_err"]
+    with raise_if_dask_computes():  # the definition's metadata only, never its values (a run's fits)
+        assert V.repair_metadata(store, template, store_encoding(template, CHUNK)) == ["e_err"]
     np.testing.assert_array_equal(np.asarray(zarr.open_group(str(store), mode="r")["e_err"][:]), before)
     assert V.verify_store(store) == []
     assert V.repair_metadata(store, template, store_encoding(template, CHUNK)) == []
