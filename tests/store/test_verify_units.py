@@ -80,6 +80,14 @@ def test_corrupted_chunk_does_not_decode(store):
     damage = V.verify_store(store)
     assert [(d.variable, d.start, d.stop) for d in damage] == [("e_err", 4, 8)]
     assert damage[0].problem.startswith("does not decode (") and damage[0].problem.endswith(")")
+    # every variable of the chunk is checked, not only up to the first that fails
+    # (killed mutant: the `continue` after a decode failure -> `break`, tests/MUTATION.md)
+    names = ["e", "mag", "size", "fit_flags", "s2n"]
+    for name in names:
+        _chunk_file(store, name, 1).write_bytes(b"\x00garbage" * 7)
+    damage = V.verify_store(store)
+    assert sorted(d.variable for d in damage) == sorted(names + ["e_err"])
+    assert all(d.problem.startswith("does not decode (") and (d.start, d.stop) == (4, 8) for d in damage)
 
 
 def test_coordinate_damage(store):
