@@ -103,6 +103,14 @@ def test_coordinate_damage(store):
     assert V.damaged_chunks(damage) == []
 
 
+def test_undecodable_method_coordinate_outside_the_variables_asked_for(store):
+    """Killed mutant: _methods' `except Exception` (tests/MUTATION.md): verifying some variables
+    of a store whose method coordinate does not decode checks them without the fit rule."""
+    shutil.copyfile(store / "e" / "c" / "0" / "0" / "0", store / "method" / "c" / "0")  # wrong bytes
+    assert V.verify_store(store, variables=["e", "mag"]) == []
+    assert [d.variable for d in V.verify_store(store)] == ["method"]
+
+
 def test_deleted_galaxy_coordinate_is_damage(store):
     (store / "galaxy" / "c" / "0").unlink()  # read as fill values, not 0..n-1
     assert V.verify_store(store) == [V.Damage("galaxy", None, None, "chunk 0 missing")]
@@ -193,8 +201,7 @@ def test_unreadable_metadata_is_rebuilt(store):
 
 
 def test_galaxy_coordinate_missing_and_undecodable_chunks(tmp_path):
-    """Killed mutant: _is_arange's `except Exception` (tests/MUTATION.md): a galaxy coordinate
-    with a missing chunk and an undecodable one is damage, not a crash."""
+    """A galaxy coordinate with a missing chunk and an undecodable one is damage, not a crash."""
     group = zarr.open_group(str(tmp_path / "g.zarr"), mode="w")
     a = group.create_array("galaxy", shape=(3,), chunks=(1,), dtype=int, fill_value=0, dimension_names=("galaxy",),
                            config={"write_empty_chunks": False})
