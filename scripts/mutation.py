@@ -23,9 +23,10 @@ in <-> not in; deleting a ``not``/unary minus), plus AddNot, the boolean/number 
 break/continue, the exception replacer and the zero-iteration loop; and it SKIPS mutants inside
 message text (f-strings, the arguments of ``raise``/``warn``) and ``RemoveDecorator`` (removing
 ``@njit`` runs the same Python code: equivalent up to speed), and of each NumberReplacer pair
-(+1, -1) keeps the first; of what is left it runs every ``STRIDE``-th mutant of grids (2), the
-calibration kernels (5) and verify (2), in source order (all of neff): ~300 mutants at ~20 s
-(one pytest start each, numba recompiling the kernels), two lanes: ~55 min. Targets run ``--jobs`` at a time
+(+1, -1) keeps the first: 179 / 337 / 66 / 110 mutants are kept. Of those it runs every
+``STRIDE``-th in source order (grids 3, calibration kernels 6, neff 2, verify 3): 60 + 57 + 33 + 37
+= 187 mutants at the measured ~30 s each (28-37 s on 2 shared cores: one pytest start per mutant,
+numba recompiling the kernels), two lanes: ~47 min. ``--stride target=1`` runs all. Targets run ``--jobs`` at a time
 (each sequential, its own scratch copy); each mutant has a timeout (the last entry of ``TARGETS``, > 3x the
 target's baseline). Output: a table (target, mutants, killed, survived, timeouts) on stdout and
 the survivors' diffs in ``<work>/<target>.survivors.txt``.
@@ -59,7 +60,7 @@ TARGETS = {
 }
 
 #: every n-th kept mutant only (source order): the kernels' mutants are many and slow (numba recompiles)
-STRIDE = {"grids": 2, "calibration_kernels": 5, "verify": 2}
+STRIDE = {"grids": 3, "calibration_kernels": 6, "neff": 2, "verify": 3}
 
 #: operators kept (everything else is skipped; module docstring)
 KEEP = re.compile(
