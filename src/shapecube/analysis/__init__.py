@@ -5,7 +5,16 @@ calibration kernels (``calibration_kernels``, numpy/numba) and their xarray laye
 (``headline``), the convergence check (``convergence``: Gelman-Rubin) and the pending-galaxy
 filter (``pending``)."""
 
-from shapecube.analysis.calibration import calibrate, with_delta_e
-from shapecube.analysis.grids import grid_edges
+import importlib as _importlib
 
-__all__ = ["calibrate", "grid_edges", "with_delta_e"]
+#: public name -> the module of this package that defines it, imported on first use (PEP 562):
+#: importing ``shapecube`` (which needs a module of this package) does not pull in flox and numba
+#: dispatch tables that only the calibration uses
+_PUBLIC = {"calibrate": "calibration", "with_delta_e": "calibration", "grid_edges": "grids"}
+__all__ = sorted(_PUBLIC)
+
+
+def __getattr__(name):
+    if name in _PUBLIC:
+        return getattr(_importlib.import_module(f"{__name__}.{_PUBLIC[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
