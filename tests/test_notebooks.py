@@ -108,6 +108,7 @@ def test_reproduce_the_paper(tmp_path, monkeypatch):
         assert paper in table, paper
 
 
+@pytest.mark.slow  # ~70 s on 2 cores; its kill/resume path is tests/store/test_cube.py's
 def test_scale_out(tmp_path, monkeypatch):
     nb = run_notebook("03-scale-out.ipynb", tmp_path, monkeypatch, SHAPECUBE_NB_GALAXIES=32,
                       SHAPECUBE_NB_CHUNK=8, SHAPECUBE_NB_CLI_GALAXIES=32, SHAPECUBE_NB_OUTDIR=tmp_path)

@@ -12,7 +12,7 @@ def test_readme_python_snippet_runs(tmp_path):
     text = README.read_text()
     code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
     subs = [
-        ("n_galaxies=4096", "n_galaxies=160"),
+        ("n_galaxies=4096", "n_galaxies=64"),
         ("chunk=256", "chunk=32"),
         ("cube.shapecube.fit()", "cube.shapecube.fit(config=sc.FitConfig(nwalkers=12, nburn=20, nsteps=20, thin=2))"),
         ('"store/run.zarr"', repr(str(tmp_path / "run.zarr"))),

@@ -66,6 +66,7 @@ def _host_features():
     return set(binding.get_host_cpu_features().flatten().split(","))
 
 
+@pytest.mark.slow  # ~30 s: two fresh compiles; a strict xfail that documents a choice
 @pytest.mark.xfail(strict=True, reason="the kernels keep fastmath 'reassoc' (issue 20 item 3, option B): "
                    "sums differ in the last bits between vector widths; docs/decisions.md#reproducibility")
 def test_kernels_bit_identical_across_vector_widths(tmp_path):

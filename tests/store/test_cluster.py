@@ -106,6 +106,7 @@ def test_worker_killed_mid_chunk(tmp_path, scheduler, reference):
     assert_stores_equal(path, reference)
 
 
+@pytest.mark.slow  # ~35 s; a killed client resuming: tests/store/test_cube.py::test_kill_and_resume
 def test_client_killed_then_rerun_resumes(tmp_path, scheduler, reference):
     workers = Workers(scheduler, 2)
     path = tmp_path / "run.zarr"

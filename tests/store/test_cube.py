@@ -11,6 +11,7 @@ import dask
 import numpy as np
 import pytest
 import xarray as xr
+from cli_inprocess import cli
 
 import shapecube as sc
 from shapecube.fit.batch import fit_galaxies
@@ -59,8 +60,9 @@ def test_map_blocks_equals_plain_loop():
             np.testing.assert_array_equal(fitted[name].values[g], res[name][0], err_msg=name)
 
 
-def _cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "shapecube.cli", *args], capture_output=True, text=True, **kw)
+def _cli(*args):
+    """`shapecube *args` in this process (tests/cli_inprocess.py)."""
+    return cli(*args)
 
 
 RUN_ARGS = ["run", "--galaxies", "24", "--chunk", "4", "--walkers", "12", "--burn", "10", "--steps", "10",

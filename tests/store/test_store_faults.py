@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 import xarray as xr
+from cli_inprocess import cli
 
 import shapecube as sc
 from shapecube.store.chunks import mark_pending
@@ -31,8 +32,9 @@ def _cube():
     return sc.simulate(N, seed=SEED, chunk=CHUNK).shapecube.fit(config=FAST)
 
 
-def _cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "shapecube.cli", *args], capture_output=True, text=True, **kw)
+def _cli(*args):
+    """`shapecube *args` in this process (tests/cli_inprocess.py)."""
+    return cli(*args)
 
 
 def _no_traceback(r):
@@ -376,7 +378,7 @@ def test_bad_scheduler_refused_before_any_work(tmp_path):
     with socket.socket() as s:  # a free port: nothing listens there
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    r = _cli(*base, "--scheduler", f"tcp://127.0.0.1:{port}", "--store", str(tmp_path / "b.zarr"), timeout=120)
+    r = _cli(*base, "--scheduler", f"tcp://127.0.0.1:{port}", "--store", str(tmp_path / "b.zarr"))
     assert r.returncode == 2 and f"cannot reach the dask scheduler at tcp://127.0.0.1:{port}" in r.stderr
     _no_traceback(r)
     assert not (tmp_path / "b.zarr").exists()
