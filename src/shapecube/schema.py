@@ -24,7 +24,8 @@ SIGMA_SN = 0.28
 #: rms of each applied shear component (docs/decisions.md#shear)
 SHEAR_SIGMA = 0.02
 
-TRUTH_VARIABLES = ("mag", "size", "sersic_n", "source_id", "e_true", "g_true", "e_lensed", "flux")
+TRUTH_VARIABLES = ("mag", "size", "sersic_n", "source_id", "e_true", "g_true", "e_lensed", "flux",
+                   "psf_fwhm_lsst", "psf_fwhm_euclid", "psf_e_lsst", "psf_e_euclid")
 STAMP_VARIABLES = ("image_lsst", "weight_lsst", "image_euclid", "weight_euclid")
 
 #: name -> (dims after galaxy, dtype, units, long_name)

@@ -1,8 +1,9 @@
 """GalSim stamps of every galaxy in both surveys (paper 2.1; docs/decisions.md#stamps).
 
 Each galaxy is a GalSim Sersic profile with the catalogue's index and half-light radius, given
-the lensed ellipticity, convolved with the survey's circular Gaussian PSF and drawn with the
-pixel response into a stamp centred on the galaxy. Noise is Poisson on the electrons of galaxy +
+the lensed ellipticity, convolved with the survey's PSF (the paper's circular Gaussian by
+default; the profiles of ``shapecube.sim.psf`` otherwise, with the galaxy's own FWHM where the
+seeing varies) and drawn with the pixel response into a stamp centred on the galaxy. Noise is Poisson on the electrons of galaxy +
 sky; the sky is subtracted; stamps are rescaled to surface brightness in the common flux unit F0
 (flux of an AB 24 source) per arcsec^2 (``Survey.electrons_per_flux_unit``), and carry
 inverse-variance weights in the same unit.
@@ -12,8 +13,11 @@ the FFT small: 1-4 ms); Euclid-like stamps by photon shooting, whose cost is bou
 Sersic index (an FFT with the 0.06" PSF explodes for n = 6: seconds and GBs), and which produces
 the source's Poisson noise exactly; the sky's Poisson noise is added to it.
 
-Randomness: galaxy i's noise in survey S comes from ``galaxy_seed(seed, i, "noise:S")`` only, so
-any chunk recomputes bit-identically whatever the chunking.
+Randomness: galaxy i's noise in survey S comes from ``galaxy_seed(seed, i, "noise:S")`` only, and
+its PSF FWHM (where it varies) from the stream ``"psf:S"`` only, so any chunk recomputes
+bit-identically whatever the chunking. The PSF drawn is recorded per galaxy (``psf_fwhm_S``,
+``psf_e_S``): ``shapecube.sim.psf.psf_image(survey, fwhm)`` redraws it from those and the run's
+recorded survey.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ import xarray as xr
 
 from shapecube.errors import ConfigError
 from shapecube.schema import SHEAR_SIGMA, encode_setting, pixel_centres
-from shapecube.sim.psf import galsim_psf
+from shapecube.sim.psf import galsim_psf, psf_fwhm_draws
 from shapecube.sim.seeds import galaxy_seed
 from shapecube.sim.survey import EUCLID, LSST, Survey
 
@@ -115,15 +119,17 @@ def draw_stamp(
     seed: int | None,
     method: str | None = None,
     need_noiseless: bool = False,
+    psf: galsim.GSObject | None = None,
 ):
     """Draw one stamp in electrons.
 
     galaxy: profile with flux in electrons; seed: noise seed (None -> noiseless FFT drawing);
-    method: override ``survey.draw_method``. Returns (noisy electrons with the sky subtracted,
-    noiseless electrons or None), both float64 arrays [y, x].
+    method: override ``survey.draw_method``; psf: the PSF (default: the survey's nominal
+    ``galsim_psf(survey)``). Returns (noisy electrons with the sky subtracted, noiseless
+    electrons or None), both float64 arrays [y, x].
     """
     n = survey.stamp_size
-    obj = galsim.Convolve(galaxy, galsim_psf(survey))
+    obj = galsim.Convolve(galaxy, galsim_psf(survey) if psf is None else psf)
     method = method or survey.draw_method
     if seed is None:
         im = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto")
@@ -154,6 +160,7 @@ def _simulate_arrays(truth: dict, index: np.ndarray, seed: int, config: SimConfi
     e_abs = np.hypot(truth["e_true"][:, 0], truth["e_true"][:, 1])
     for name in SURVEY_NAMES:
         survey = config.survey(name)
+        psf_fwhm = psf_fwhm_draws(survey, seed, index)
         n = survey.stamp_size
         epfu = survey.electrons_per_flux_unit
         images = np.empty((len(index), n, n), dtype=np.float32)
@@ -164,7 +171,8 @@ def _simulate_arrays(truth: dict, index: np.ndarray, seed: int, config: SimConfi
             gal = galaxy_profile(truth["size"][k], truth["sersic_n"][k], e_abs[k], truth["e_lensed"][k], electrons,
                                  config.size_convention)
             noisy, noiseless = draw_stamp(
-                survey, gal, galaxy_seed(seed, int(i), f"noise:{name}"), need_noiseless=config.weight_includes_source
+                survey, gal, galaxy_seed(seed, int(i), f"noise:{name}"), need_noiseless=config.weight_includes_source,
+                psf=galsim_psf(survey, float(psf_fwhm[k])),
             )
             images[k] = noisy / epfu
             var = sky_var + (np.clip(noiseless, 0.0, None) if config.weight_includes_source else 0.0)
@@ -185,7 +193,23 @@ _TRUTH_ATTRS = {
     "g_true": ("1", "applied reduced shear"),
     "e_lensed": ("1", "lensed ellipticity"),
     "flux": ("F0", "true total flux in the common unit of the stamps (F0 = flux of an AB 24 source)"),
+    **{f"psf_fwhm_{name}": ("arcsec", f"{name.upper()}-like PSF drawn: total FWHM before the pixel")
+       for name in SURVEY_NAMES},
+    **{f"psf_e_{name}": ("1", f"{name.upper()}-like PSF drawn: ellipticity, (a-b)/(a+b) convention (reduced shear g)")
+       for name in SURVEY_NAMES},
 }
+
+
+def psf_truth(config: SimConfig, seed: int, n_galaxies: int) -> dict:
+    """The PSF each galaxy's stamps are drawn with, per survey S: ``psf_fwhm_S`` (arcsec, [n])
+    and ``psf_e_S`` ([n, 2]), the truth variables from which ``psf_image`` redraws it."""
+    index = np.arange(n_galaxies, dtype=np.int64)
+    out = {}
+    for name in SURVEY_NAMES:
+        survey = config.survey(name)
+        out[f"psf_fwhm_{name}"] = psf_fwhm_draws(survey, seed, index)
+        out[f"psf_e_{name}"] = np.tile(np.array([survey.psf_e1, survey.psf_e2], dtype=np.float64), (n_galaxies, 1))
+    return out
 
 
 def stamp_attrs(name: str, survey: Survey) -> dict:
@@ -294,6 +318,7 @@ def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: Si
     pop = draw_population(
         n_galaxies, seed, catalogue, random_rotation=config.random_rotation, shear_sigma=config.shear_sigma
     )
+    pop = {**pop, **psf_truth(config, int(seed), n_galaxies)}
     truth = truth_dataset(pop, n_galaxies).chunk({"galaxy": int(chunk)})
     config_json = encode_setting(config.to_dict())
     stamps = xr.map_blocks(

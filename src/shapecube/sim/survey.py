@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 from shapecube.errors import ConfigError
 
-__all__ = ["Survey", "LSST", "EUCLID", "DEPTH_DEFINITIONS", "FWHM_TO_SIGMA", "sky_electrons_per_pixel"]
+__all__ = ["Survey", "LSST", "EUCLID", "DEPTH_DEFINITIONS", "PSF_PROFILES", "FWHM_TO_SIGMA", "sky_electrons_per_pixel"]
 
 #: sigma = FWHM * FWHM_TO_SIGMA for a Gaussian.
 FWHM_TO_SIGMA = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
@@ -30,6 +30,9 @@ FWHM_TO_SIGMA = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
 #: the catalogue's galaxies at 24.5 is 10 ("s2n_w"), or the sky per pixel matches the sky
 #: brightness ("sky").
 DEPTH_DEFINITIONS = ("given", "aperture", "s2n_w", "sky")
+
+#: The PSF profiles a survey's stamps may be drawn with (``shapecube.sim.psf``).
+PSF_PROFILES = ("gaussian", "moffat", "kolmogorov", "airy")
 
 
 def sky_electrons_per_pixel(
@@ -60,6 +63,15 @@ class Survey:
     not re-derive zeta itself (``shapecube.settings`` does when the definition is set);
     sky_brightness: sky surface brightness (AB mag / arcsec^2) behind ``sky_per_exposure``, used
     by the "sky" definition (None: not known).
+
+    The PSF (``shapecube.sim.psf``, docs/decisions.md#psf): psf_profile, one of
+    :data:`PSF_PROFILES` ("gaussian", the paper's, is the default; every profile is allowed for
+    both surveys: "kolmogorov" is meant for the ground, "airy" for space); psf_beta (the Moffat
+    index); psf_lam_nm (nm), psf_diam_m (m, the aperture that diffracts: not the effective
+    ``mirror_diameter`` of the photometry), psf_obscuration (linear fraction), psf_nstruts: the
+    optics of "kolmogorov" and "airy"; psf_jitter_fwhm (arcsec): the Gaussian of "airy" (None:
+    solved so that the total FWHM is psf_fwhm); psf_e1, psf_e2: the PSF's reduced shear g;
+    psf_fwhm_scatter: sigma of ln FWHM from galaxy to galaxy (0: the same PSF for all).
     """
 
     name: str
@@ -76,6 +88,16 @@ class Survey:
     draw_method: str = "fft"
     depth_definition: str = "given"
     sky_brightness: float | None = None
+    psf_profile: str = "gaussian"
+    psf_beta: float = 2.5
+    psf_lam_nm: float | None = None
+    psf_diam_m: float | None = None
+    psf_obscuration: float = 0.0
+    psf_nstruts: int = 0
+    psf_jitter_fwhm: float | None = None
+    psf_e1: float = 0.0
+    psf_e2: float = 0.0
+    psf_fwhm_scatter: float = 0.0
 
     def __post_init__(self):
         for field in ("pixel_scale", "psf_fwhm", "mirror_diameter", "exposure_time", "zeta"):
@@ -99,6 +121,46 @@ class Survey:
                 isinstance(self.sky_brightness, numbers.Real) and math.isfinite(self.sky_brightness)):
             raise ConfigError(f"Survey {self.name!r}: sky_brightness must be a finite number (AB mag/arcsec^2) "
                               f"or None, got {self.sky_brightness!r}")
+        self._check_psf()
+
+    def _check_psf(self):
+        """The PSF fields (``shapecube.sim.psf``): each refusal names its field."""
+        def bad(field, must):
+            return ConfigError(f"Survey {self.name!r}: {field} must be {must}, got {getattr(self, field)!r}")
+
+        def real(value):
+            return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+
+        if self.psf_profile not in PSF_PROFILES:
+            raise bad("psf_profile", f"one of {PSF_PROFILES}")
+        if not (real(self.psf_beta) and self.psf_beta > 1.1):
+            raise bad("psf_beta", "a number > 1.1 (GalSim's untruncated Moffat)")
+        optics = self.psf_profile in ("kolmogorov", "airy")
+        for field in ("psf_lam_nm", "psf_diam_m"):
+            value = getattr(self, field)
+            if value is None and optics:
+                raise bad(field, f"set (a positive number) for psf_profile {self.psf_profile!r}")
+            if value is not None and not (real(value) and value > 0):
+                raise bad(field, "a positive number or None")
+        if not (real(self.psf_obscuration) and 0 <= self.psf_obscuration < 1):
+            raise bad("psf_obscuration", "a number in [0, 1)")
+        if not (isinstance(self.psf_nstruts, numbers.Integral) and not isinstance(self.psf_nstruts, bool)
+                and self.psf_nstruts >= 0):
+            raise bad("psf_nstruts", "an integer >= 0")
+        if self.psf_jitter_fwhm is not None and not (real(self.psf_jitter_fwhm) and self.psf_jitter_fwhm > 0):
+            raise bad("psf_jitter_fwhm", "a positive number (arcsec) or None")
+        for field in ("psf_e1", "psf_e2"):
+            if not real(getattr(self, field)):
+                raise bad(field, "a finite number")
+        if not math.hypot(self.psf_e1, self.psf_e2) < 1:
+            raise ConfigError(f"Survey {self.name!r}: psf_e1, psf_e2 must have |g| < 1, got "
+                              f"({self.psf_e1!r}, {self.psf_e2!r})")
+        if not (real(self.psf_fwhm_scatter) and self.psf_fwhm_scatter >= 0):
+            raise bad("psf_fwhm_scatter", "a number >= 0 (the sigma of ln FWHM)")
+        if self.psf_fwhm_scatter and self.psf_profile == "airy" and self.psf_jitter_fwhm is not None:
+            raise ConfigError(f"Survey {self.name!r}: psf_fwhm_scatter must be 0 for psf_profile 'airy' with a given "
+                              "psf_jitter_fwhm (the optics and the jitter fix the size; set psf_jitter_fwhm = none to "
+                              "solve it from psf_fwhm)")
 
     # --- geometry -----------------------------------------------------------------------
     @property
@@ -190,6 +252,13 @@ LSST = Survey(
     draw_method="fft",
     depth_definition="given",
     sky_brightness=20.5,  # i band, Appendix A (with zeta = 0.999 it gives the 975.7 e-/pixel)
+    # the optics of psf_profile = "kolmogorov": Rubin's 8.36 m primary with a 0.61 linear central
+    # obscuration (the values of issue 21; Ivezic et al. 2019, ApJ 873, 111, describe the 8.4 m primary
+    # of 6.4 m effective diameter), at 750 nm, the middle of the i band (~690-820 nm); the spider is left
+    # out (thin vanes change the core little)
+    psf_lam_nm=750.0,
+    psf_diam_m=8.36,
+    psf_obscuration=0.61,
 )
 
 #: Euclid VIS zero point. The paper gives none (docs/decisions.md#surveys). We choose zeta such that a
@@ -223,6 +292,15 @@ EUCLID = Survey(
     draw_method="phot",
     depth_definition="aperture",
     sky_brightness=EUCLID_SKY_BRIGHTNESS,
+    # the optics of psf_profile = "airy": the 1.2 m primary, central obscuration 0.33, at 725 nm (the
+    # middle of the VIS band, 550-900 nm), as the Euclid SHE simulations' OpticalPSF (which adds 3 struts:
+    # psf_nstruts = 3); the 0.10" Gaussian for jitter and charge diffusion brings the total to ~0.15"
+    # before the pixel, the in-flight VIS PSF of ~0.16" with it (Cropper et al. 2025, A&A 697, A2;
+    # arXiv:2503.15303)
+    psf_lam_nm=725.0,
+    psf_diam_m=1.2,
+    psf_obscuration=0.33,
+    psf_jitter_fwhm=0.10,
 )
 
 SURVEYS = {"lsst": LSST, "euclid": EUCLID}
