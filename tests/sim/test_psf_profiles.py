@@ -37,10 +37,13 @@ def _half_max_diameter(im):
     r = np.hypot(x - c, y - c) * im.scale
     edges = np.arange(0.0, r.max(), 0.5 * im.scale)
     idx = np.digitize(r.ravel(), edges)
-    prof = np.bincount(idx, a.ravel(), len(edges) + 1)[1:-1] / np.maximum(np.bincount(idx, None, len(edges) + 1)[1:-1], 1)
-    rc = 0.5 * (edges[1:] + edges[:-1])
-    j = int(np.argmax(prof < 0.5 * a.max()))
-    return 2.0 * np.interp(0.5 * a.max(), [prof[j], prof[j - 1]], [rc[j], rc[j - 1]])
+    count = np.bincount(idx, None, len(edges) + 1)
+    keep = count > 0
+    prof = np.bincount(idx, a.ravel(), len(edges) + 1)[keep] / count[keep]
+    rc = np.bincount(idx, r.ravel(), len(edges) + 1)[keep] / count[keep]
+    half = 0.5 * prof[0]
+    j = int(np.argmax(prof < half))
+    return 2.0 * np.interp(half, [prof[j], prof[j - 1]], [rc[j], rc[j - 1]])
 
 
 @pytest.mark.parametrize("survey,fwhm", [
@@ -57,13 +60,18 @@ def test_drawn_fwhm_is_the_requested(survey, fwhm):
     assert _half_max_diameter(im) == pytest.approx(fwhm, rel=0.01)
 
 
-def test_kolmogorov_solve_is_tight():
-    s = LSST.replace(psf_profile="kolmogorov")
-    im = _fine(galsim_psf(s, 0.8), 0.8, per_fwhm=120)
-    assert im.calculateFWHM() == pytest.approx(0.8, rel=2e-3)
-    # the optics matter: the atmosphere alone is narrower than the total
-    atmosphere_only = _fine(galsim.Kolmogorov(fwhm=0.8), 0.8, per_fwhm=120).calculateFWHM()
-    assert atmosphere_only == pytest.approx(0.8, rel=2e-3)
+@pytest.mark.parametrize("diam,fwhm", [(8.36, 0.8), (8.36, 0.45), (2.0, 0.3)])
+def test_kolmogorov_solve_is_tight(diam, fwhm):
+    """The atmosphere is solved so that the total is psf_fwhm: the obscured Airy's wings widen
+    the core by ~1% even at 8.36 m, more where lambda/D is larger (2 m: 0.077")."""
+    from shapecube.sim.psf import free_component_fwhm
+
+    s = LSST.replace(psf_profile="kolmogorov", psf_diam_m=diam)
+    assert _fine(galsim_psf(s, fwhm), fwhm, per_fwhm=60).calculateFWHM() == pytest.approx(fwhm, rel=2e-3)
+    atmosphere = free_component_fwhm("kolmogorov", fwhm, s.psf_lam_nm, diam, s.psf_obscuration)
+    naive = galsim.Convolve(galsim.Kolmogorov(fwhm=fwhm), galsim.Airy(lam=s.psf_lam_nm, diam=diam, obscuration=0.61))
+    assert atmosphere < 0.995 * fwhm
+    assert _fine(naive, fwhm, per_fwhm=60).calculateFWHM() > 1.005 * fwhm
 
 
 def test_euclid_airy_has_the_in_flight_size():
@@ -158,13 +166,15 @@ def test_psf_image(survey):
     one = psf_image(survey)
     assert one.shape == (survey.stamp_size,) * 2 and one.sum() == pytest.approx(1.0, abs=1e-12)
     ref = galsim_psf(survey).drawImage(nx=survey.stamp_size, ny=survey.stamp_size, scale=survey.pixel_scale,
-                                       method="auto").array
-    np.testing.assert_allclose(one, ref / ref.sum(), rtol=0, atol=1e-12)
-    # oversampled by 3 (odd: every third sample falls on a native pixel centre): the same function
+                                       method="auto", dtype=np.float64).array
+    np.testing.assert_allclose(one, ref / ref.sum(), rtol=1e-14, atol=0)
+    # oversampled by 3 (odd: every third sample falls on a native pixel centre): the same function,
+    # to the accuracy of GalSim's FFTs (folding and maxk thresholds 5e-3, 1e-3)
     three = psf_image(survey, oversample=3)
     assert three.shape == (3 * survey.stamp_size,) * 2 and three.sum() == pytest.approx(1.0, abs=1e-12)
     on_centres = three[1::3, 1::3]
-    np.testing.assert_allclose(on_centres / on_centres.sum(), one, rtol=0, atol=2e-4 * one.max())
+    np.testing.assert_allclose(on_centres / on_centres.sum(), one, rtol=0, atol=1e-3 * one.max())
+    assert not np.allclose(three[0::3, 0::3] / three[0::3, 0::3].sum(), one, rtol=0, atol=1e-2 * one.max())
     # centred like the stamps: at the image centre
     c = np.arange(3 * survey.stamp_size) - 0.5 * (3 * survey.stamp_size - 1)
     assert abs((three.sum(0) * c).sum()) < 1e-3 and abs((three.sum(1) * c).sum()) < 1e-3
@@ -175,8 +185,8 @@ def test_psf_image_is_the_stamps_psf():
     """A point source drawn as a stamp is psf_image, up to the flux."""
     s = LSST.replace(psf_profile="moffat", psf_e2=0.05)
     point = galsim.DeltaFunction(flux=1.0)
-    stamp, _ = draw_stamp(s, point, None, psf=galsim_psf(s, 0.65))
-    np.testing.assert_allclose(stamp / stamp.sum(), psf_image(s, 0.65), rtol=0, atol=1e-10)
+    stamp, _ = draw_stamp(s, point, None, psf=galsim_psf(s, 0.65))  # drawn in float32, as the stamps
+    np.testing.assert_allclose(stamp / stamp.sum(), psf_image(s, 0.65), rtol=0, atol=1e-6 * stamp.max() / stamp.sum())
 
 
 @pytest.mark.parametrize("item,key", [

@@ -55,11 +55,11 @@ __all__ = ["galsim_psf", "psf_image", "psf_fwhm_draws", "nominal_psf_fwhm", "pro
 #: points of the k-space line of :func:`profile_fwhm` (from k = 0 to twice the profile's maxk)
 _NK = 4000
 #: directions (over [0, pi)) of the k-space lines averaged for a profile with struts
-_N_ANGLES_STRUTS = 8
+_N_ANGLES_STRUTS = 6
 #: the free component's FWHM is tabulated over [_TABLE_RANGE[0], _TABLE_RANGE[1]] times the
 #: optics' own FWHM, on _TABLE_POINTS log-spaced values
 _TABLE_RANGE = (0.05, 400.0)
-_TABLE_POINTS = 96
+_TABLE_POINTS = 64
 
 
 # --- measuring a FWHM -------------------------------------------------------------------------
@@ -207,16 +207,15 @@ def psf_image(survey: Survey, fwhm: float | None = None, oversample: int = 1, si
     with the survey's pixel (``pixel_scale`` arcsec), sampled every ``pixel_scale / oversample``
     arcsec, centred like the stamps (on the image's centre: between the four central pixels of an
     even-sized image). ``size`` defaults to ``stamp_size * oversample``. ``oversample = 1`` is the
-    stamps' own drawing (GalSim's method "auto")."""
+    stamps' own drawing (GalSim's method "auto"), in double precision."""
     if not (isinstance(oversample, (int, np.integer)) and oversample >= 1):
         raise ConfigError(f"psf_image: oversample must be an integer >= 1, got {oversample!r}")
     size = int(size) if size is not None else survey.stamp_size * int(oversample)
     psf = galsim_psf(survey, fwhm)
     scale = survey.pixel_scale / oversample
     if oversample == 1:
-        im = psf.drawImage(nx=size, ny=size, scale=scale, method="auto")
+        im = psf.drawImage(nx=size, ny=size, scale=scale, method="auto", dtype=np.float64)
     else:
         im = galsim.Convolve(psf, galsim.Pixel(survey.pixel_scale)).drawImage(nx=size, ny=size, scale=scale,
-                                                                              method="no_pixel")
-    arr = im.array.astype(np.float64)
-    return arr / arr.sum()
+                                                                              method="no_pixel", dtype=np.float64)
+    return im.array / im.array.sum()
