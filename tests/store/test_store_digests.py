@@ -25,6 +25,14 @@ VOLATILE = {"compute_seconds", "done_at", "build"}
 VOLATILE_ATTRS = {"builds"}
 #: volatile variables added to the store after the digests were recorded: left out of its variable list too
 ADDED_SINCE_RECORDING = {"build"}
+#: variables added since, with digests recorded when they were added (issue 21: the PSF each
+#: galaxy was drawn with): left out of the attrs' variable list, so the attrs digest stays the
+#: recorded one; their own digests were added to the file beside the others
+NEW_VARIABLES = {"psf_fwhm_lsst", "psf_fwhm_euclid", "psf_e_lsst", "psf_e_euclid"}
+#: Survey fields added since (issue 21: the PSF profiles), all at their defaults in this run: left
+#: out of the recorded simulation_config, so the attrs digest stays the recorded one
+NEW_SURVEY_FIELDS = {"psf_profile", "psf_beta", "psf_lam_nm", "psf_diam_m", "psf_obscuration", "psf_nstruts",
+                     "psf_jitter_fwhm", "psf_e1", "psf_e2", "psf_fwhm_scatter"}
 
 
 def store_digests(path) -> dict:
@@ -43,7 +51,13 @@ def store_digests(path) -> dict:
     # stores had it); every other attribute must be unchanged
     attrs = {k: v for k, v in ds.attrs.items() if k not in VOLATILE_ATTRS}
     if "shapecube_variables" in attrs:
-        attrs["shapecube_variables"] = [v for v in attrs["shapecube_variables"] if v not in ADDED_SINCE_RECORDING]
+        attrs["shapecube_variables"] = [v for v in attrs["shapecube_variables"]
+                                        if v not in ADDED_SINCE_RECORDING | NEW_VARIABLES]
+    if "simulation_config" in attrs:
+        config = json.loads(attrs["simulation_config"])
+        for survey in ("lsst", "euclid"):
+            config[survey] = {k: v for k, v in config[survey].items() if k not in NEW_SURVEY_FIELDS}
+        attrs["simulation_config"] = json.dumps(config, sort_keys=True)
     out["attrs"] = hashlib.sha256(json.dumps(attrs, sort_keys=True, default=str).encode()).hexdigest()
     return out
 
