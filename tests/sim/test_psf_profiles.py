@@ -157,7 +157,8 @@ def test_cube_records_the_psf_and_redraws_it():
 
     noisy, _ = draw_stamp(rec.lsst, gal, galaxy_seed(4, k, "noise:lsst"),
                           psf=galsim_psf(rec.lsst, float(cube.psf_fwhm_lsst.values[k])))
-    np.testing.assert_array_equal((noisy / rec.lsst.electrons_per_flux_unit).astype(np.float32), cube.image_lsst.values[k])
+    np.testing.assert_array_equal((noisy / rec.lsst.electrons_per_flux_unit).astype(np.float32),
+                                  cube.image_lsst.values[k])
 
 
 @pytest.mark.parametrize("survey", [LSST, LSST.replace(psf_profile="kolmogorov", psf_e1=0.03),

@@ -3,9 +3,9 @@
 Each galaxy is a GalSim Sersic profile with the catalogue's index and half-light radius, given
 the lensed ellipticity, convolved with the survey's PSF (the paper's circular Gaussian by
 default; the profiles of ``shapecube.sim.psf`` otherwise, with the galaxy's own FWHM where the
-seeing varies) and drawn with the pixel response into a stamp centred on the galaxy. Noise is Poisson on the electrons of galaxy +
-sky; the sky is subtracted; stamps are rescaled to surface brightness in the common flux unit F0
-(flux of an AB 24 source) per arcsec^2 (``Survey.electrons_per_flux_unit``), and carry
+seeing varies) and drawn with the pixel response into a stamp centred on the galaxy. Noise is
+Poisson on the electrons of galaxy + sky; the sky is subtracted; stamps are rescaled to surface
+brightness in the common flux unit F0 (flux of an AB 24 source) per arcsec^2 (``Survey.electrons_per_flux_unit``), and carry
 inverse-variance weights in the same unit.
 
 Drawing method per survey (``Survey.draw_method``): LSST-like stamps by FFT (the 0.7" PSF keeps
