@@ -58,6 +58,23 @@ def reference_kernel(src: str):
     return ref, NGEOM
 
 
+def reference_geoms(geoms, ref_ngeom):
+    """This tree's ``geoms`` for a reference version: the first ``ref_ngeom`` columns, and where
+    the reference predates the mixture PSF (its column 6 the round PSF's per-axis variance,
+    ``G_PSF_VAR``, where this tree holds the number of PSF Gaussians) that variance: the Ixx of
+    this tree's one-Gaussian, round, centred PSF."""
+    from shapecube.fit.gmix.mixture import G_NPSF, G_PSF, NGEOM, PSF_IXX, PSF_IXY, PSF_IYY
+
+    ref = np.ascontiguousarray(geoms[:, :ref_ngeom])
+    if ref_ngeom < NGEOM:
+        psf = geoms[:, G_PSF:G_PSF + PSF_IYY + 1]
+        if not (np.all(geoms[:, G_NPSF] == 1) and np.all(psf[:, PSF_IXX] == psf[:, PSF_IYY])
+                and np.all(psf[:, PSF_IXY] == 0)):
+            raise SystemExit("the reference kernel knows only round Gaussian PSFs")
+        ref[:, G_NPSF] = psf[:, PSF_IXX]
+    return ref
+
+
 def looped(f):
     @njit
     def loop(reps, x, data, wts, geoms, pk, fk, prior, tol, out):
@@ -96,7 +113,7 @@ def main():
             except (np.linalg.LinAlgError, ValueError):
                 continue
             exact = ss.log_posterior(x)
-            geoms = {"reference": np.ascontiguousarray(ss.geoms[:, :ref_ngeom]), "this tree": ss.geoms}
+            geoms = {"reference": reference_geoms(ss.geoms, ref_ngeom), "this tree": ss.geoms}
             out = np.empty(25)
             best = {k: np.inf for k in kernels}
             for k, f in kernels.items():

@@ -267,7 +267,7 @@ def test_column_kernel_equals_row_kernel(one_weight):
     with per-pixel weights and with one weight per stamp (the column kernel's weight-free
     reduction), and the per-pixel path agrees on a one-weight stamp too."""
     from shapecube.fit.gmix.likelihood import _col_workspace, _stamp_cols, _stamp_cross
-    from shapecube.fit.gmix.mixture import CHI2_CUT, G_PSF_VAR, G_WCONST, _comps, _grid, _setup, _workspace
+    from shapecube.fit.gmix.mixture import CHI2_CUT, G_WCONST, _comps, _grid, _setup, _workspace
 
     rng = np.random.default_rng(2)
     truth = np.array([0.0, 0.0, 0.3, -0.2, 0.4, 5.0])
@@ -287,10 +287,9 @@ def test_column_kernel_equals_row_kernel(one_weight):
     nfall = 0
     for par in truth + rng.normal(0, 1, (30, 6)) * np.array([0.3, 0.3, 0.2, 0.2, 0.2, 1.0]):
         par[4] = abs(par[4])
-        assert _setup(par[2], par[3], par[4], par[5], ss.geoms[0, G_PSF_VAR], h, ss.pk, ss.fk, cm)
-        a, a0 = (_stamp_cols(par[0], par[1], ss.data, ss.wts, g, cm, cw, cut, wc)
-                 for wc in (wconst, 0.0))
-        b = _stamp_cross(par[0], par[1], ss.data, ss.wts, g, cm, rw, cut)
+        assert _setup(*par, ss.geoms, 0, ss.pk, ss.fk, cm) == nc
+        a, a0 = (_stamp_cols(ss.data, ss.wts, g, cm, nc, cw, cut, wc) for wc in (wconst, 0.0))
+        b = _stamp_cross(ss.data, ss.wts, g, cm, nc, rw, cut)
         assert not cw.mbuf.any()  # the model buffer is left zeroed
         if np.isnan(a):  # not applicable (|rho| > RHO_MAX): the row kernel is used instead
             nfall += 1

@@ -24,7 +24,6 @@ from shapecube.fit.config import (
     make_stampset,
     stamp_ok,
 )
-from shapecube.fit.gmix.mixture import G_PSF_VAR
 from shapecube.fit.gmix.models import pixel_coords
 from shapecube.fit.gmix.prior import Prior
 from shapecube.fit.gmix.stamps import StampSet
@@ -57,7 +56,7 @@ def start_point(ss: StampSet, e_start) -> np.ndarray:
         tsum = float(d.sum())
         r2 = x[None, :] ** 2 + y[:, None] ** 2
         t_obs = float((d * r2).sum()) / tsum if tsum > 0 else np.nan
-        psf_T = 2.0 * ss.geoms[s, G_PSF_VAR]
+        psf_T = ss.psf_T[s]  # the PSF's T about the stamp centre (a mixture PSF: its moments)
         T = t_obs - psf_T
         if not np.isfinite(T):
             T = psf_T

@@ -1,8 +1,8 @@
 """Gaussian-mixture galaxy models and fast numba kernels (our own ngmix-like engine).
 
 Modules: ``models`` (mixture coefficients, numpy reference images), ``prior`` (the fit's prior,
-the one definition), ``stamps`` (``StampSet``: a fit's stamps packed for the kernels, and the
-Python entry points); the numba kernels by job: ``mixture`` (a mixture on a pixel grid, shared),
+the one definition), ``psfmix`` (``PsfMixture``: a stamp's PSF as a Gaussian mixture),
+``stamps`` (``StampSet``: a fit's stamps packed for the kernels, and the Python entry points); the numba kernels by job: ``mixture`` (a mixture on a pixel grid, shared),
 ``likelihood`` (batched log-posteriors, truncation bound), ``render`` (model images, residuals).
 The samplers that call these kernels are ``shapecube.fit.samplers``. ``_cache`` keeps numba's
 on-disk cache in step with these sources (numba alone would miss an edit of a callee in another
@@ -26,6 +26,7 @@ from .models import (
     psf_variance,
 )
 from .prior import F_MAX, T_MAX, Prior
+from .psfmix import PsfMixture
 from .render import render_flat, residuals_flat
 from .stamps import StampSet, model_image
 
@@ -36,6 +37,7 @@ __all__ = [
     "F_MAX",
     "MODELS",
     "Prior",
+    "PsfMixture",
     "T_MAX",
     "StampSet",
     "distortion_from_e",

@@ -22,8 +22,9 @@ Speed (see benchmarks/RESULTS.md):
   half-step), priors included, so Python is entered once per half-step.
 
 Truncation (``logpost_batch(..., tol)``, ``_cuts``). Per stamp (tol_s = tol / n_stamps),
-K = number of components, M = sum_k norm_k (>= the model's maximum: every component is <=
-its peak norm_k), SW = sum w, SWD = sum w |d|; tau = min(tol_s / (2 K (SWD + M SW)),
+K = number of convolved components (ncomp_gal x n_psf: galaxy component k through PSF
+Gaussian j, ``mixture._setup``), M = sum_k norm_k over all of them (>= the model's maximum:
+every component is <= its peak norm_k), SW = sum w, SWD = sum w |d|; tau = min(tol_s / (2 K (SWD + M SW)),
 sqrt(tol_s / SW) / K). Component k is evaluated wherever norm_k exp(-chi^2/2) >= tau, i.e.
 chi^2 < cut_k = 2 ln(norm_k / tau) (capped at CHI2_CUT, the exact mode's level; no pixel at
 all if norm_k <= tau). Claim: |loglike_trunc - loglike_exact| <= tol_s per stamp, so <= tol
@@ -34,8 +35,16 @@ is a sum over dropped components of values < tau each, so 0 <= delta_p < K tau, 
   |L(t) - L(m)| <= K tau (sum w |d| + M sum w) + 1/2 K^2 tau^2 sum w
                <= tol_s / 2 + tol_s / 2.
 (Pixels dropped only by the CHI2_CUT cap belong to the exact model's own 1e-16 truncation.)
-Tested on noisy, masked stamps for random parameters (tests/test_gmix.py). The bound is
-conservative: measured differences at tol = 1e-3 are ~1e-8.
+The proof uses only that every convolved component is >= 0 (so 0 <= delta_p and t_p <= m_p)
+and <= its peak norm_k: it holds for a mixture PSF as for the round Gaussian, with K and M
+counted over the ncomp_gal x n_psf convolved components, provided that every PSF weight w_j
+is > 0 (then norm = F p_k w_j / (2 pi sqrt det) >= 0 for F >= 0, the prior's support).
+``psfmix.PsfMixture`` refuses weights <= 0 (a mixture with negative Gaussians would need
+|norm| in M and two-sided deltas; not needed for the EM fits of ``shapecube.fit.psf``, whose
+weights are positive by construction). Tested on noisy, masked stamps for random parameters,
+with the round PSF and with a 3-Gaussian elliptical, offset PSF (tests/fit/test_gmix.py,
+tests/fit/test_psf_engine.py). The bound is conservative: measured differences at
+tol = 1e-3 are ~1e-8.
 """
 
 from __future__ import annotations
@@ -52,7 +61,6 @@ from .mixture import (
     CHI2_CUT,
     G_NX,
     G_NY,
-    G_PSF_VAR,
     G_SUM_W,
     G_SUM_WABSD,
     G_SUM_WD2,
@@ -60,6 +68,7 @@ from .mixture import (
     _accumulate_row,
     _comps,
     _grid,
+    _ncomp_max,
     _prepass,
     _setup,
     _workspace,
@@ -76,15 +85,14 @@ ColWork = namedtuple("ColWork", ["mbuf", "v", "S", "ex", "bits", "box"])
 
 
 @njit(**_JIT_NORC)
-def _stamp_cross(c1, c2, data, wts, g, cm, rw, cut):
+def _stamp_cross(data, wts, g, cm, ncomp, rw, cut):
     """sum over the stamp ``g`` (``mixture.Grid``) of w m (m - 2 d) (chi^2 minus sum w d^2),
-    for the components ``cm`` (``mixture.Comps``), with the row kernel (scratch ``rw``:
-    ``mixture.RowWork``)."""
-    _prepass(c1, c2, g, cm, rw, cut)
+    for the first ``ncomp`` components of ``cm`` (``mixture.Comps``), with the row kernel
+    (scratch ``rw``: ``mixture.RowWork``)."""
+    _prepass(g, cm, ncomp, rw, cut)
     off, ny, nx = g.off, g.ny, g.nx
     norm, q = cm.norm, cm.q
     buf, jlo, jhi, ex = rw.buf, rw.jlo, rw.jhi, rw.ex
-    ncomp = norm.size
     acc = 0.0
     for i in range(ny):
         ulo = nx
@@ -126,8 +134,9 @@ def _col_workspace(geoms, ncomp):
 
 
 @njit(**_JIT_NORC)
-def _stamp_cols(c1, c2, data, wts, g, cm, cw, cut, wconst):
-    """Same quantity as ``_stamp_cross`` (sum over the stamp of w m (m - 2 d)), computed with
+def _stamp_cols(data, wts, g, cm, ncomp, cw, cut, wconst):
+    """Same quantity as ``_stamp_cross`` (sum over the stamp of w m (m - 2 d), components
+    k < ``ncomp`` of ``cm``), computed with
     SIMD-friendly column recurrences (scratch ``cw``: ``ColWork``; ``wconst``: the stamp's one
     weight, or 0); returns NaN (and touches nothing) where not applicable.
 
@@ -151,15 +160,16 @@ def _stamp_cols(c1, c2, data, wts, g, cm, cw, cut, wconst):
     relative error ~ 4 ny eps of the value (tested against the exact model and the row
     kernel)."""
     off, ny, nx, x0, y0, h = g
-    A, B, C, Syy, norm, q = cm
+    A, B, C, Syy, norm, q, cx, cy = cm
     mbuf, v, S, ex, bits, box = cw
-    ncomp = A.size
     h2 = h * h
     uilo = ny
     uihi = -1
     ujlo = nx
     ujhi = -1
     for k in range(ncomp):
+        c1 = cx[k]
+        c2 = cy[k]
         Ak = A[k]
         Bk = B[k]
         Ck = C[k]
@@ -323,11 +333,11 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
     """
     nw = pars.shape[0]
     nst = geoms.shape[0]
-    ncomp = pk.size
-    cm = _comps(ncomp)
-    rw = _workspace(geoms, ncomp)
-    cw = _col_workspace(geoms, ncomp)
-    cut = np.full(ncomp, CHI2_CUT)
+    kmax = _ncomp_max(geoms, pk.size)
+    cm = _comps(kmax)
+    rw = _workspace(geoms, kmax)
+    cw = _col_workspace(geoms, kmax)
+    cut = np.full(kmax, CHI2_CUT)
     tol_s = tol / nst
     for iw in range(nw):
         c1 = pars[iw, 0]
@@ -344,13 +354,14 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
         ok = True
         for s in range(nst):
             g = _grid(geoms, s)
-            if not _setup(e1, e2, T, F, geoms[s, G_PSF_VAR], g.h, pk, fk, cm):
+            nc = _setup(c1, c2, e1, e2, T, F, geoms, s, pk, fk, cm)
+            if nc == 0:
                 ok = False
                 break
             if tol_s > 0.0:
-                _cuts(tol_s, geoms[s, G_SUM_WABSD], geoms[s, G_SUM_W], ncomp, cm.norm, cut)
-            cr = _stamp_cols(c1, c2, data, wts, g, cm, cw, cut, geoms[s, G_WCONST])
+                _cuts(tol_s, geoms[s, G_SUM_WABSD], geoms[s, G_SUM_W], nc, cm.norm, cut)
+            cr = _stamp_cols(data, wts, g, cm, nc, cw, cut, geoms[s, G_WCONST])
             if cr != cr:  # column kernel not applicable (very elongated / narrow component)
-                cr = _stamp_cross(c1, c2, data, wts, g, cm, rw, cut)
+                cr = _stamp_cross(data, wts, g, cm, nc, rw, cut)
             chi2 += geoms[s, G_SUM_WD2] + cr
         out[iw] = lp - 0.5 * chi2 if ok else -np.inf

@@ -4,24 +4,37 @@
 Stamps are passed packed: all pixels of all stamps of one fit in one flat float64 array
 (``data``, ``wts``), and one row of ``geoms`` per stamp (``NGEOM`` columns):
 
-    geoms[s] = (ny, nx, offset, x0, y0, h, psf_var, sum_w_d2, sum_w_absd, sum_w, w_const)
+    geoms[s] = (ny, nx, offset, x0, y0, h, n_psf, sum_w_d2, sum_w_absd, sum_w, w_const,
+                psf_0, ..., psf_{NPSF_MAX-1})
 
-(columns ``G_NY`` ... ``G_WCONST``: the kernels index ``geoms`` by these names only; numba
-reads module-level ints as compile-time constants)
+(columns ``G_NY`` ... ``G_WCONST``, then from ``G_PSF`` the stamp's PSF: the kernels index
+``geoms`` by these names only; numba reads module-level ints as compile-time constants)
 
-(x0, y0) the sky position (arcsec) of pixel (0, 0), h the pixel scale, psf_var the per-axis PSF
-variance added to each component, sum_w_d2 = sum(w d^2), sum_w_absd = sum(w |d|), sum_w =
-sum(w) of the stamp (precomputed once, ``stamps.StampSet``), w_const the weight where all of
-the stamp's pixels have one weight (> 0; sky-limited stamps, the simulation's default), else 0.
+(x0, y0) the sky position (arcsec) of pixel (0, 0), h the pixel scale, n_psf the number of
+Gaussians of the stamp's PSF (1 ... NPSF_MAX), sum_w_d2 = sum(w d^2), sum_w_absd = sum(w |d|),
+sum_w = sum(w) of the stamp (precomputed once, ``stamps.StampSet``), w_const the weight where
+all of the stamp's pixels have one weight (> 0; sky-limited stamps, the simulation's default),
+else 0. The PSF is a mixture of n_psf Gaussians, Gaussian j in the PSF_NCOL columns from
+``G_PSF + PSF_NCOL j``: (w, dx, dy, Ixx, Ixy, Iyy) at the offsets ``PSF_W`` ... ``PSF_IYY`` (weight,
+centre offset in arcsec, covariance in arcsec^2; ``psfmix.PsfMixture.packed``; rows j >= n_psf
+are zero and never read). The round Gaussian PSF of variance s^2 per axis is the one-row
+mixture (1, 0, 0, s^2, 0, s^2).
+
+The PSF convolution is analytic (the convolution of two Gaussians is the Gaussian of the summed
+means and covariances): galaxy component k (flux F p_k, covariance Sigma_k, centre c) through
+PSF Gaussian j is the Gaussian of flux F p_k w_j, covariance Sigma_k + Psi_j, centre c + d_j, so
+a stamp's model is a mixture of K = ncomp_gal n_psf Gaussians (``_setup``; convolved component
+t = k n_psf + j), and every kernel below works on those K components whatever their origin.
 
 The kernels pass their data in small named tuples (numba passes a tuple's fields as separate
 machine arguments, so this costs nothing): ``Grid`` (one stamp's pixel grid, ``_grid``),
 ``Comps`` (the per-component arrays that ``_setup`` fills, ``_comps``), ``RowWork`` (the row
 kernel's scratch, ``_workspace``).
 
-Here: ``_setup`` (each component's inverse covariance, marginal y variance, normalisation and
-row ratio from (e1, e2, T, F) and the PSF); ``vexp`` (exp as a vectorisable loop); the row
-kernel's pieces ``_prepass`` and ``_accumulate_row``, and ``_workspace`` (its scratch arrays).
+Here: ``_setup`` (each convolved component's centre, inverse covariance, marginal y variance,
+normalisation and row ratio from (c1, c2, e1, e2, T, F) and the stamp's PSF); ``vexp`` (exp as
+a vectorisable loop); the row kernel's pieces ``_prepass`` and ``_accumulate_row``, and
+``_workspace`` (its scratch arrays); ``_ncomp_max`` (the scratch's number of components).
 
 * No exp per pixel. Along a pixel row a Gaussian is a geometric recurrence, g_{j+1} = g_j r_j,
   r_{j+1} = r_j q with q = exp(-A h^2): two multiplies per pixel and component, plus two exps
@@ -50,33 +63,47 @@ from collections import namedtuple
 import numpy as np
 from numba import njit
 
-__all__ = ["CHI2_CUT", "G_H", "G_NX", "G_NY", "G_OFF", "G_PSF_VAR", "G_SUM_W", "G_SUM_WABSD",
-           "G_SUM_WD2", "G_WCONST", "G_X0", "G_Y0", "NGEOM", "Comps", "Grid", "RowWork", "vexp",
-           "vexp_fma"]
+__all__ = ["CHI2_CUT", "G_H", "G_NPSF", "G_NX", "G_NY", "G_OFF", "G_PSF", "G_SUM_W", "G_SUM_WABSD",
+           "G_SUM_WD2", "G_WCONST", "G_X0", "G_Y0", "NGEOM", "NPSF_MAX", "PSF_DX", "PSF_DY", "PSF_IXX",
+           "PSF_IXY", "PSF_IYY", "PSF_NCOL", "PSF_W", "Comps", "Grid", "RowWork", "vexp", "vexp_fma"]
 
 #: components are evaluated where chi^2 < CHI2_CUT, i.e. value > exp(-CHI2_CUT/2) ~ 1e-16 peak
 CHI2_CUT = 73.7
 #: columns of ``geoms`` (module docstring): pixel rows, columns, offset of the stamp's first
 #: pixel in the flat arrays (stored as floats, read with int()), sky position of pixel (0, 0)
-#: (arcsec), pixel scale, PSF variance per axis, sum(w d^2), sum(w |d|), sum(w), the one weight
+#: (arcsec), pixel scale, number of PSF Gaussians, sum(w d^2), sum(w |d|), sum(w), the one
+#: weight, the first column of the PSF's Gaussians
 G_NY = 0
 G_NX = 1
 G_OFF = 2
 G_X0 = 3
 G_Y0 = 4
 G_H = 5
-G_PSF_VAR = 6
+G_NPSF = 6
 G_SUM_WD2 = 7
 G_SUM_WABSD = 8
 G_SUM_W = 9
 G_WCONST = 10
-NGEOM = 11
+G_PSF = 11
+#: the most Gaussians of one stamp's PSF
+NPSF_MAX = 5
+#: one PSF Gaussian's columns, offsets from G_PSF + PSF_NCOL j: weight, centre offset (arcsec),
+#: covariance (arcsec^2)
+PSF_W = 0
+PSF_DX = 1
+PSF_DY = 2
+PSF_IXX = 3
+PSF_IXY = 4
+PSF_IYY = 5
+PSF_NCOL = 6
+NGEOM = G_PSF + PSF_NCOL * NPSF_MAX
 
 #: one stamp's pixel grid (``_grid``): flat offset, rows, columns, pixel (0, 0)'s position, scale
 Grid = namedtuple("Grid", ["off", "ny", "nx", "x0", "y0", "h"])
-#: per-component arrays (size ncomp) filled by ``_setup``: quadratic-form terms A, B, C, marginal
-#: y variance Syy, normalisation norm, row ratio factor q
-Comps = namedtuple("Comps", ["A", "B", "C", "Syy", "norm", "q"])
+#: per-component arrays (size >= the stamp's number of convolved components) filled by
+#: ``_setup``: quadratic-form terms A, B, C, marginal y variance Syy, normalisation norm, row
+#: ratio factor q, centre (cx, cy)
+Comps = namedtuple("Comps", ["A", "B", "C", "Syy", "norm", "q", "cx", "cy"])
 #: the row kernel's scratch (``_workspace``): one model row, per (component, row) pixel ranges
 #: and exps (with vexp's int scratch)
 RowWork = namedtuple("RowWork", ["buf", "jlo", "jhi", "ex", "bits"])
@@ -111,37 +138,82 @@ def _grid(geoms, s):
 def _comps(ncomp):
     """An uninitialised ``Comps`` for ncomp components."""
     return Comps(np.empty(ncomp), np.empty(ncomp), np.empty(ncomp), np.empty(ncomp),
-                 np.empty(ncomp), np.empty(ncomp))
+                 np.empty(ncomp), np.empty(ncomp), np.empty(ncomp), np.empty(ncomp))
 
 
 @njit(**_JIT)
-def _setup(e1, e2, T, F, psf_var, h, pk, fk, cm):
-    """Fill ``cm`` (``Comps``): per-component inverse-covariance terms (quadratic form
-    A dx^2 + 2B dx dy + C dy^2), marginal y variance, normalisation (F p_k / (2 pi sqrt det))
-    and row ratio factor q. Returns False when the parameters give no valid Gaussian."""
-    A, B, C, Syy, norm, q = cm
+def _ncomp_max(geoms, ngal):
+    """The most convolved components of any stamp of ``geoms``: ngal x its most PSF Gaussians."""
+    npsf = 1
+    for s in range(geoms.shape[0]):
+        npsf = max(npsf, int(geoms[s, G_NPSF]))
+    return ngal * npsf
+
+
+@njit(**_JIT)
+def _setup(c1, c2, e1, e2, T, F, geoms, s, pk, fk, cm):
+    """Fill ``cm`` (``Comps``) with the K = pk.size n_psf components of the galaxy (c1, c2, e1,
+    e2, T, F) convolved with stamp s's PSF (``geoms`` row s; module docstring): component
+    t = k n_psf + j has centre c + d_j, covariance Sigma_k + Psi_j (Sigma_k: ``models``), its
+    inverse-covariance terms (quadratic form A dx^2 + 2B dx dy + C dy^2), marginal y variance,
+    normalisation (F p_k w_j / (2 pi sqrt det)) and row ratio factor q = exp(-A h^2). Returns K,
+    or 0 when the parameters give no valid Gaussian."""
+    A, B, C, Syy, norm, q, cx, cy = cm
     esq = e1 * e1 + e2 * e2
     if not (esq < 1.0):
-        return False
+        return 0
     fac = 2.0 / (1.0 + esq)
     d1 = fac * e1
     d2 = fac * e2
+    h = geoms[s, G_H]
+    npsf = int(geoms[s, G_NPSF])
+    if npsf == 1:  # hoisted loads: the round-PSF kernel's code, with its roundings (see below)
+        w0 = geoms[s, G_PSF + PSF_W]
+        pxx = geoms[s, G_PSF + PSF_IXX]
+        pxy = geoms[s, G_PSF + PSF_IXY]
+        pyy = geoms[s, G_PSF + PSF_IYY]
+        dx0 = geoms[s, G_PSF + PSF_DX]
+        dy0 = geoms[s, G_PSF + PSF_DY]
+        for k in range(pk.size):
+            half = 0.5 * T * fk[k]
+            sxx = half * (1.0 + d1) + pxx
+            syy = half * (1.0 - d1) + pyy
+            sxy = half * d2 + pxy
+            det = sxx * syy - sxy * sxy
+            if not (det > 0.0):
+                return 0
+            idet = 1.0 / det
+            A[k] = syy * idet
+            B[k] = -sxy * idet
+            C[k] = sxx * idet
+            Syy[k] = syy
+            norm[k] = F * pk[k] * w0 / (_TWO_PI * math.sqrt(det))
+            q[k] = math.exp(-A[k] * h * h)
+            cx[k] = c1 + dx0
+            cy[k] = c2 + dy0
+        return pk.size
+    t = 0
     for k in range(pk.size):
         half = 0.5 * T * fk[k]
-        sxx = half * (1.0 + d1) + psf_var
-        syy = half * (1.0 - d1) + psf_var
-        sxy = half * d2
-        det = sxx * syy - sxy * sxy
-        if not (det > 0.0):
-            return False
-        idet = 1.0 / det
-        A[k] = syy * idet
-        B[k] = -sxy * idet
-        C[k] = sxx * idet
-        Syy[k] = syy
-        norm[k] = F * pk[k] / (_TWO_PI * math.sqrt(det))
-        q[k] = math.exp(-A[k] * h * h)
-    return True
+        for j in range(npsf):
+            col = G_PSF + PSF_NCOL * j
+            sxx = half * (1.0 + d1) + geoms[s, col + PSF_IXX]
+            syy = half * (1.0 - d1) + geoms[s, col + PSF_IYY]
+            sxy = half * d2 + geoms[s, col + PSF_IXY]
+            det = sxx * syy - sxy * sxy
+            if not (det > 0.0):
+                return 0
+            idet = 1.0 / det
+            A[t] = syy * idet
+            B[t] = -sxy * idet
+            C[t] = sxx * idet
+            Syy[t] = syy
+            norm[t] = F * pk[k] * geoms[s, col + PSF_W] / (_TWO_PI * math.sqrt(det))
+            q[t] = math.exp(-A[t] * h * h)
+            cx[t] = c1 + geoms[s, col + PSF_DX]
+            cy[t] = c2 + geoms[s, col + PSF_DY]
+            t += 1
+    return t
 
 
 _LOG2E = 1.4426950408889634
@@ -199,17 +271,18 @@ def vexp_fma(x, bits, n):
 
 
 @njit(**_JIT)
-def _prepass(c1, c2, g, cm, rw, cut):
-    """For every (component k, row i) of the stamp ``g`` (``Grid``) and the components ``cm``
+def _prepass(g, cm, nc, rw, cut):
+    """For every (component k < nc, row i) of the stamp ``g`` (``Grid``) and the components ``cm``
     (``Comps``): the pixel range [jlo, jhi] (``rw``: ``RowWork``) where the component exceeds
     the cut (jlo > jhi: none; the range is where the row's chi^2 = A (dx - dx*)^2 + dy^2/Syy
     is < cut[k]), and exp of the value at jlo and of the ratio to the next pixel, in
     ex[2 (k ny + i)], ex[2 (k ny + i) + 1]. All loops branch-free (vectorisable)."""
     ny, nx, x0, y0, h = g.ny, g.nx, g.x0, g.y0, g.h
-    A, B, C, Syy = cm.A, cm.B, cm.C, cm.Syy
+    A, B, C, Syy, cx, cy = cm.A, cm.B, cm.C, cm.Syy, cm.cx, cm.cy
     jlo, jhi, ex, bits = rw.jlo, rw.jhi, rw.ex, rw.bits
-    ncomp = A.size
-    for k in range(ncomp):
+    for k in range(nc):
+        c1 = cx[k]
+        c2 = cy[k]
         Ak = A[k]
         Bk = B[k]
         Ck = C[k]
@@ -233,7 +306,7 @@ def _prepass(c1, c2, g, cm, rw, cut):
             dx = x0 + flo * h - c1
             ex[2 * t] = -0.5 * (Ak * dx * dx + 2.0 * Bk * dx * dy + Ck * dy * dy)
             ex[2 * t + 1] = -0.5 * (Ak * (2.0 * dx * h + h * h) + 2.0 * Bk * h * dy)
-    vexp(ex, bits, 2 * ncomp * ny)
+    vexp(ex, bits, 2 * nc * ny)
 
 
 @njit(**_JIT)
@@ -297,7 +370,8 @@ def _accumulate_row(buf, lo, hi, v0, r0, q):
 
 @njit(**_JIT)
 def _workspace(geoms, ncomp):
-    """The row kernel's scratch (``RowWork``) for the largest stamp of ``geoms``."""
+    """The row kernel's scratch (``RowWork``) for the largest stamp of ``geoms`` and ncomp
+    (convolved) components."""
     maxnx = 1
     maxny = 1
     for s in range(geoms.shape[0]):

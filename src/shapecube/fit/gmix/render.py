@@ -7,21 +7,20 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .mixture import _JIT, CHI2_CUT, G_PSF_VAR, _accumulate_row, _comps, _grid, _prepass, _setup, _workspace
+from .mixture import _JIT, CHI2_CUT, _accumulate_row, _comps, _grid, _ncomp_max, _prepass, _setup, _workspace
 
 __all__ = ["render_flat", "residuals_flat"]
 
 
 @njit(**_JIT)
-def _render_stamp(c1, c2, out, g, cm, rw, cut):
-    """out[off + i*nx + j] += model of the components ``cm`` (``mixture.Comps``) on the stamp
-    ``g`` (``mixture.Grid``; out must be zeroed by the caller; scratch ``rw``:
-    ``mixture.RowWork``)."""
-    _prepass(c1, c2, g, cm, rw, cut)
+def _render_stamp(out, g, cm, ncomp, rw, cut):
+    """out[off + i*nx + j] += model of the first ``ncomp`` components of ``cm``
+    (``mixture.Comps``) on the stamp ``g`` (``mixture.Grid``; out must be zeroed by the caller;
+    scratch ``rw``: ``mixture.RowWork``)."""
+    _prepass(g, cm, ncomp, rw, cut)
     off, ny, nx = g.off, g.ny, g.nx
     norm, q = cm.norm, cm.q
     jlo, jhi, ex = rw.jlo, rw.jhi, rw.ex
-    ncomp = norm.size
     for i in range(ny):
         row = out[off + i * nx: off + (i + 1) * nx]
         for k in range(ncomp):
@@ -35,16 +34,16 @@ def _render_stamp(c1, c2, out, g, cm, rw, cut):
 def render_flat(par, geoms, pk, fk, out):
     """Model images of all stamps for one parameter vector into the flat ``out`` (overwritten).
     Returns False (out undefined) for parameters giving no valid Gaussian."""
-    ncomp = pk.size
-    cm = _comps(ncomp)
-    rw = _workspace(geoms, ncomp)
-    cut = np.full(ncomp, CHI2_CUT)
+    kmax = _ncomp_max(geoms, pk.size)
+    cm = _comps(kmax)
+    rw = _workspace(geoms, kmax)
+    cut = np.full(kmax, CHI2_CUT)
     out[:] = 0.0
     for s in range(geoms.shape[0]):
-        g = _grid(geoms, s)
-        if not _setup(par[2], par[3], par[4], par[5], geoms[s, G_PSF_VAR], g.h, pk, fk, cm):
+        nc = _setup(par[0], par[1], par[2], par[3], par[4], par[5], geoms, s, pk, fk, cm)
+        if nc == 0:
             return False
-        _render_stamp(par[0], par[1], out, g, cm, rw, cut)
+        _render_stamp(out, _grid(geoms, s), cm, nc, rw, cut)
     return True
 
 

@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 
 from .likelihood import logpost_batch
-from .mixture import NGEOM
-from .models import get_model, pixel_coords, psf_variance
+from .mixture import G_PSF, NGEOM, PSF_DX, PSF_DY, PSF_IXX, PSF_IYY, PSF_W
+from .models import get_model, pixel_coords
 from .prior import Prior
+from .psfmix import PsfMixture
 from .render import render_flat, residuals_flat
 
 __all__ = ["StampSet", "model_image"]
@@ -18,14 +19,25 @@ class StampSet:
     """The stamps of one fit, packed flat, with geometry, model coefficients and prior.
 
     images, weights: sequences of 2-D ``[y, x]`` arrays (surface brightness, inverse variance);
-    pixel_scales, psf_sigmas: per stamp (arcsec). ``prior``: a ``Prior``; default
+    pixel_scales: per stamp (arcsec). The PSF per stamp: either ``psfs``, a sequence of
+    ``PsfMixture`` (``shapecube.fit.psf.fit_psf_mixture``'s fits, or ``PsfMixture.gaussian``;
+    each ``check``ed: a flagged fit, weights <= 0 or more than NPSF_MAX Gaussians raise
+    ValueError), or ``psf_sigmas``, the sigma of a round Gaussian PSF per stamp (arcsec; the
+    one-Gaussian mixture), not both. ``pixel_response``: add a top-hat pixel's variance
+    h^2 / 12 to each PSF Gaussian's Ixx and Iyy (``models.psf_variance``). The model of stamp s
+    is the galaxy convolved with its PSF: ncomp_gal x n_psf Gaussians (``mixture``).
+    ``prior``: a ``Prior``; default
     ``Prior.for_stamps`` (the centre prior's sigma half the smallest angular side over all
     stamps, 3.2" for LSST's and Euclid's 6.4" stamps), or that with sigma ``sigma_c``.
-    Attributes ``prior`` (the ``Prior``) and ``prior_arr`` (its packed array, for the kernels).
+    Attributes ``prior`` (the ``Prior``) and ``prior_arr`` (its packed array, for the kernels),
+    ``psfs`` (the ``PsfMixture`` per stamp, without the pixel response) and ``psf_T`` (per
+    stamp, the T of the PSF as the kernels convolve with it, pixel response included, about
+    the stamp centre: sum_j w_j (Ixx_j + Iyy_j + dx_j^2 + dy_j^2); the second moments of the
+    model about the centre are the galaxy's plus these when the galaxy sits at the centre).
     """
 
-    def __init__(self, images, weights, pixel_scales, psf_sigmas, model="exp",
-                 pixel_response=False, sigma_c=None, prior: Prior | None = None):
+    def __init__(self, images, weights, pixel_scales, psf_sigmas=None, model="exp",
+                 pixel_response=False, sigma_c=None, prior: Prior | None = None, psfs=None):
         self.pk, self.fk = get_model(model)
         self.model = model
         shapes = [np.shape(im) for im in images]
@@ -36,21 +48,37 @@ class StampSet:
         self.data = np.empty(offs[-1])
         self.wts = np.empty(offs[-1])
         self.geoms = np.empty((len(shapes), NGEOM))
-        for s, (im, wt, h, ps) in enumerate(zip(images, weights, pixel_scales, psf_sigmas)):
+        if (psfs is None) == (psf_sigmas is None):
+            raise ValueError("StampSet: give psf_sigmas or psfs (one PSF per stamp), exactly one of them")
+        if psfs is None:
+            psfs = [PsfMixture.gaussian(p) for p in psf_sigmas]
+        psfs = list(psfs)
+        if not all(isinstance(p, PsfMixture) for p in psfs):
+            raise TypeError("StampSet: psfs must be PsfMixture objects")
+        if not (len(psfs) == len(shapes) == len(pixel_scales)):
+            raise ValueError(f"StampSet: {len(shapes)} images, {len(pixel_scales)} pixel scales and "
+                             f"{len(psfs)} PSFs")
+        self.psfs = psfs
+        self.psf_T = []
+        for s, (im, wt, h, psf) in enumerate(zip(images, weights, pixel_scales, psfs)):
             ny, nx = shapes[s]
             d = np.asarray(im, dtype=np.float64).ravel()
             w = np.asarray(wt, dtype=np.float64).ravel()
             self.data[offs[s]:offs[s + 1]] = d
             self.wts[offs[s]:offs[s + 1]] = w
-            self.geoms[s] = (  # the columns mixture.G_NY ... G_WCONST, in that order
+            self.geoms[s, :G_PSF] = (  # the columns mixture.G_NY ... G_WCONST, in that order
                 ny, nx, offs[s], pixel_coords(nx, h)[0], pixel_coords(ny, h)[0], h,
-                psf_variance(ps, h, pixel_response), float(np.sum(w * d * d)),
+                psf.ngauss, float(np.sum(w * d * d)),
                 float(np.sum(w * np.abs(d))), float(np.sum(w)),
                 float(w[0]) if w.size and w[0] > 0 and np.all(w == w[0]) else 0.0,
             )
+            # the pixel's variance as models.psf_variance adds it to a round PSF's sigma^2
+            rows = psf.packed(float(h) ** 2 / 12.0 if pixel_response else 0.0)
+            self.geoms[s, G_PSF:] = rows.ravel()
+            self.psf_T.append(float(np.sum(rows[:, PSF_W] * (rows[:, PSF_IXX] + rows[:, PSF_IYY]
+                                                            + rows[:, PSF_DX] ** 2 + rows[:, PSF_DY] ** 2))))
         self.sqrtw = np.sqrt(self.wts)
         self.pixel_scales = [float(h) for h in pixel_scales]
-        self.psf_sigmas = [float(p) for p in psf_sigmas]
         if prior is None:
             prior = Prior.for_stamps(shapes, self.pixel_scales) if sigma_c is None else Prior(sigma_c)
         elif sigma_c is not None:
@@ -125,8 +153,11 @@ class StampSet:
         return float(np.sum(self.data * m * self.wts)) / np.sqrt(den)
 
 
-def model_image(params, shape, pixel_scale, psf_sigma, model="exp", pixel_response=False):
-    """The (fast, numba) model image of one stamp: surface brightness at pixel centres."""
-    ss = StampSet([np.zeros(shape)], [np.zeros(shape)], [pixel_scale], [psf_sigma], model,
-                  pixel_response)
+def model_image(params, shape, pixel_scale, psf_sigma=None, model="exp", pixel_response=False,
+                psf: PsfMixture | None = None):
+    """The (fast, numba) model image of one stamp: surface brightness at pixel centres, through
+    the round Gaussian PSF of ``psf_sigma`` or the mixture ``psf`` (one of them)."""
+    ss = StampSet([np.zeros(shape)], [np.zeros(shape)], [pixel_scale],
+                  None if psf_sigma is None else [psf_sigma], model, pixel_response,
+                  psfs=None if psf is None else [psf])
     return ss.model_images(params)[0]
