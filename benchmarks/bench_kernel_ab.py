@@ -63,13 +63,13 @@ def reference_geoms(geoms, ref_ngeom):
     the reference predates the mixture PSF (its column 6 the round PSF's per-axis variance,
     ``G_PSF_VAR``, where this tree holds the number of PSF Gaussians) that variance: the Ixx of
     this tree's one-Gaussian, round, centred PSF."""
-    from shapecube.fit.gmix.mixture import G_NPSF, G_PSF, NGEOM, PSF_IXX, PSF_IXY, PSF_IYY
+    from shapecube.fit.gmix.mixture import G_NPSF, G_PSF, NGEOM, PSF_DX, PSF_DY, PSF_IXX, PSF_IXY, PSF_IYY
 
     ref = np.ascontiguousarray(geoms[:, :ref_ngeom])
     if ref_ngeom < NGEOM:
         psf = geoms[:, G_PSF:G_PSF + PSF_IYY + 1]
         if not (np.all(geoms[:, G_NPSF] == 1) and np.all(psf[:, PSF_IXX] == psf[:, PSF_IYY])
-                and np.all(psf[:, PSF_IXY] == 0)):
+                and np.all(psf[:, [PSF_IXY, PSF_DX, PSF_DY]] == 0)):
             raise SystemExit("the reference kernel knows only round Gaussian PSFs")
         ref[:, G_NPSF] = psf[:, PSF_IXX]
     return ref

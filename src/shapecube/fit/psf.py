@@ -1,0 +1,204 @@
+"""The PSF of a survey as a Gaussian mixture, fitted to its image: ``fit_psf_mixture`` (EM),
+returning a ``gmix.PsfMixture`` that ``gmix.StampSet(..., psfs=[...])`` convolves the galaxy
+model with (docs/architecture.md, "A new PSF profile").
+
+The fit. The image I_p (surface brightness at the centres x_p of its pixels, package pixel
+convention ``gmix.models``; any pixel scale, so an oversampled PSF image works as well) is read
+as a set of points x_p with non-negative weights I_p, and the mixture
+sum_j w_j N(x; mu_j, Psi_j) is fitted to it by maximising the weighted log-likelihood
+L = sum_p I_p ln sum_j w_j N(x_p; mu_j, Psi_j) / sum_p I_p with the EM algorithm (Dempster,
+Laird & Rubin 1977, JRSS B 39, 1; for data given as weighted or binned points the E step's
+responsibilities are simply weighted by the point's weight, e.g. McLachlan & Krishnan 2008,
+"The EM Algorithm and Extensions", section 2.8). Each iteration:
+
+    E step:  r_pj = w_j N(x_p; mu_j, Psi_j) / sum_k w_k N(x_p; mu_k, Psi_k)
+             (from log densities, shifted by their maximum over j: no underflow far out);
+    M step:  n_j = sum_p I_p r_pj,  w_j = n_j / sum_k n_k,  mu_j = sum_p I_p r_pj x_p / n_j,
+             Psi_j = sum_p I_p r_pj (x_p - mu_j)(x_p - mu_j)^T / n_j.
+
+L never decreases (Dempster et al.). The M step keeps the image's weighted moments exactly:
+sum_j w_j mu_j is the image's centroid and sum_j w_j (Psi_j + (mu_j - c)(mu_j - c)^T) its
+second moments about it, at every iteration, so the mixture's unweighted moments are those of
+the image as sampled (to the convergence level); with one Gaussian the first M step lands on
+them (the fit is the image's unweighted moments, Bernstein & Jarvis 2002, AJ 123, 583, eq. 2.2,
+and converges at the second iteration). Start (deterministic): every Gaussian at the image's
+centroid with weight 1/n and covariance s_j times the image's second moments, s_j from 0.3 to
+1.6 in geometric steps (n = 1: s = 1), so that the Gaussians differ in size and EM can assign
+the core and the wings. Converged when an iteration raised L by less than ``tol`` (nats per
+unit flux: scale-free; EM's steps shrink geometrically, and where the mixture is degenerate,
+more Gaussians than the image needs, L stops rising while the parameters still drift along
+the degenerate directions, which change nothing in the image).
+
+What the mixture describes: the image as sampled, so a PSF drawn with the pixel response
+(GalSim's default ``drawImage``) gives the effective PSF (PSF convolved with the pixel), to be
+used with ``pixel_response=False``; one drawn with ``method="no_pixel"`` gives the PSF itself.
+The moments are those of the image's finite stamp (a Moffat's wings beyond it are not seen).
+
+Noise: negative pixels (a noisy star) are clipped to 0 before the fit (EM needs non-negative
+weights) and pixels of zero ``weight`` (if a weight map is given) are left out; clipping biases
+the fitted size up slightly where the noise is comparable to the wings (the residual reports
+the mismatch). A PSF that cannot be fitted is flagged (``PSF_FLAG_*`` in ``PsfMixture.flags``),
+never replaced: a non-finite or non-2-D image (``PSF_FLAG_BAD_IMAGE``), no positive flux
+(``PSF_FLAG_NO_FLUX``), EM not converged within ``maxiter`` (``PSF_FLAG_NOT_CONVERGED``), a
+Gaussian whose weight vanished or whose covariance is not positive definite
+(``PSF_FLAG_DEGENERATE``). ``StampSet`` refuses a flagged mixture.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from shapecube.fit.gmix.mixture import NPSF_MAX
+from shapecube.fit.gmix.models import pixel_coords
+from shapecube.fit.gmix.psfmix import PsfMixture
+
+__all__ = [
+    "PSF_FLAG_BAD_IMAGE",
+    "PSF_FLAG_DEGENERATE",
+    "PSF_FLAG_NOT_CONVERGED",
+    "PSF_FLAG_NO_FLUX",
+    "fit_psf_mixture",
+    "image_moments",
+]
+
+#: ``PsfMixture.flags`` bits of a failed fit (module docstring)
+PSF_FLAG_BAD_IMAGE = 1
+PSF_FLAG_NO_FLUX = 2
+PSF_FLAG_NOT_CONVERGED = 4
+PSF_FLAG_DEGENERATE = 8
+
+#: the start's covariance scales for n Gaussians span [_S_LO, _S_HI] geometrically
+_S_LO, _S_HI = 0.3, 1.6
+#: a Gaussian whose weight falls below this, or whose covariance's determinant falls below this
+#: fraction of (T/2)^2, is degenerate
+_W_MIN = 1e-10
+_DET_MIN = 1e-14
+
+
+def image_moments(image, pixel_scale: float, weight=None):
+    """(flux, (cx, cy), (Ixx, Ixy, Iyy)) of an image: flux sum(I) h^2, centroid and unweighted
+    second moments about it (arcsec, arcsec^2), over the pixels of ``weight`` > 0 (all if
+    None), with no clipping (the brute-force moments of the image as it is)."""
+    img = np.asarray(image, dtype=np.float64)
+    ny, nx = img.shape
+    x = np.broadcast_to(pixel_coords(nx, pixel_scale)[None, :], img.shape)
+    y = np.broadcast_to(pixel_coords(ny, pixel_scale)[:, None], img.shape)
+    if weight is not None:
+        img = np.where(np.asarray(weight) > 0, img, 0.0)
+    s = img.sum()
+    cx = (img * x).sum() / s
+    cy = (img * y).sum() / s
+    u, v = x - cx, y - cy
+    return (float(s * pixel_scale * pixel_scale), (float(cx), float(cy)),
+            (float((img * u * u).sum() / s), float((img * u * v).sum() / s), float((img * v * v).sum() / s)))
+
+
+def _failed(ngauss, flags, niter=0):
+    nan = np.full(ngauss, np.nan)
+    return PsfMixture(nan, np.full((ngauss, 2), np.nan), np.full((ngauss, 3), np.nan), math.nan, niter,
+                      False, flags)
+
+
+def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-10, maxiter: int = 20000,
+                    weight=None) -> PsfMixture:
+    """Fit ``ngauss`` (1 ... NPSF_MAX) Gaussians to a PSF image by EM (module docstring).
+
+    image: 2-D ``[y, x]`` array, surface brightness at pixel centres (any normalisation; the
+    mixture is normalised to total weight 1); pixel_scale: the image's pixel scale (arcsec);
+    tol, maxiter: convergence (the rise of L in an iteration, nats per unit flux) and the
+    iteration limit;
+    weight: optional 2-D map, pixels of weight <= 0 left out. Returns a ``PsfMixture`` in
+    arcsec (centres relative to the image centre), with ``residual`` = sqrt(sum (I - F m)^2 /
+    sum I^2) over the used pixels (m the mixture's image, F the fitted flux sum(I_clipped) h^2),
+    ``niter``, ``converged`` and ``flags`` (0, or ``PSF_FLAG_*``: never raises for bad data).
+    Raises ValueError for an ngauss outside 1 ... NPSF_MAX or a pixel scale <= 0."""
+    ngauss = int(ngauss)
+    if not 1 <= ngauss <= NPSF_MAX:
+        raise ValueError(f"fit_psf_mixture: ngauss must be in 1 ... {NPSF_MAX}, got {ngauss}")
+    h = float(pixel_scale)
+    if not (h > 0 and math.isfinite(h)):
+        raise ValueError(f"fit_psf_mixture: pixel_scale must be > 0, got {pixel_scale!r}")
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2 or img.size == 0 or not np.all(np.isfinite(img)):
+        return _failed(ngauss, PSF_FLAG_BAD_IMAGE)
+    use = np.ones(img.shape, bool)
+    if weight is not None:
+        wmap = np.asarray(weight, dtype=np.float64)
+        if wmap.shape != img.shape or not np.all(np.isfinite(wmap)):
+            return _failed(ngauss, PSF_FLAG_BAD_IMAGE)
+        use = wmap > 0
+    ny, nx = img.shape
+    X = np.broadcast_to(pixel_coords(nx, h)[None, :], img.shape)[use]
+    Y = np.broadcast_to(pixel_coords(ny, h)[:, None], img.shape)[use]
+    I_all = img[use]
+    I = np.clip(I_all, 0.0, None)  # EM's point weights must be >= 0 (module docstring)
+    tot = I.sum()
+    if not (tot > 0):
+        return _failed(ngauss, PSF_FLAG_NO_FLUX)
+    # the start: the image's (clipped) moments, n Gaussians of scaled sizes
+    cx = (I @ X) / tot
+    cy = (I @ Y) / tot
+    u, v = X - cx, Y - cy
+    ixx, ixy, iyy = (I @ (u * u)) / tot, (I @ (u * v)) / tot, (I @ (v * v)) / tot
+    T0 = ixx + iyy
+    if not (T0 > 0 and ixx * iyy - ixy * ixy > _DET_MIN * (0.5 * T0) ** 2):
+        return _failed(ngauss, PSF_FLAG_DEGENERATE)
+    scales = np.ones(1) if ngauss == 1 else np.geomspace(_S_LO, _S_HI, ngauss)
+    w = np.full(ngauss, 1.0 / ngauss)
+    mu = np.tile([cx, cy], (ngauss, 1))
+    cov = np.outer(scales, [ixx, ixy, iyy])
+    L_old = -math.inf
+    converged = False
+    niter = 0
+    flags = 0
+    for niter in range(1, maxiter + 1):
+        # E step (log densities, stabilised by their maximum over the Gaussians)
+        det = cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2
+        if not np.all((det > _DET_MIN * (0.5 * T0) ** 2) & (w > _W_MIN) & np.isfinite(det)):
+            flags |= PSF_FLAG_DEGENERATE
+            break
+        du = X[None, :] - mu[:, 0, None]
+        dv = Y[None, :] - mu[:, 1, None]
+        chi2 = (cov[:, 2, None] * du * du - 2.0 * cov[:, 1, None] * du * dv + cov[:, 0, None] * dv * dv) / det[:, None]
+        logp = np.log(w)[:, None] - 0.5 * chi2 - np.log(2.0 * math.pi * np.sqrt(det))[:, None]
+        lmax = logp.max(axis=0)
+        r = np.exp(logp - lmax)
+        rs = r.sum(axis=0)
+        r /= rs
+        L = float(I @ (lmax + np.log(rs))) / tot
+        if not math.isfinite(L):
+            flags |= PSF_FLAG_DEGENERATE
+            break
+        if L - L_old < tol:  # the parameters of this E step are the fit
+            converged = True
+            break
+        L_old = L
+        # M step
+        rI = r * I[None, :]
+        n = rI.sum(axis=1)
+        if not np.all(n > 0):
+            flags |= PSF_FLAG_DEGENERATE
+            break
+        w_new = n / n.sum()
+        mu_new = np.column_stack([(rI @ X) / n, (rI @ Y) / n])
+        du = X[None, :] - mu_new[:, 0, None]
+        dv = Y[None, :] - mu_new[:, 1, None]
+        cov_new = np.column_stack([(rI * du * du).sum(axis=1) / n, (rI * du * dv).sum(axis=1) / n,
+                                   (rI * dv * dv).sum(axis=1) / n])
+        w, mu, cov = w_new, mu_new, cov_new
+    det = cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2
+    if not (np.all(np.isfinite(cov)) and np.all(np.isfinite(mu)) and np.all(np.isfinite(w))):
+        flags |= PSF_FLAG_DEGENERATE
+    elif not np.all((det > _DET_MIN * (0.5 * T0) ** 2) & (cov[:, 0] > 0) & (w > _W_MIN)):
+        flags |= PSF_FLAG_DEGENERATE
+    if not converged:
+        flags |= PSF_FLAG_NOT_CONVERGED
+    if flags & PSF_FLAG_DEGENERATE:
+        return _failed(ngauss, flags, niter)
+    w = w / w.sum()
+    psf = PsfMixture(w, mu, cov, math.nan, niter, converged, flags)
+    model = tot * h * h * psf.image(img.shape, h)[use]
+    resid = float(np.sqrt(np.sum((I_all - model) ** 2) / np.sum(I_all * I_all)))
+    return PsfMixture(w, mu, cov, resid, niter, converged, flags)
