@@ -27,7 +27,10 @@ centroid with weight 1/n and covariance s_j times the image's second moments, s_
 the core and the wings. Converged when an iteration raised L by less than ``tol`` (nats per
 unit flux: scale-free; EM's steps shrink geometrically, and where the mixture is degenerate,
 more Gaussians than the image needs, L stops rising while the parameters still drift along
-the degenerate directions, which change nothing in the image).
+the degenerate directions, which change nothing in the image). EM converges linearly and,
+for overlapping concentric Gaussians, slowly: the default tol = 1e-8 stops once the fit has
+settled (a few hundred iterations for 3 Gaussians on a Moffat or Kolmogorov image, ~1 ms each
+for 64 x 64 pixels); smaller tolerances mostly buy slow drifts along shallow directions.
 
 What the mixture describes: the image as sampled, so a PSF drawn with the pixel response
 (GalSim's default ``drawImage``) gives the effective PSF (PSF convolved with the pixel), to be
@@ -49,6 +52,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from shapecube.fit.gmix.mixture import NPSF_MAX
 from shapecube.fit.gmix.models import pixel_coords
@@ -101,7 +105,90 @@ def _failed(ngauss, flags, niter=0):
                       False, flags)
 
 
-def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-10, maxiter: int = 20000,
+_EM_CONVERGED, _EM_MAXITER, _EM_DEGENERATE = 0, 1, 2
+
+
+@njit(cache=True, nogil=True)
+def _em(X, Y, I, w, mu, cov, tol, maxiter, det_min, w_min):
+    """EM iterations (module docstring) on the points (X, Y) (arcsec) of weights I >= 0, from
+    and into w (n,), mu (n, 2), cov (n, 3) (Ixx, Ixy, Iyy), in place. One pass over the pixels
+    per iteration: the E step's responsibilities (log densities shifted by their maximum over
+    the Gaussians) and the M step's weighted sums of 1, x, y, x^2, xy, y^2 per Gaussian (the
+    covariance from the raw moments: the points are within a stamp of the origin, so the
+    cancellation costs ~eps |mu|^2 / Psi, negligible). Stops when L rose by < tol (the
+    parameters of that E step are the fit: those of the iteration before). Returns (status,
+    iterations): _EM_CONVERGED, _EM_MAXITER, or _EM_DEGENERATE (a determinant <= det_min, a
+    weight <= w_min, a non-finite L)."""
+    n = w.size
+    npix = X.size
+    tot = 0.0
+    for p in range(npix):
+        tot += I[p]
+    A = np.empty(n)
+    B = np.empty(n)
+    C = np.empty(n)
+    lnorm = np.empty(n)
+    lp = np.empty(n)
+    acc = np.empty((n, 6))
+    L_old = -np.inf
+    for it in range(1, maxiter + 1):
+        for j in range(n):
+            det = cov[j, 0] * cov[j, 2] - cov[j, 1] * cov[j, 1]
+            if not (det > det_min and w[j] > w_min):
+                return _EM_DEGENERATE, it
+            A[j] = cov[j, 2] / det
+            B[j] = -cov[j, 1] / det
+            C[j] = cov[j, 0] / det
+            lnorm[j] = math.log(w[j]) - math.log(2.0 * math.pi * math.sqrt(det))
+        acc[:, :] = 0.0
+        L = 0.0
+        for p in range(npix):
+            if I[p] == 0.0:
+                continue
+            x = X[p]
+            y = Y[p]
+            mx = -np.inf
+            for j in range(n):
+                u = x - mu[j, 0]
+                v = y - mu[j, 1]
+                lp[j] = lnorm[j] - 0.5 * (A[j] * u * u + 2.0 * B[j] * u * v + C[j] * v * v)
+                mx = max(mx, lp[j])
+            sr = 0.0
+            for j in range(n):
+                lp[j] = math.exp(lp[j] - mx)
+                sr += lp[j]
+            L += I[p] * (mx + math.log(sr))
+            f = I[p] / sr
+            for j in range(n):
+                r = lp[j] * f
+                acc[j, 0] += r
+                acc[j, 1] += r * x
+                acc[j, 2] += r * y
+                acc[j, 3] += r * x * x
+                acc[j, 4] += r * x * y
+                acc[j, 5] += r * y * y
+        L /= tot
+        if not math.isfinite(L):
+            return _EM_DEGENERATE, it
+        if L - L_old < tol:
+            return _EM_CONVERGED, it
+        L_old = L
+        for j in range(n):
+            nj = acc[j, 0]
+            if not (nj > 0.0):
+                return _EM_DEGENERATE, it
+            w[j] = nj / tot
+            mx_ = acc[j, 1] / nj
+            my_ = acc[j, 2] / nj
+            mu[j, 0] = mx_
+            mu[j, 1] = my_
+            cov[j, 0] = acc[j, 3] / nj - mx_ * mx_
+            cov[j, 1] = acc[j, 4] / nj - mx_ * my_
+            cov[j, 2] = acc[j, 5] / nj - my_ * my_
+    return _EM_MAXITER, maxiter
+
+
+def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, maxiter: int = 5000,
                     weight=None) -> PsfMixture:
     """Fit ``ngauss`` (1 ... NPSF_MAX) Gaussians to a PSF image by EM (module docstring).
 
@@ -130,8 +217,8 @@ def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-10, 
             return _failed(ngauss, PSF_FLAG_BAD_IMAGE)
         use = wmap > 0
     ny, nx = img.shape
-    X = np.broadcast_to(pixel_coords(nx, h)[None, :], img.shape)[use]
-    Y = np.broadcast_to(pixel_coords(ny, h)[:, None], img.shape)[use]
+    X = np.ascontiguousarray(np.broadcast_to(pixel_coords(nx, h)[None, :], img.shape)[use])
+    Y = np.ascontiguousarray(np.broadcast_to(pixel_coords(ny, h)[:, None], img.shape)[use])
     I_all = img[use]
     I = np.clip(I_all, 0.0, None)  # EM's point weights must be >= 0 (module docstring)
     tot = I.sum()
@@ -149,45 +236,9 @@ def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-10, 
     w = np.full(ngauss, 1.0 / ngauss)
     mu = np.tile([cx, cy], (ngauss, 1))
     cov = np.outer(scales, [ixx, ixy, iyy])
-    L_old = -math.inf
-    converged = False
-    niter = 0
-    flags = 0
-    for niter in range(1, maxiter + 1):
-        # E step (log densities, stabilised by their maximum over the Gaussians)
-        det = cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2
-        if not np.all((det > _DET_MIN * (0.5 * T0) ** 2) & (w > _W_MIN) & np.isfinite(det)):
-            flags |= PSF_FLAG_DEGENERATE
-            break
-        du = X[None, :] - mu[:, 0, None]
-        dv = Y[None, :] - mu[:, 1, None]
-        chi2 = (cov[:, 2, None] * du * du - 2.0 * cov[:, 1, None] * du * dv + cov[:, 0, None] * dv * dv) / det[:, None]
-        logp = np.log(w)[:, None] - 0.5 * chi2 - np.log(2.0 * math.pi * np.sqrt(det))[:, None]
-        lmax = logp.max(axis=0)
-        r = np.exp(logp - lmax)
-        rs = r.sum(axis=0)
-        r /= rs
-        L = float(I @ (lmax + np.log(rs))) / tot
-        if not math.isfinite(L):
-            flags |= PSF_FLAG_DEGENERATE
-            break
-        if L - L_old < tol:  # the parameters of this E step are the fit
-            converged = True
-            break
-        L_old = L
-        # M step
-        rI = r * I[None, :]
-        n = rI.sum(axis=1)
-        if not np.all(n > 0):
-            flags |= PSF_FLAG_DEGENERATE
-            break
-        w_new = n / n.sum()
-        mu_new = np.column_stack([(rI @ X) / n, (rI @ Y) / n])
-        du = X[None, :] - mu_new[:, 0, None]
-        dv = Y[None, :] - mu_new[:, 1, None]
-        cov_new = np.column_stack([(rI * du * du).sum(axis=1) / n, (rI * du * dv).sum(axis=1) / n,
-                                   (rI * dv * dv).sum(axis=1) / n])
-        w, mu, cov = w_new, mu_new, cov_new
+    status, niter = _em(X, Y, I, w, mu, cov, float(tol), int(maxiter), _DET_MIN * (0.5 * T0) ** 2, _W_MIN)
+    converged = status == _EM_CONVERGED
+    flags = PSF_FLAG_DEGENERATE if status == _EM_DEGENERATE else 0
     det = cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2
     if not (np.all(np.isfinite(cov)) and np.all(np.isfinite(mu)) and np.all(np.isfinite(w))):
         flags |= PSF_FLAG_DEGENERATE
