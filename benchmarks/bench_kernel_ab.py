@@ -14,6 +14,11 @@ versions alternate which runs first in a round (on a shared machine the second o
 measured ~10% faster with both versions the same code). The speed-up column: mean, median and
 range over the galaxies of the per-galaxy ratio. Also checks that both versions stay within
 the truncation bound of the exact (tol = 0) log-posterior of this tree.
+
+``--npsf3``: also times this tree with each stamp's round PSF replaced by a 3-Gaussian round
+mixture of the same T (``PSF3_SPLIT``: weights 0.5, 0.3, 0.2 at 0.6, 1.0, 1.9 times the variance,
+rescaled) on the same walkers, interleaved in the same rounds, and prints its cost relative to
+the one-Gaussian PSF.
 """
 
 from __future__ import annotations
@@ -65,7 +70,7 @@ def reference_geoms(geoms, ref_ngeom):
     this tree's one-Gaussian, round, centred PSF."""
     from shapecube.fit.gmix.mixture import G_NPSF, G_PSF, NGEOM, PSF_DX, PSF_DY, PSF_IXX, PSF_IXY, PSF_IYY
 
-    ref = np.ascontiguousarray(geoms[:, :ref_ngeom])
+    ref = np.array(geoms[:, :ref_ngeom], order="C")  # a copy (a 1-row slice counts as contiguous)
     if ref_ngeom < NGEOM:
         psf = geoms[:, G_PSF:G_PSF + PSF_IYY + 1]
         if not (np.all(geoms[:, G_NPSF] == 1) and np.all(psf[:, PSF_IXX] == psf[:, PSF_IYY])
@@ -73,6 +78,25 @@ def reference_geoms(geoms, ref_ngeom):
             raise SystemExit("the reference kernel knows only round Gaussian PSFs")
         ref[:, G_NPSF] = psf[:, PSF_IXX]
     return ref
+
+
+#: ``--npsf3``'s round 3-Gaussian PSF: weights and variance scales (rescaled to keep T)
+PSF3_SPLIT = ((0.5, 0.6), (0.3, 1.0), (0.2, 1.9))
+
+
+def three_gaussian_geoms(ss):
+    """``ss.geoms`` with each stamp's one round Gaussian (variance v) replaced by PSF3_SPLIT."""
+    from shapecube.fit.gmix import PsfMixture, StampSet
+
+    norm = sum(w * f for w, f in PSF3_SPLIT)
+    psfs = []
+    for p in ss.psfs:
+        v = p.covariances[0, 0]
+        psfs.append(PsfMixture([w for w, _ in PSF3_SPLIT], np.zeros((3, 2)),
+                               [(v * f / norm, 0.0, v * f / norm) for _, f in PSF3_SPLIT]))
+    imgs = [ss.data[ss.offsets[s]:ss.offsets[s + 1]].reshape(ss.shapes[s]) for s in range(len(ss.shapes))]
+    wts = [ss.wts[ss.offsets[s]:ss.offsets[s + 1]].reshape(ss.shapes[s]) for s in range(len(ss.shapes))]
+    return StampSet(imgs, wts, ss.pixel_scales, psfs=psfs, model=ss.model).geoms
 
 
 def looped(f):
@@ -90,11 +114,14 @@ def main():
     ap.add_argument("--galaxies", type=int, default=12)
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--reps", type=int, default=40)
+    ap.add_argument("--npsf3", action="store_true")
     args = ap.parse_args()
     import shapecube as sc
 
     ref, ref_ngeom = reference_kernel(args.ref_src)
     kernels = {"reference": looped(ref), "this tree": looped(logpost_batch)}
+    if args.npsf3:
+        kernels["this tree, 3-Gaussian PSF"] = kernels["this tree"]
     n = args.galaxies
     cube = sc.simulate(n, seed=20190101, chunk=n).compute()
     ims = {s: cube[f"image_{s}"].values.astype(np.float64) for s in SURVEYS}
@@ -102,9 +129,10 @@ def main():
     e0 = cube["e_lensed"].values
     cfg = FitConfig()
     rows = []
+    rows3 = []
     for fit, names in FITS.items():
         t = {k: [] for k in kernels}
-        worst = {k: 0.0 for k in kernels}
+        worst = {k: 0.0 for k in ("reference", "this tree")}
         for g in range(n):
             ss = make_stampset({s: ims[s][g] for s in names}, {s: wts[s][g] for s in names}, SURVEYS, cfg)
             p, c, _ = _lm_on_stampset(ss, start_point(ss, e0[g]), cfg)
@@ -114,10 +142,14 @@ def main():
                 continue
             exact = ss.log_posterior(x)
             geoms = {"reference": reference_geoms(ss.geoms, ref_ngeom), "this tree": ss.geoms}
+            if args.npsf3:
+                geoms["this tree, 3-Gaussian PSF"] = three_gaussian_geoms(ss)
             out = np.empty(25)
             best = {k: np.inf for k in kernels}
             for k, f in kernels.items():
                 f(1, x, ss.data, ss.wts, geoms[k], ss.pk, ss.fk, ss.prior_arr, MCMC_LOGL_TOL, out)
+                if k not in worst:
+                    continue
                 fin = np.isfinite(exact)
                 worst[k] = max(worst[k], float(np.max(np.abs(out[fin] - exact[fin]), initial=0.0)))
             order = list(kernels.items())
@@ -131,6 +163,9 @@ def main():
         a, b = np.array(t["reference"]), np.array(t["this tree"])
         rows.append((fit, len(a), a.mean(), b.mean(), (a / b).mean(), np.median(a / b), (a / b).min(),
                      (a / b).max(), worst["reference"], worst["this tree"]))
+        if args.npsf3:
+            c = np.array(t["this tree, 3-Gaussian PSF"])
+            rows3.append((fit, c.mean(), (c / b).mean(), np.median(c / b), (c / b).min(), (c / b).max()))
     print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs; {n} galaxies of the real mix, batches of 25 "
           f"walkers about the LM point, tol = {MCMC_LOGL_TOL:g}, best of {args.rounds} interleaved rounds of "
           f"{args.reps} calls\n")
@@ -140,6 +175,11 @@ def main():
     for fit, ng, a, b, r, rmed, rmin, rmax, wa, wb in rows:
         print(f"| {fit} | {ng} | {a:.2f} | {b:.2f} | {r:.3f}, {rmed:.3f} ({rmin:.2f}-{rmax:.2f}) "
               f"| {wa:.1e} / {wb:.1e} |")
+    if rows3:
+        print("\n| fit | 3-Gaussian PSF µs / eval | cost / 1-Gaussian PSF (mean, median, min-max per galaxy) |")
+        print("| --- | --- | --- |")
+        for fit, c, r, rmed, rmin, rmax in rows3:
+            print(f"| {fit} | {c:.2f} | {r:.3f}, {rmed:.3f} ({rmin:.2f}-{rmax:.2f}) |")
 
 
 if __name__ == "__main__":

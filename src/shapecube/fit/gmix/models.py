@@ -16,7 +16,9 @@ d being the distortion-type ellipticity (a^2-b^2)/(a^2+b^2) in the direction of 
 ellipse of axes a (along x) and b, Ixx : Iyy = a^2 : b^2 and (Ixx-Iyy)/(Ixx+Iyy) =
 (a^2-b^2)/(a^2+b^2) = 2|e|/(1+|e|^2). The PSF (a circular Gaussian of variance s^2 per axis)
 is convolved analytically: Sigma_k + s^2 I. The image value at a pixel centre is the surface
-brightness F * sum_k p_k N(x; c, Sigma_k + s^2 I) (N normalised per arcsec^2).
+brightness F * sum_k p_k N(x; c, Sigma_k + s^2 I) (N normalised per arcsec^2). A PSF that is a
+mixture of Gaussians (weights w_j, offsets d_j, covariances Psi_j; ``psfmix.PsfMixture``) gives
+F * sum_k sum_j p_k w_j N(x; c + d_j, Sigma_k + Psi_j) (``mixture``).
 """
 
 from __future__ import annotations
