@@ -109,9 +109,10 @@ _EM_CONVERGED, _EM_MAXITER, _EM_DEGENERATE = 0, 1, 2
 
 
 @njit(cache=True, nogil=True)
-def _em(X, Y, I, w, mu, cov, tol, maxiter, det_min, w_min):
-    """EM iterations (module docstring) on the points (X, Y) (arcsec) of weights I >= 0, from
-    and into w (n,), mu (n, 2), cov (n, 3) (Ixx, Ixy, Iyy), in place. One pass over the pixels
+def _em(X, Y, V, w, mu, cov, tol, maxiter, det_min, w_min):
+    """EM iterations (module docstring) on the points (X, Y) (arcsec) of weights V >= 0 (the
+    clipped image values I_p), from and into w (n,), mu (n, 2), cov (n, 3) (Ixx, Ixy, Iyy), in
+    place. One pass over the pixels
     per iteration: the E step's responsibilities (log densities shifted by their maximum over
     the Gaussians) and the M step's weighted sums of 1, x, y, x^2, xy, y^2 per Gaussian (the
     covariance from the raw moments: the points are within a stamp of the origin, so the
@@ -123,7 +124,7 @@ def _em(X, Y, I, w, mu, cov, tol, maxiter, det_min, w_min):
     npix = X.size
     tot = 0.0
     for p in range(npix):
-        tot += I[p]
+        tot += V[p]
     A = np.empty(n)
     B = np.empty(n)
     C = np.empty(n)
@@ -143,7 +144,7 @@ def _em(X, Y, I, w, mu, cov, tol, maxiter, det_min, w_min):
         acc[:, :] = 0.0
         L = 0.0
         for p in range(npix):
-            if I[p] == 0.0:
+            if V[p] == 0.0:
                 continue
             x = X[p]
             y = Y[p]
@@ -157,8 +158,8 @@ def _em(X, Y, I, w, mu, cov, tol, maxiter, det_min, w_min):
             for j in range(n):
                 lp[j] = math.exp(lp[j] - mx)
                 sr += lp[j]
-            L += I[p] * (mx + math.log(sr))
-            f = I[p] / sr
+            L += V[p] * (mx + math.log(sr))
+            f = V[p] / sr
             for j in range(n):
                 r = lp[j] * f
                 acc[j, 0] += r
@@ -219,16 +220,16 @@ def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, m
     ny, nx = img.shape
     X = np.ascontiguousarray(np.broadcast_to(pixel_coords(nx, h)[None, :], img.shape)[use])
     Y = np.ascontiguousarray(np.broadcast_to(pixel_coords(ny, h)[:, None], img.shape)[use])
-    I_all = img[use]
-    I = np.clip(I_all, 0.0, None)  # EM's point weights must be >= 0 (module docstring)
-    tot = I.sum()
+    V_all = img[use]
+    V = np.clip(V_all, 0.0, None)  # EM's point weights must be >= 0 (module docstring)
+    tot = V.sum()
     if not (tot > 0):
         return _failed(ngauss, PSF_FLAG_NO_FLUX)
     # the start: the image's (clipped) moments, n Gaussians of scaled sizes
-    cx = (I @ X) / tot
-    cy = (I @ Y) / tot
+    cx = (V @ X) / tot
+    cy = (V @ Y) / tot
     u, v = X - cx, Y - cy
-    ixx, ixy, iyy = (I @ (u * u)) / tot, (I @ (u * v)) / tot, (I @ (v * v)) / tot
+    ixx, ixy, iyy = (V @ (u * u)) / tot, (V @ (u * v)) / tot, (V @ (v * v)) / tot
     T0 = ixx + iyy
     if not (T0 > 0 and ixx * iyy - ixy * ixy > _DET_MIN * (0.5 * T0) ** 2):
         return _failed(ngauss, PSF_FLAG_DEGENERATE)
@@ -236,7 +237,7 @@ def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, m
     w = np.full(ngauss, 1.0 / ngauss)
     mu = np.tile([cx, cy], (ngauss, 1))
     cov = np.outer(scales, [ixx, ixy, iyy])
-    status, niter = _em(X, Y, I, w, mu, cov, float(tol), int(maxiter), _DET_MIN * (0.5 * T0) ** 2, _W_MIN)
+    status, niter = _em(X, Y, V, w, mu, cov, float(tol), int(maxiter), _DET_MIN * (0.5 * T0) ** 2, _W_MIN)
     converged = status == _EM_CONVERGED
     flags = PSF_FLAG_DEGENERATE if status == _EM_DEGENERATE else 0
     det = cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2
@@ -251,5 +252,5 @@ def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, m
     w = w / w.sum()
     psf = PsfMixture(w, mu, cov, math.nan, niter, converged, flags)
     model = tot * h * h * psf.image(img.shape, h)[use]
-    resid = float(np.sqrt(np.sum((I_all - model) ** 2) / np.sum(I_all * I_all)))
+    resid = float(np.sqrt(np.sum((V_all - model) ** 2) / np.sum(V_all * V_all)))
     return PsfMixture(w, mu, cov, resid, niter, converged, flags)

@@ -2,8 +2,9 @@
 
 Modules: ``models`` (mixture coefficients, numpy reference images), ``prior`` (the fit's prior,
 the one definition), ``psfmix`` (``PsfMixture``: a stamp's PSF as a Gaussian mixture),
-``stamps`` (``StampSet``: a fit's stamps packed for the kernels, and the Python entry points); the numba kernels by job: ``mixture`` (a mixture on a pixel grid, shared),
-``likelihood`` (batched log-posteriors, truncation bound), ``render`` (model images, residuals).
+``stamps`` (``StampSet``: a fit's stamps packed for the kernels, and the Python entry points);
+the numba kernels by job: ``mixture`` (a mixture on a pixel grid, shared), ``likelihood``
+(batched log-posteriors, truncation bound), ``render`` (model images, residuals).
 The samplers that call these kernels are ``shapecube.fit.samplers``. ``_cache`` keeps numba's
 on-disk cache in step with these sources (numba alone would miss an edit of a callee in another
 module).
