@@ -26,6 +26,15 @@ PSF Gaussian j is the Gaussian of flux F p_k w_j, covariance Sigma_k + Psi_j, ce
 a stamp's model is a mixture of K = ncomp_gal n_psf Gaussians (``_setup``; convolved component
 t = k n_psf + j), and every kernel below works on those K components whatever their origin.
 
+Registration (a design, not implemented): a stamp whose pixel grid is rotated and offset from
+the sky frame (sky x = o + J u, u the pixel index vector, J the 2 x 2 Jacobian in arcsec per
+pixel) fits this scheme with no change to the kernels: ``_setup`` would map each convolved
+component into pixel coordinates, centre u_t = J^-1 (c + d_j - o), covariance
+J^-1 (Sigma_k + Psi_j) J^-T, and norm / |det J| kept per arcsec^2 (the value at a pixel centre
+is the sky density there), and the kernels would run on the unit, axis-aligned pixel grid
+(h = 1, x0 = y0 = 0), their recurrences unchanged; geoms would carry J and o instead of x0,
+y0, h. The LM start's moments and the prior stay in the sky frame.
+
 The kernels pass their data in small named tuples (numba passes a tuple's fields as separate
 machine arguments, so this costs nothing): ``Grid`` (one stamp's pixel grid, ``_grid``),
 ``Comps`` (the per-component arrays that ``_setup`` fills, ``_comps``), ``RowWork`` (the row
