@@ -166,7 +166,14 @@ def _setup(c1, c2, e1, e2, T, F, geoms, s, pk, fk, cm):
     t = k n_psf + j has centre c + d_j, covariance Sigma_k + Psi_j (Sigma_k: ``models``), its
     inverse-covariance terms (quadratic form A dx^2 + 2B dx dy + C dy^2), marginal y variance,
     normalisation (F p_k w_j / (2 pi sqrt det)) and row ratio factor q = exp(-A h^2). Returns K,
-    or 0 when the parameters give no valid Gaussian."""
+    or 0 when the parameters give no valid Gaussian.
+
+    A one-Gaussian PSF (the round PSF of every simulated stamp) has its own loop, the general
+    one's body with the PSF's six numbers loaded once before it: so compiled, LLVM fuses the
+    multiply-adds as it did in the round-PSF kernel this generalises (PSF variance a scalar
+    argument), and the results are that kernel's bit for bit (log-posteriors, images, LM points
+    and the three samplers' chains, compared old against new); written as the general loop with
+    n_psf = 1, some covariances differ from them in the last bit (the fused operations differ)."""
     A, B, C, Syy, norm, q, cx, cy = cm
     esq = e1 * e1 + e2 * e2
     if not (esq < 1.0):
@@ -176,7 +183,7 @@ def _setup(c1, c2, e1, e2, T, F, geoms, s, pk, fk, cm):
     d2 = fac * e2
     h = geoms[s, G_H]
     npsf = int(geoms[s, G_NPSF])
-    if npsf == 1:  # hoisted loads: the round-PSF kernel's code, with its roundings (see below)
+    if npsf == 1:  # the PSF's numbers loaded once: the round-PSF kernel's roundings (docstring)
         w0 = geoms[s, G_PSF + PSF_W]
         pxx = geoms[s, G_PSF + PSF_IXX]
         pxy = geoms[s, G_PSF + PSF_IXY]
