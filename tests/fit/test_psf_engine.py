@@ -223,3 +223,40 @@ def test_refusals():
     with pytest.raises(ValueError, match="PSFs"):
         StampSet(im, im, [0.2], psfs=[PSF3, PSF3])
     assert math.isnan(PSF3.residual) and PSF3.converged and PSF3.flags == 0
+
+
+def rotation_jacobian(h, theta):
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[h * c, -h * s], [h * s, h * c]])
+
+
+@pytest.mark.parametrize("psf", [None, PSF3], ids=["round", "mixture"])
+def test_jacobian_stamps(psf):
+    """A per-stamp Jacobian: J = h I, o = 0 gives the plain stamp (to rounding); a rotated,
+    sheared, offset grid gives the brute-force model at the pixels' sky positions (1e-12 of the
+    peak), and its log-posterior (column and row kernels) the brute-force one."""
+    psf = PsfMixture.gaussian(0.3) if psf is None else psf
+    par = (0.05, -0.03, 0.3, -0.2, 0.4, 5.0)
+    plain = model_image(par, (32, 32), 0.2, psf=psf)
+    ident = model_image(par, (32, 32), 0.2, psf=psf, jacobian=(0.2 * np.eye(2), (0.0, 0.0)))
+    assert np.max(np.abs(plain - ident)) <= 1e-13 * plain.max()
+    jac = (rotation_jacobian(0.2, 0.4) @ np.array([[1.02, 0.03], [0.0, 0.98]]), np.array([0.07, -0.04]))
+    mine = model_image(par, (32, 30), 0.2, psf=psf, jacobian=jac)
+    ref = model_image_reference(par, (32, 30), 0.2, psf=psf_rows(psf), jacobian=jac)
+    assert np.max(np.abs(mine - ref)) <= 1e-12 * ref.max()
+    rng = np.random.default_rng(9)
+    d = ref + rng.normal(0, ref.max() / 10, ref.shape)
+    w = np.full(ref.shape, (ref.max() / 10) ** -2)
+    ss = StampSet([d], [w], [0.2], psfs=[psf], jacobians=[jac])
+    pars = np.array(par) + rng.normal(0, 1, (30, 6)) * [0.1, 0.1, 0.2, 0.2, 0.1, 0.5]
+    pars[:5, 2:4] = (0.0, 0.97)  # the row kernel
+    got = ss.log_posterior(pars)
+    for p, g in zip(pars, got):
+        if not np.isfinite(g):
+            continue
+        m = model_image_reference(p, d.shape, 0.2, psf=psf_rows(psf), jacobian=jac)
+        lp = -0.5 * (p[0] ** 2 + p[1] ** 2) / ss.prior.sigma_c**2 - 0.5 * np.sum(w * (d - m) ** 2)
+        assert g == pytest.approx(lp, rel=1e-11, abs=1e-8)
+    assert np.all(np.abs(ss.log_posterior(pars, tol=1e-3)[np.isfinite(got)] - got[np.isfinite(got)]) <= 1e-3)
+    with pytest.raises(ValueError, match="non-singular"):
+        StampSet([d], [w], [0.2], psfs=[psf], jacobians=[(np.zeros((2, 2)), (0, 0))])

@@ -5,9 +5,10 @@ Stamps are passed packed: all pixels of all stamps of one fit in one flat float6
 (``data``, ``wts``), and one row of ``geoms`` per stamp (``NGEOM`` columns):
 
     geoms[s] = (ny, nx, offset, x0, y0, h, n_psf, sum_w_d2, sum_w_absd, sum_w, w_const,
-                psf_0, ..., psf_{NPSF_MAX-1})
+                psf_0, ..., psf_{NPSF_MAX-1}, has_jac, J00, J01, J10, J11, o_x, o_y)
 
-(columns ``G_NY`` ... ``G_WCONST``, then from ``G_PSF`` the stamp's PSF: the kernels index
+(columns ``G_NY`` ... ``G_WCONST``, then from ``G_PSF`` the stamp's PSF, then from ``G_JAC`` its
+Jacobian, see "Registration" below: the kernels index
 ``geoms`` by these names only; numba reads module-level ints as compile-time constants)
 
 (x0, y0) the sky position (arcsec) of pixel (0, 0), h the pixel scale, n_psf the number of
@@ -26,14 +27,16 @@ PSF Gaussian j is the Gaussian of flux F p_k w_j, covariance Sigma_k + Psi_j, ce
 a stamp's model is a mixture of K = ncomp_gal n_psf Gaussians (``_setup``; convolved component
 t = k n_psf + j), and every kernel below works on those K components whatever their origin.
 
-Registration (a design, not implemented): a stamp whose pixel grid is rotated and offset from
-the sky frame (sky x = o + J u, u the pixel index vector, J the 2 x 2 Jacobian in arcsec per
-pixel) fits this scheme with no change to the kernels: ``_setup`` would map each convolved
-component into pixel coordinates, centre u_t = J^-1 (c + d_j - o), covariance
-J^-1 (Sigma_k + Psi_j) J^-T, and norm / |det J| kept per arcsec^2 (the value at a pixel centre
-is the sky density there), and the kernels would run on the unit, axis-aligned pixel grid
-(h = 1, x0 = y0 = 0), their recurrences unchanged; geoms would carry J and o instead of x0,
-y0, h. The LM start's moments and the prior stay in the sky frame.
+Registration (a per-stamp Jacobian): a stamp whose pixel grid is rotated, sheared or offset
+from the sky frame has sky position x = o + J p at pixel p = (column - (nx-1)/2,
+row - (ny-1)/2), J the 2 x 2 Jacobian (arcsec per pixel), o the sky position of the stamp
+centre: columns ``G_JAC`` (1: the stamp has one), ``G_J`` (J00, J01, J10, J11) and ``G_JO``
+(o_x, o_y); its grid columns then hold the pixel frame, x0 = -(nx-1)/2, y0 = -(ny-1)/2, h = 1.
+``_setup`` maps each convolved component into that frame: centre J^-1 (c + d_j - o), inverse
+covariance J^T (Sigma_k + Psi_j)^-1 J; its normalisation stays the sky density's (the value at
+a pixel centre is the sky surface brightness there), and the kernels run on the unit,
+axis-aligned grid with their recurrences unchanged (the column kernel's range conditions are
+then those of the pixel frame). The prior and the LM start stay in the sky frame.
 
 The kernels pass their data in small named tuples (numba passes a tuple's fields as separate
 machine arguments, so this costs nothing): ``Grid`` (one stamp's pixel grid, ``_grid``),
@@ -72,7 +75,7 @@ from collections import namedtuple
 import numpy as np
 from numba import njit
 
-__all__ = ["CHI2_CUT", "G_H", "G_NPSF", "G_NX", "G_NY", "G_OFF", "G_PSF", "G_SUM_W", "G_SUM_WABSD",
+__all__ = ["CHI2_CUT", "G_H", "G_J", "G_JAC", "G_JO", "G_NPSF", "G_NX", "G_NY", "G_OFF", "G_PSF", "G_SUM_W", "G_SUM_WABSD",
            "G_SUM_WD2", "G_WCONST", "G_X0", "G_Y0", "NGEOM", "NPSF_MAX", "PSF_DX", "PSF_DY", "PSF_IXX",
            "PSF_IXY", "PSF_IYY", "PSF_NCOL", "PSF_W", "Comps", "Grid", "RowWork", "vexp", "vexp_fma"]
 
@@ -105,7 +108,11 @@ PSF_IXX = 3
 PSF_IXY = 4
 PSF_IYY = 5
 PSF_NCOL = 6
-NGEOM = G_PSF + PSF_NCOL * NPSF_MAX
+#: the per-stamp Jacobian (module docstring, "Registration"): flag, J00 J01 J10 J11, centre o
+G_JAC = G_PSF + PSF_NCOL * NPSF_MAX
+G_J = G_JAC + 1
+G_JO = G_J + 4
+NGEOM = G_JO + 2
 
 #: one stamp's pixel grid (``_grid``): flat offset, rows, columns, pixel (0, 0)'s position, scale
 Grid = namedtuple("Grid", ["off", "ny", "nx", "x0", "y0", "h"])
@@ -207,6 +214,8 @@ def _setup(c1, c2, e1, e2, T, F, geoms, s, pk, fk, cm):
             q[k] = math.exp(-A[k] * h * h)
             cx[k] = c1 + dx0
             cy[k] = c2 + dy0
+        if geoms[s, G_JAC] != 0.0:
+            _to_pixel_frame(geoms, s, cm, pk.size)
         return pk.size
     t = 0
     for k in range(pk.size):
@@ -229,7 +238,41 @@ def _setup(c1, c2, e1, e2, T, F, geoms, s, pk, fk, cm):
             cx[t] = c1 + geoms[s, col + PSF_DX]
             cy[t] = c2 + geoms[s, col + PSF_DY]
             t += 1
+    if geoms[s, G_JAC] != 0.0:
+        _to_pixel_frame(geoms, s, cm, t)
     return t
+
+
+@njit(**_JIT)
+def _to_pixel_frame(geoms, s, cm, nc):
+    """Map the nc sky-frame components of ``cm`` into stamp s's pixel frame (module docstring,
+    "Registration"): inverse covariance P -> J^T P J, centre c -> J^-1 (c - o), Syy and q from
+    the new P (h = 1); norm unchanged."""
+    A, B, C, Syy, norm, q, cx, cy = cm
+    j00 = geoms[s, G_J]
+    j01 = geoms[s, G_J + 1]
+    j10 = geoms[s, G_J + 2]
+    j11 = geoms[s, G_J + 3]
+    idet = 1.0 / (j00 * j11 - j01 * j10)
+    ox = geoms[s, G_JO]
+    oy = geoms[s, G_JO + 1]
+    for t in range(nc):
+        a0 = A[t] * j00 + B[t] * j10  # (P J)[:, 0] and (P J)[:, 1]
+        b0 = B[t] * j00 + C[t] * j10
+        a1 = A[t] * j01 + B[t] * j11
+        b1 = B[t] * j01 + C[t] * j11
+        Ap = j00 * a0 + j10 * b0
+        Bp = j00 * a1 + j10 * b1
+        Cp = j01 * a1 + j11 * b1
+        A[t] = Ap
+        B[t] = Bp
+        C[t] = Cp
+        Syy[t] = Ap / (Ap * Cp - Bp * Bp)
+        q[t] = math.exp(-Ap)
+        dx = cx[t] - ox
+        dy = cy[t] - oy
+        cx[t] = idet * (j11 * dx - j01 * dy)
+        cy[t] = idet * (j00 * dy - j10 * dx)
 
 
 _LOG2E = 1.4426950408889634

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from .likelihood import logpost_batch
-from .mixture import G_PSF, NGEOM, PSF_DX, PSF_DY, PSF_IXX, PSF_IYY, PSF_W
+from .mixture import G_H, G_J, G_JAC, G_JO, G_PSF, G_X0, G_Y0, NGEOM, PSF_DX, PSF_DY, PSF_IXX, PSF_IYY, PSF_W
 from .models import get_model, pixel_coords
 from .prior import Prior
 from .psfmix import PsfMixture
@@ -26,6 +26,11 @@ class StampSet:
     one-Gaussian mixture), not both. ``pixel_response``: add a top-hat pixel's variance
     h^2 / 12 to each PSF Gaussian's Ixx and Iyy (``models.psf_variance``). The model of stamp s
     is the galaxy convolved with its PSF: ncomp_gal x n_psf Gaussians (``mixture``).
+    ``jacobians``: optional, per stamp None (the grid of pixel_scale aligned with the sky, the
+    default) or (J, o): the 2 x 2 Jacobian J (arcsec per pixel; sky x = o + J p at pixel
+    p = (column - (nx-1)/2, row - (ny-1)/2)) and the sky position o (arcsec) of the stamp's
+    centre, for rotated or offset pixel grids (``mixture``, "Registration"); the stamp's
+    pixel_scale should then be sqrt|det J| (the prior's width and the LM start read it).
     ``prior``: a ``Prior``; default
     ``Prior.for_stamps`` (the centre prior's sigma half the smallest angular side over all
     stamps, 3.2" for LSST's and Euclid's 6.4" stamps), or that with sigma ``sigma_c``.
@@ -37,7 +42,8 @@ class StampSet:
     """
 
     def __init__(self, images, weights, pixel_scales, psf_sigmas=None, model="exp",
-                 pixel_response=False, sigma_c=None, prior: Prior | None = None, psfs=None):
+                 pixel_response=False, sigma_c=None, prior: Prior | None = None, psfs=None,
+                 jacobians=None):
         self.pk, self.fk = get_model(model)
         self.model = model
         shapes = [np.shape(im) for im in images]
@@ -58,6 +64,9 @@ class StampSet:
         if not (len(psfs) == len(shapes) == len(pixel_scales)):
             raise ValueError(f"StampSet: {len(shapes)} images, {len(pixel_scales)} pixel scales and "
                              f"{len(psfs)} PSFs")
+        jacobians = [None] * len(shapes) if jacobians is None else list(jacobians)
+        if len(jacobians) != len(shapes):
+            raise ValueError(f"StampSet: {len(shapes)} images and {len(jacobians)} jacobians")
         self.psfs = psfs
         self.psf_T = []
         for s, (im, wt, h, psf) in enumerate(zip(images, weights, pixel_scales, psfs)):
@@ -74,7 +83,21 @@ class StampSet:
             )
             # the pixel's variance as models.psf_variance adds it to a round PSF's sigma^2
             rows = psf.packed(float(h) ** 2 / 12.0 if pixel_response else 0.0)
-            self.geoms[s, G_PSF:] = rows.ravel()
+            self.geoms[s, G_PSF:G_JAC] = rows.ravel()  # the PSF's columns end where the Jacobian's begin
+            self.geoms[s, G_JAC:] = 0.0
+            if jacobians[s] is not None:
+                J, o = jacobians[s]
+                J = np.asarray(J, dtype=np.float64).reshape(2, 2)
+                o = np.asarray(o, dtype=np.float64).reshape(2)
+                if not (np.all(np.isfinite(J)) and np.all(np.isfinite(o)) and abs(np.linalg.det(J)) > 0):
+                    raise ValueError(f"StampSet: stamp {s}'s Jacobian must be finite and non-singular")
+                # the grid columns hold the pixel frame: unit pixels, the stamp centre at 0
+                self.geoms[s, G_X0] = -0.5 * (nx - 1)
+                self.geoms[s, G_Y0] = -0.5 * (ny - 1)
+                self.geoms[s, G_H] = 1.0
+                self.geoms[s, G_JAC] = 1.0
+                self.geoms[s, G_J:G_J + 4] = J.ravel()
+                self.geoms[s, G_JO:G_JO + 2] = o
             self.psf_T.append(float(np.sum(rows[:, PSF_W] * (rows[:, PSF_IXX] + rows[:, PSF_IYY]
                                                             + rows[:, PSF_DX] ** 2 + rows[:, PSF_DY] ** 2))))
         self.sqrtw = np.sqrt(self.wts)
@@ -154,10 +177,11 @@ class StampSet:
 
 
 def model_image(params, shape, pixel_scale, psf_sigma=None, model="exp", pixel_response=False,
-                psf: PsfMixture | None = None):
+                psf: PsfMixture | None = None, jacobian=None):
     """The (fast, numba) model image of one stamp: surface brightness at pixel centres, through
-    the round Gaussian PSF of ``psf_sigma`` or the mixture ``psf`` (one of them)."""
+    the round Gaussian PSF of ``psf_sigma`` or the mixture ``psf`` (one of them); ``jacobian``:
+    None or (J, o), as ``StampSet``'s."""
     ss = StampSet([np.zeros(shape)], [np.zeros(shape)], [pixel_scale],
                   None if psf_sigma is None else [psf_sigma], model, pixel_response,
-                  psfs=None if psf is None else [psf])
+                  psfs=None if psf is None else [psf], jacobians=[jacobian])
     return ss.model_images(params)[0]
