@@ -75,9 +75,9 @@ from collections import namedtuple
 import numpy as np
 from numba import njit
 
-__all__ = ["CHI2_CUT", "G_H", "G_J", "G_JAC", "G_JO", "G_NPSF", "G_NX", "G_NY", "G_OFF", "G_PSF", "G_SUM_W", "G_SUM_WABSD",
-           "G_SUM_WD2", "G_WCONST", "G_X0", "G_Y0", "NGEOM", "NPSF_MAX", "PSF_DX", "PSF_DY", "PSF_IXX",
-           "PSF_IXY", "PSF_IYY", "PSF_NCOL", "PSF_W", "Comps", "Grid", "RowWork", "vexp", "vexp_fma"]
+__all__ = ["CHI2_CUT", "G_H", "G_J", "G_JAC", "G_JO", "G_NPSF", "G_NX", "G_NY", "G_OFF", "G_PSF", "G_SUM_W",
+           "G_SUM_WABSD", "G_SUM_WD2", "G_WCONST", "G_X0", "G_Y0", "NGEOM", "NPSF_MAX", "PSF_DX", "PSF_DY",
+           "PSF_IXX", "PSF_IXY", "PSF_IYY", "PSF_NCOL", "PSF_W", "Comps", "Grid", "RowWork", "vexp", "vexp_fma"]
 
 #: components are evaluated where chi^2 < CHI2_CUT, i.e. value > exp(-CHI2_CUT/2) ~ 1e-16 peak
 CHI2_CUT = 73.7
