@@ -59,6 +59,7 @@ from .mixture import (
     _JIT,
     _JIT_NORC,
     CHI2_CUT,
+    G_JAC,
     G_NX,
     G_NY,
     G_SUM_W,
@@ -71,6 +72,7 @@ from .mixture import (
     _ncomp_max,
     _prepass,
     _setup,
+    _to_pixel_frame,
     _workspace,
     vexp_fma,
 )
@@ -358,6 +360,8 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
             if nc == 0:
                 ok = False
                 break
+            if geoms[s, G_JAC] != 0.0:
+                _to_pixel_frame(geoms, s, cm, nc)
             if tol_s > 0.0:
                 _cuts(tol_s, geoms[s, G_SUM_WABSD], geoms[s, G_SUM_W], nc, cm.norm, cut)
             cr = _stamp_cols(data, wts, g, cm, nc, cw, cut, geoms[s, G_WCONST])

@@ -173,7 +173,9 @@ def _setup(c1, c2, e1, e2, T, F, geoms, s, pk, fk, cm):
     t = k n_psf + j has centre c + d_j, covariance Sigma_k + Psi_j (Sigma_k: ``models``), its
     inverse-covariance terms (quadratic form A dx^2 + 2B dx dy + C dy^2), marginal y variance,
     normalisation (F p_k w_j / (2 pi sqrt det)) and row ratio factor q = exp(-A h^2). Returns K,
-    or 0 when the parameters give no valid Gaussian.
+    or 0 when the parameters give no valid Gaussian. In the sky frame: a stamp with a Jacobian
+    (``G_JAC``) needs ``_to_pixel_frame`` after it (its callers do that, so that this function
+    and the stamps without one run exactly the code they ran before Jacobians existed).
 
     A one-Gaussian PSF (the round PSF of every simulated stamp) has its own loop, the general
     one's body with the PSF's six numbers loaded once before it: so compiled, LLVM fuses the
@@ -214,8 +216,6 @@ def _setup(c1, c2, e1, e2, T, F, geoms, s, pk, fk, cm):
             q[k] = math.exp(-A[k] * h * h)
             cx[k] = c1 + dx0
             cy[k] = c2 + dy0
-        if geoms[s, G_JAC] != 0.0:
-            _to_pixel_frame(geoms, s, cm, pk.size)
         return pk.size
     t = 0
     for k in range(pk.size):
@@ -238,8 +238,6 @@ def _setup(c1, c2, e1, e2, T, F, geoms, s, pk, fk, cm):
             cx[t] = c1 + geoms[s, col + PSF_DX]
             cy[t] = c2 + geoms[s, col + PSF_DY]
             t += 1
-    if geoms[s, G_JAC] != 0.0:
-        _to_pixel_frame(geoms, s, cm, t)
     return t
 
 

@@ -7,7 +7,19 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .mixture import _JIT, CHI2_CUT, _accumulate_row, _comps, _grid, _ncomp_max, _prepass, _setup, _workspace
+from .mixture import (
+    _JIT,
+    CHI2_CUT,
+    G_JAC,
+    _accumulate_row,
+    _comps,
+    _grid,
+    _ncomp_max,
+    _prepass,
+    _setup,
+    _to_pixel_frame,
+    _workspace,
+)
 
 __all__ = ["render_flat", "residuals_flat"]
 
@@ -43,6 +55,8 @@ def render_flat(par, geoms, pk, fk, out):
         nc = _setup(par[0], par[1], par[2], par[3], par[4], par[5], geoms, s, pk, fk, cm)
         if nc == 0:
             return False
+        if geoms[s, G_JAC] != 0.0:
+            _to_pixel_frame(geoms, s, cm, nc)
         _render_stamp(out, _grid(geoms, s), cm, nc, rw, cut)
     return True
 
