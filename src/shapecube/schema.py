@@ -42,6 +42,25 @@ FIT_VARIABLES = {
     "fit_flags": (("method",), np.int32, "1", "0 = good; nonzero bits say what failed (shapecube.fit FLAG_*)"),
 }
 
+#: the per-galaxy PSF record of a fit through fitted PSF mixtures (``fit.psf_ngauss`` >= 1), per
+#: survey S: name -> (dims after galaxy, dtype, units, long_name); ``psf_gauss`` has psf_ngauss
+#: entries, ``psf_param`` the columns (w, dx, dy, Ixx, Ixy, Iyy) of ``shapecube.fit.psf.PSF_PARAMS``
+PSF_FIT_VARIABLES = {
+    "psf_model_{s}": (("psf_gauss", "psf_param"), np.float64, "1, arcsec, arcsec2",
+                      "{S}-like PSF model: fitted Gaussians (weight; centre dx, dy in arcsec; Ixx, Ixy, Iyy in arcsec2)"),
+    "psf_flags_{s}": ((), np.int32, "1", "{S}-like PSF fit: 0 = good, else shapecube.fit.psf PSF_FLAG_* bits"),
+    "psf_residual_{s}": ((), np.float64, "1", "{S}-like PSF fit: relative pixel residual sqrt(sum (I - m)^2 / sum I^2)"),
+    "psf_T_err_{s}": ((), np.float64, "1", "{S}-like PSF fit: size error (sigma_model / sigma_true)^2 - 1, adaptive moments"),
+    "psf_e_err_{s}": (("component",), np.float64, "1", "{S}-like PSF fit: ellipticity error g_model - g_true, adaptive moments"),
+}
+
+
+def psf_fit_variables() -> dict:
+    """``PSF_FIT_VARIABLES`` spelled out for both surveys: {name: (dims, dtype, units, long_name)}."""
+    return {k.format(s=s): (dims, dtype, units, long.format(S=s.upper()))
+            for s in ("lsst", "euclid") for k, (dims, dtype, units, long) in PSF_FIT_VARIABLES.items()}
+
+
 #: the attrs that hold a JSON-encoded setting (everything else in attrs is a plain value)
 JSON_ATTRS = ("simulation_config", "fit_config", "catalogue")
 

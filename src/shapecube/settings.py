@@ -75,6 +75,8 @@ UNITS = {
     "zeta": "e-/(m^2 s) for an AB m0 source", "m0": "AB mag", "sky_brightness": "AB mag/arcsec^2",
     "n_exposures": "exposures", "shear_sigma": "per shear component", "nwalkers": "walkers",
     "nburn": "steps", "nsteps": "steps", "thin": "steps", "lm_max_nfev": "function evaluations",
+    "psf_ngauss": "Gaussians (0 = the exact Gaussian)", "psf_oversample": "PSF samples per stamp pixel",
+    "psf_s2n": "optimal S/N of the star image",
     "psf_beta": "Moffat index", "psf_lam_nm": "nm", "psf_diam_m": "m",
     "psf_obscuration": "linear fraction of the aperture",
     "psf_nstruts": "struts", "psf_jitter_fwhm": "arcsec", "psf_e1": "reduced shear g", "psf_e2": "reduced shear g",

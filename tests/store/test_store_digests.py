@@ -33,6 +33,9 @@ NEW_VARIABLES = {"psf_fwhm_lsst", "psf_fwhm_euclid", "psf_e_lsst", "psf_e_euclid
 #: out of the recorded simulation_config, so the attrs digest stays the recorded one
 NEW_SURVEY_FIELDS = {"psf_profile", "psf_beta", "psf_lam_nm", "psf_diam_m", "psf_obscuration", "psf_nstruts",
                      "psf_jitter_fwhm", "psf_e1", "psf_e2", "psf_fwhm_scatter"}
+#: FitConfig fields added since (issue 21: the PSF model and the start), at their defaults (the
+#: exact Gaussian PSF, the true start) in this run: left out of the recorded fit_config likewise
+NEW_FIT_FIELDS = {"psf_ngauss", "psf_oversample", "psf_s2n", "start"}
 
 
 def store_digests(path) -> dict:
@@ -58,6 +61,9 @@ def store_digests(path) -> dict:
         for survey in ("lsst", "euclid"):
             config[survey] = {k: v for k, v in config[survey].items() if k not in NEW_SURVEY_FIELDS}
         attrs["simulation_config"] = json.dumps(config, sort_keys=True)
+    if "fit_config" in attrs:
+        config = {k: v for k, v in json.loads(attrs["fit_config"]).items() if k not in NEW_FIT_FIELDS}
+        attrs["fit_config"] = json.dumps(config, sort_keys=True)
     out["attrs"] = hashlib.sha256(json.dumps(attrs, sort_keys=True, default=str).encode()).hexdigest()
     return out
 

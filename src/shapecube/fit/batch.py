@@ -43,6 +43,7 @@ NaN; flags are OR-ed.
 
 from __future__ import annotations
 
+import functools
 import logging
 from typing import Any
 
@@ -59,6 +60,7 @@ from shapecube.fit.config import (
     FLAG_LOW_ACCEPTANCE,
     FLAG_MCMC_FAILED,
     FLAG_NONFINITE,
+    FLAG_PSF_FAILED,
     FLAG_STUCK_WALKERS,
     FitConfig,
     _default_surveys,
@@ -71,7 +73,7 @@ from shapecube.fit.mcmc import run_mcmc
 from shapecube.schema import METHODS
 from shapecube.sim.seeds import galaxy_rng
 
-__all__ = ["fit_galaxies", "fit_one"]
+__all__ = ["fit_galaxies", "fit_one", "galaxy_psfs", "moments_start", "psf_outputs"]
 
 log = logging.getLogger(__name__)
 
@@ -89,16 +91,23 @@ def _empty_result(flags):
 
 def fit_one(images: dict, weights: dict, e_start, galaxy_index: int, seed: int,
             method: str, config: FitConfig | None = None, surveys: dict | None = None,
-            return_chain: bool = False) -> dict[str, Any]:
+            return_chain: bool = False, psfs: dict | None = None) -> dict[str, Any]:
     """LM + MCMC fit of one galaxy's stamps (``images``: {survey: 2-D}); ``method`` names the MCMC
-    stream ("lsst", "euclid", "jointpix"). Never raises for bad data: returns flags and NaNs.
-    Keys: e (2,), e_err, e_lm (2,), s2n, T, T_err, F, F_err, acceptance, fit_flags, lm_params,
-    lm_cov, chain ((nsteps, nwalkers, 6) if return_chain else None)."""
+    stream ("lsst", "euclid", "jointpix"); ``psfs``: {survey: ``PsfMixture``} the model
+    convolves with (default: each survey's round Gaussian of ``psf_sigma``); ``e_start``: the
+    start's ellipticity (None: the stamps' adaptive moments, :func:`moments_start`). Never raises
+    for bad data: returns flags and NaNs. Keys: e (2,), e_err, e_lm (2,), s2n, T, T_err, F,
+    F_err, acceptance, fit_flags, lm_params, lm_cov, chain ((nsteps, nwalkers, 6) if
+    return_chain else None)."""
     config = config or FitConfig()
     surveys = _default_surveys(surveys)
     if not all(stamp_ok(images[n], weights[n]) for n in images):
         return _empty_result(FLAG_BAD_INPUT)
-    ss = make_stampset(images, weights, surveys, config)
+    if psfs is not None and any(psfs[n].flags for n in images):
+        return _empty_result(FLAG_PSF_FAILED)
+    if e_start is None:
+        e_start = moments_start(images, surveys)
+    ss = make_stampset(images, weights, surveys, config, psfs=psfs)
     guess = start_point(ss, e_start)
     params, cov, flags = _lm_on_stampset(ss, guess, config)
     out = _empty_result(flags)
@@ -140,6 +149,63 @@ def fit_one(images: dict, weights: dict, e_start, galaxy_index: int, seed: int,
     return out
 
 
+def moments_start(images: dict, surveys: dict) -> np.ndarray:
+    """A start ellipticity a pipeline can use (``FitConfig.start = "moments"``): the mean over the
+    stamps of the observed (PSF-convolved) shape g of their adaptive moments (GalSim HSM, as
+    ngmix's guessers start from), clipped to |e| <= 0.99 by the start point; (0, 0) where HSM
+    fails on every stamp. Biased round by the PSF, which LM then removes."""
+    import galsim
+
+    shapes = []
+    for name, image in images.items():
+        im = galsim.ImageD(np.ascontiguousarray(image, dtype=np.float64), scale=surveys[name].pixel_scale)
+        res = im.FindAdaptiveMom(strict=False)
+        if res.moments_status == 0:
+            shapes.append((res.observed_shape.g1, res.observed_shape.g2))
+    return np.mean(shapes, axis=0) if shapes else np.zeros(2)
+
+
+@functools.lru_cache(maxsize=512)
+def _noiseless_psf(survey, fwhm, ngauss: int, oversample: int):
+    from shapecube.fit.psf import fitter_psf
+
+    return fitter_psf(survey, fwhm, ngauss, oversample)
+
+
+def galaxy_psfs(surveys: dict, psf_fwhm: dict | None, g: int, galaxy_index: int, seed: int,
+                config: FitConfig) -> dict:
+    """{survey: (PsfMixture, quality)} of galaxy ``g`` of a batch (``shapecube.fit.psf.fitter_psf``):
+    its PSF of FWHM ``psf_fwhm[survey][g]`` (None: the survey's nominal), fitted once per distinct
+    noiseless PSF in a process (cached); a noisy star (``config.psf_s2n``) has its own noise, from
+    galaxy ``galaxy_index``'s stream ``"star:<survey>"``."""
+    from shapecube.fit.psf import fitter_psf
+
+    out = {}
+    for name in ("lsst", "euclid"):
+        fwhm = None if psf_fwhm is None or psf_fwhm.get(name) is None else float(psf_fwhm[name][g])
+        if config.psf_s2n is None:
+            out[name] = _noiseless_psf(surveys[name], fwhm, config.psf_ngauss, config.psf_oversample)
+        else:
+            rng = galaxy_rng(seed, int(galaxy_index), f"star:{name}")
+            out[name] = fitter_psf(surveys[name], fwhm, config.psf_ngauss, config.psf_oversample,
+                                   config.psf_s2n, rng)
+    return out
+
+
+def psf_outputs(n: int, ngauss: int) -> dict:
+    """The per-galaxy PSF record of a batch with a fitted mixture (``schema.psf_fit_variables``), NaN-filled."""
+    from shapecube.fit.psf import PSF_PARAMS
+
+    out = {}
+    for name in ("lsst", "euclid"):
+        out[f"psf_model_{name}"] = np.full((n, ngauss, len(PSF_PARAMS)), np.nan)
+        out[f"psf_flags_{name}"] = np.zeros(n, dtype=np.int32)
+        out[f"psf_residual_{name}"] = np.full(n, np.nan)
+        out[f"psf_T_err_{name}"] = np.full(n, np.nan)
+        out[f"psf_e_err_{name}"] = np.full((n, 2), np.nan)
+    return out
+
+
 # --- batch ----------------------------------------------------------------------------------------
 def _check_batch(images, weights, e_start, galaxy_index, surveys):
     for name in ("lsst", "euclid"):
@@ -174,7 +240,7 @@ def _check_batch(images, weights, e_start, galaxy_index, surveys):
 def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], e_start: np.ndarray,
                  galaxy_index: np.ndarray, seed: int, config: FitConfig | None = None,
                  surveys: dict | None = None, return_chains: bool = False,
-                 progress: bool = False) -> dict[str, np.ndarray]:
+                 progress: bool = False, psf_fwhm: dict | None = None) -> dict[str, np.ndarray]:
     """images/weights: {"lsst": (n, 32, 32), "euclid": (n, 64, 64)} float arrays; e_start: (n, 2)
     true lensed e; galaxy_index: (n,) int global galaxy indices (for seeds); surveys default
     {"lsst": LSST, "euclid": EUCLID}.
@@ -183,6 +249,12 @@ def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], 
     If return_chains: also "chains": {method: (n, nsteps, nwalkers, 6)} for lsst, euclid,
     jointpix. Shapes/inconsistent inputs raise ConfigError before any fit; per-galaxy bad data
     (NaN pixels, zero weights) are flagged FLAG_BAD_INPUT with NaN outputs.
+    psf_fwhm: {survey: (n,) total PSF FWHM of each galaxy (arcsec), the truth's ``psf_fwhm_S``}
+    (None: every galaxy has the survey's nominal PSF). The fits convolve with the PSF model of
+    ``config.psf_ngauss`` (``galaxy_psfs``); with a fitted mixture (psf_ngauss >= 1) the result
+    also holds each galaxy's PSF record (``psf_outputs``), and a PSF that could not be fitted
+    flags the methods that use its survey FLAG_PSF_FAILED (NaN outputs, never another PSF).
+    ``config.start = "moments"``: e_start is ignored, the fits start from ``moments_start``.
     """
     config = config or FitConfig()
     if not isinstance(config, FitConfig):
@@ -197,6 +269,8 @@ def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], 
     }
     for k in _OUTPUT_KEYS_F:
         res[k] = np.full((n, nm), np.nan)
+    if config.psf_ngauss:
+        res.update(psf_outputs(n, config.psf_ngauss))
     chains = None
     if return_chains:
         chains = {m: np.full((n, config.nsteps, config.nwalkers, 6), np.nan) for m in FIT_METHODS}
@@ -210,11 +284,25 @@ def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], 
             pass
     mi = {m: METHODS.index(m) for m in METHODS}
     for g in it:
+        psfs = None
+        if config.psf_ngauss or psf_fwhm is not None or any(surveys[s].psf_e1 or surveys[s].psf_e2 for s in surveys):
+            models = galaxy_psfs(surveys, psf_fwhm, g, int(galaxy_index[g]), seed, config)
+            psfs = {s: m[0] for s, m in models.items()}
+            if config.psf_ngauss:
+                from shapecube.fit.psf import packed_mixture
+
+                for s, (mix, (flags, resid, t_err, e_err)) in models.items():
+                    res[f"psf_model_{s}"][g] = packed_mixture(mix, config.psf_ngauss)
+                    res[f"psf_flags_{s}"][g] = flags
+                    res[f"psf_residual_{s}"][g] = resid
+                    res[f"psf_T_err_{s}"][g] = t_err
+                    res[f"psf_e_err_{s}"][g] = e_err
+        start = None if config.start == "moments" else e_start[g]
         for method, names in FIT_METHODS.items():
             ims = {s: images[s][g] for s in names}
             wts = {s: weights[s][g] for s in names}
-            r = fit_one(ims, wts, e_start[g], int(galaxy_index[g]), seed, method, config,
-                        surveys, return_chain=return_chains)
+            r = fit_one(ims, wts, start, int(galaxy_index[g]), seed, method, config,
+                        surveys, return_chain=return_chains, psfs=psfs)
             j = mi[method]
             res["e"][g, j] = r["e"]
             res["e_lm"][g, j] = r["e_lm"]

@@ -17,7 +17,7 @@ from shapecube.fit.gmix.models import MODELS
 from shapecube.fit.gmix.stamps import StampSet
 from shapecube.sim.survey import EUCLID, LSST
 
-__all__ = ["FIT_METHODS", "FLAG_BAD_INPUT", "FLAG_LM_AT_BOUND", "FLAG_LM_COV_BAD", "FLAG_LM_FAILED", "FLAG_LOW_ACCEPTANCE", "FLAG_MCMC_FAILED", "FLAG_NAMES", "FLAG_NONFINITE", "FLAG_STUCK_WALKERS", "MCMC_LOGL_TOL", "SAMPLERS", "FitConfig", "decode_flags", "make_stampset", "mcmc_stream", "stamp_ok"]
+__all__ = ["FIT_METHODS", "FLAG_BAD_INPUT", "FLAG_LM_AT_BOUND", "FLAG_LM_COV_BAD", "FLAG_LM_FAILED", "FLAG_LOW_ACCEPTANCE", "FLAG_MCMC_FAILED", "FLAG_NAMES", "FLAG_NONFINITE", "FLAG_PSF_FAILED", "FLAG_STUCK_WALKERS", "MCMC_LOGL_TOL", "SAMPLERS", "FitConfig", "decode_flags", "make_stampset", "mcmc_stream", "stamp_ok"]
 
 #: the three pixel fits and the surveys each uses
 FIT_METHODS = {"lsst": ("lsst",), "euclid": ("euclid",), "jointpix": ("lsst", "euclid")}
@@ -31,6 +31,7 @@ FLAG_LOW_ACCEPTANCE = 1 << 4  #: mean acceptance of the sampling phase < config.
 FLAG_STUCK_WALKERS = 1 << 5  #: some walker accepted no move in the sampling phase
 FLAG_NONFINITE = 1 << 6  #: a non-finite result (e, e_err, T, F)
 FLAG_MCMC_FAILED = 1 << 7  #: the sampler raised; outputs NaN
+FLAG_PSF_FAILED = 1 << 8  #: the PSF model of a stamp could not be fitted (``psf_flags_S``): not fitted, NaN
 
 FLAG_NAMES = {
     FLAG_BAD_INPUT: "BAD_INPUT",
@@ -41,6 +42,7 @@ FLAG_NAMES = {
     FLAG_STUCK_WALKERS: "STUCK_WALKERS",
     FLAG_NONFINITE: "NONFINITE",
     FLAG_MCMC_FAILED: "MCMC_FAILED",
+    FLAG_PSF_FAILED: "PSF_FAILED",
 }
 
 #: penalty weight (per unit distance outside the hard prior) in the LM residuals
@@ -56,6 +58,12 @@ T_START_FLOOR_PIXELS = 2.0
 T_START_MAX = 100.0
 
 SAMPLERS = ("emcee", "stretch", "stretch-da")
+#: where the fits start their ellipticity (docs/decisions.md#start-point): the true lensed value
+#: (the paper's shortcut) or the adaptive moments of the stamps (what a pipeline can do)
+STARTS = ("truth", "moments")
+#: Gaussians of a fitted PSF mixture (``shapecube.fit.psf.fit_psf_mixture``); 0 = the true PSF as
+#: one Gaussian (exact for a Gaussian profile, the paper's reading; refused for other profiles)
+PSF_NGAUSS_MAX = 5
 
 #: bound on |log-likelihood - exact log-likelihood| of the model truncation used by the MCMC
 #: (``StampSet.log_posterior(tol)``, proof in ``gmix.likelihood``): a change of at most
@@ -97,6 +105,13 @@ class FitConfig:
     6 parameters, as emcee's stretch move needs, and even for its red-blue half-steps); nburn
     >= 0; nsteps >= 1; 1 <= thin <= nsteps; repeat >= 0; lm_max_nfev >= 10; lm_ftol, lm_xtol > 0;
     0 <= min_acceptance < 1; stretch_a > 1; model in MODELS; sampler in SAMPLERS.
+
+    The PSF the fits convolve with (docs/decisions.md#psf-model): psf_ngauss = 0 (default, the
+    paper's): the true PSF, known exactly as one Gaussian (only for ``psf_profile = "gaussian"``
+    surveys; ``shapecube.fit.psf.fitter_psf`` refuses any other); 1 ... 5: a mixture of that
+    many Gaussians fitted by EM to the PSF's image (pixel-convolved, sampled every
+    pixel_scale / psf_oversample arcsec), or, with psf_s2n, to a noisy star image of that S/N.
+    start: "truth" (the paper's) or "moments" (adaptive moments of the stamps, STARTS).
     """
 
     nwalkers: int = 50
@@ -112,6 +127,10 @@ class FitConfig:
     min_acceptance: float = 0.1
     stretch_a: float = 2.0
     sampler: str = "emcee"
+    psf_ngauss: int = 0
+    psf_oversample: int = 1
+    psf_s2n: float | None = None
+    start: str = "truth"
 
     def __post_init__(self):
         def _int(name, lo):
@@ -151,6 +170,16 @@ class FitConfig:
             raise ConfigError(f"FitConfig.min_acceptance must be < 1, got {self.min_acceptance!r}")
         if self.sampler not in SAMPLERS:
             raise ConfigError(f"FitConfig.sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+        _int("psf_ngauss", 0)
+        if self.psf_ngauss > PSF_NGAUSS_MAX:
+            raise ConfigError(f"FitConfig.psf_ngauss must be 0 ... {PSF_NGAUSS_MAX}, got {self.psf_ngauss}")
+        _int("psf_oversample", 1)
+        if self.psf_s2n is not None:
+            _pos("psf_s2n")
+            if self.psf_ngauss == 0:
+                raise ConfigError("FitConfig.psf_s2n (a noisy star image) needs a fitted PSF: set psf_ngauss >= 1")
+        if self.start not in STARTS:
+            raise ConfigError(f"FitConfig.start must be one of {STARTS}, got {self.start!r}")
         _pos("stretch_a")
         if self.stretch_a <= 1:
             raise ConfigError(f"FitConfig.stretch_a must be > 1, got {self.stretch_a!r}")
@@ -195,13 +224,16 @@ def stamp_ok(image, weight) -> bool:
     return bool(seen.max() > seen.min())
 
 
-def make_stampset(images: dict, weights: dict, surveys: dict, config: FitConfig) -> StampSet:
-    """A StampSet of one galaxy's stamps for the surveys named in ``images`` (dict order)."""
+def make_stampset(images: dict, weights: dict, surveys: dict, config: FitConfig, psfs: dict | None = None) -> StampSet:
+    """A StampSet of one galaxy's stamps for the surveys named in ``images`` (dict order), through
+    ``psfs`` ({survey: ``PsfMixture``}) or, without it, each survey's round Gaussian of
+    ``psf_sigma``."""
     names = list(images)
-    return StampSet(
-        [images[n] for n in names], [weights[n] for n in names],
-        [surveys[n].pixel_scale for n in names], [surveys[n].psf_sigma for n in names],
-        model=config.model, pixel_response=config.pixel_response,
-    )
+    common = dict(model=config.model, pixel_response=config.pixel_response)
+    if psfs is None:
+        return StampSet([images[n] for n in names], [weights[n] for n in names],
+                        [surveys[n].pixel_scale for n in names], [surveys[n].psf_sigma for n in names], **common)
+    return StampSet([images[n] for n in names], [weights[n] for n in names],
+                    [surveys[n].pixel_scale for n in names], psfs=[psfs[n] for n in names], **common)
 
 

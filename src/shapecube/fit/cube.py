@@ -9,7 +9,15 @@ import numpy as np
 import xarray as xr
 
 from shapecube.errors import ConfigError
-from shapecube.schema import FIT_VARIABLES, METHODS, STAMP_VARIABLES, decode_setting, encode_setting, run_seed
+from shapecube.schema import (
+    FIT_VARIABLES,
+    METHODS,
+    STAMP_VARIABLES,
+    decode_setting,
+    encode_setting,
+    psf_fit_variables,
+    run_seed,
+)
 from shapecube.schema import require as _require
 
 #: object dtype: Zarr v3 stores it as variable-length UTF-8 (fixed-width strings have no v3 spec)
@@ -19,8 +27,27 @@ _METHOD_COORD = np.array(METHODS, dtype=object)
 _ANCILLARY = {"e": "e_err", "T": "T_err", "F": "F_err"}
 
 
-def _fit_attrs(name):
-    dims, dtype, units, long_name = FIT_VARIABLES[name]
+#: the per-galaxy PSF truth the fits read where the cube has it (cubes made before it: nominal PSFs)
+_PSF_TRUTH = ("psf_fwhm_lsst", "psf_fwhm_euclid")
+
+
+def _variables(config) -> dict:
+    """The fit stage's output variables: FIT_VARIABLES, plus the PSF record with fitted mixtures."""
+    return {**FIT_VARIABLES, **(psf_fit_variables() if config.psf_ngauss else {})}
+
+
+def _out_coords(block, config) -> dict:
+    from shapecube.fit.psf import PSF_PARAMS
+
+    coords = {"galaxy": block["galaxy"], "method": _METHOD_COORD, "component": block["component"]}
+    if config.psf_ngauss:
+        coords["psf_gauss"] = np.arange(config.psf_ngauss, dtype=np.int64)
+        coords["psf_param"] = np.array(PSF_PARAMS, dtype=object)
+    return coords
+
+
+def _fit_attrs(name, variables=FIT_VARIABLES):
+    dims, dtype, units, long_name = variables[name]
     attrs = {"units": units, "long_name": long_name}
     if name in _ANCILLARY:
         attrs["ancillary_variables"] = _ANCILLARY[name]
@@ -37,24 +64,40 @@ def fit_block(block: xr.Dataset, seed: int, config_json: str) -> xr.Dataset:
     sim = SimConfig.from_dict(decode_setting(block.attrs, "simulation_config", "fit(): the cube"))
     images = {s: block[f"image_{s}"].values for s in ("lsst", "euclid")}
     weights = {s: block[f"weight_{s}"].values for s in ("lsst", "euclid")}
+    psf_fwhm = ({s: block[f"psf_fwhm_{s}"].values for s in ("lsst", "euclid")}
+                if all(v in block for v in _PSF_TRUTH) else None)
     res = fit_galaxies(images, weights, block["e_lensed"].values, block["galaxy"].values, seed, config=config,
-                       surveys={"lsst": sim.lsst, "euclid": sim.euclid})
-    out = xr.Dataset(coords={"galaxy": block["galaxy"], "method": _METHOD_COORD, "component": block["component"]})
-    for name, (dims, dtype, _, _) in FIT_VARIABLES.items():
-        out[name] = xr.Variable(("galaxy",) + dims, np.asarray(res[name], dtype=dtype), _fit_attrs(name))
+                       surveys={"lsst": sim.lsst, "euclid": sim.euclid}, psf_fwhm=psf_fwhm)
+    out = xr.Dataset(coords=_out_coords(block, config))
+    variables = _variables(config)
+    for name, (dims, dtype, _, _) in variables.items():
+        out[name] = xr.Variable(("galaxy",) + dims, np.asarray(res[name], dtype=dtype), _fit_attrs(name, variables))
     return out
 
 
-def _fit_template(ds: xr.Dataset) -> xr.Dataset:
+def _fit_template(ds: xr.Dataset, config) -> xr.Dataset:
     import dask.array as da
 
     chunks = ds.chunks["galaxy"]
     n = ds.sizes["galaxy"]
-    out = xr.Dataset(coords={"galaxy": ds["galaxy"], "method": _METHOD_COORD, "component": ds["component"]})
-    for name, (dims, dtype, _, _) in FIT_VARIABLES.items():
-        shape = (n,) + tuple(len(METHODS) if d == "method" else 2 for d in dims)
-        out[name] = xr.Variable(("galaxy",) + dims, da.empty(shape, chunks=(chunks,) + shape[1:], dtype=dtype), _fit_attrs(name))
+    coords = _out_coords(ds, config)
+    out = xr.Dataset(coords=coords)
+    variables = _variables(config)
+    for name, (dims, dtype, _, _) in variables.items():
+        shape = (n,) + tuple(len(coords[d]) for d in dims)
+        out[name] = xr.Variable(("galaxy",) + dims, da.empty(shape, chunks=(chunks,) + shape[1:], dtype=dtype),
+                                _fit_attrs(name, variables))
     return out
+
+
+def check_psf_models(sim, config) -> None:
+    """Refuse, before any work, fits whose PSF model cannot describe the stamps' PSF: the exact
+    Gaussian (``fit.psf_ngauss = 0``) of a survey whose PSF is not Gaussian."""
+    for survey in (sim.lsst, sim.euclid):
+        if config.psf_ngauss == 0 and survey.psf_profile != "gaussian":
+            raise ConfigError(f"{survey.name}.psf_profile = {survey.psf_profile!r}: fit.psf_ngauss = 0 fits "
+                              f"through the true PSF as one Gaussian, which this PSF is not; set fit.psf_ngauss "
+                              f"to 1 ... 5 (Gaussians fitted to its image, 3 recommended)")
 
 
 def fit_cube(ds: xr.Dataset, config=None) -> xr.Dataset:
@@ -65,6 +108,7 @@ def fit_cube(ds: xr.Dataset, config=None) -> xr.Dataset:
     the same galaxies come from ``FitConfig(repeat=k)``.
     """
     from shapecube.fit.config import FitConfig
+    from shapecube.sim.stamps import SimConfig
 
     _require(ds, STAMP_VARIABLES + ("e_lensed",), "fit()")
     config = config or FitConfig()
@@ -73,12 +117,13 @@ def fit_cube(ds: xr.Dataset, config=None) -> xr.Dataset:
     seed = run_seed(ds.attrs, "fit(): the cube")
     if ds.chunks is None or "galaxy" not in ds.chunks:
         ds = ds.chunk({"galaxy": min(256, ds.sizes["galaxy"])})
-    inputs = ds[list(STAMP_VARIABLES) + ["e_lensed"]]
+    inputs = ds[list(STAMP_VARIABLES) + ["e_lensed"] + [v for v in _PSF_TRUTH if v in ds]]
     inputs.attrs = {k: v for k, v in ds.attrs.items() if k == "simulation_config"}
-    decode_setting(ds.attrs, "simulation_config", "fit(): the cube")  # the surveys the stamps were made with
+    sim = SimConfig.from_dict(decode_setting(ds.attrs, "simulation_config", "fit(): the cube"))
+    check_psf_models(sim, config)
     config_json = encode_setting(config.to_dict())
     fitted = xr.map_blocks(fit_block, inputs, kwargs={"seed": seed, "config_json": config_json},
-                           template=_fit_template(ds))
+                           template=_fit_template(ds, config))
     out = xr.merge([ds, fitted], combine_attrs="override")
     out.attrs = dict(ds.attrs)
     out.attrs["fit_config"] = config_json

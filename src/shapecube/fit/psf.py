@@ -65,6 +65,9 @@ __all__ = [
     "PSF_FLAG_NO_FLUX",
     "fit_psf_mixture",
     "image_moments",
+    "exact_gaussian_psf",
+    "fitter_psf",
+    "packed_mixture",
 ]
 
 #: ``PsfMixture.flags`` bits of a failed fit (module docstring)
@@ -254,3 +257,88 @@ def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, m
     model = tot * h * h * psf.image(img.shape, h)[use]
     resid = float(np.sqrt(np.sum((V_all - model) ** 2) / np.sum(V_all * V_all)))
     return PsfMixture(w, mu, cov, resid, niter, converged, flags)
+
+
+# --- the PSF each fit convolves with (FitConfig.psf_ngauss, psf_oversample, psf_s2n) -----------
+
+#: per-galaxy PSF record of a fit with a fitted mixture: (flags, residual, T error, e1 error, e2 error)
+PSF_QUALITY = ("psf_flags", "psf_residual", "psf_T_err", "psf_e_err")
+#: the stored columns of one fitted Gaussian (``psf_model_S``): weight, centre (arcsec), covariance (arcsec^2)
+PSF_PARAMS = ("w", "dx", "dy", "Ixx", "Ixy", "Iyy")
+
+
+def _adaptive(image, h):
+    """(sigma, g1, g2) of the adaptive moments of an image (GalSim HSM), NaNs where they fail."""
+    import galsim
+
+    res = galsim.ImageD(np.ascontiguousarray(image), scale=h).FindAdaptiveMom(strict=False)
+    if res.moments_status != 0:
+        return math.nan, math.nan, math.nan
+    return res.moments_sigma * h, res.observed_shape.g1, res.observed_shape.g2
+
+
+def exact_gaussian_psf(survey, fwhm: float | None = None) -> PsfMixture:
+    """The true PSF of a ``psf_profile = "gaussian"`` survey as one Gaussian: of sigma
+    ``survey.psf_sigma`` at the nominal size (bit for bit the paper's round PSF), scaled to
+    ``fwhm`` otherwise, sheared to (psf_e1, psf_e2): a round Gaussian of sigma s sheared by a
+    reduced shear g has T = 2 s^2 (1 + |g|^2) / (1 - |g|^2) and ellipticity g
+    (``gmix.models.moments_from_e``)."""
+    from shapecube.errors import ConfigError
+    from shapecube.fit.gmix.models import moments_from_e
+    from shapecube.sim.psf import nominal_psf_fwhm
+
+    if survey.psf_profile != "gaussian":
+        raise ConfigError(f"{survey.name}.psf_profile = {survey.psf_profile!r} is not a Gaussian: the fit needs a "
+                          f"model of it, set fit.psf_ngauss to 1 ... 5 (Gaussians fitted to its image)")
+    nominal = nominal_psf_fwhm(survey)
+    sigma = survey.psf_sigma if fwhm is None or float(fwhm) == nominal else survey.psf_sigma * float(fwhm) / nominal
+    g1, g2 = float(survey.psf_e1), float(survey.psf_e2)
+    if g1 == 0.0 and g2 == 0.0:
+        return PsfMixture.gaussian(sigma)
+    g2sum = g1 * g1 + g2 * g2
+    T = 2.0 * sigma**2 * (1.0 + g2sum) / (1.0 - g2sum)
+    ixx, ixy, iyy = (float(v) for v in moments_from_e(g1, g2, T))
+    return PsfMixture(np.ones(1), np.zeros((1, 2)), np.array([[ixx, ixy, iyy]]))
+
+
+def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int = 1, s2n: float | None = None,
+               rng: np.random.Generator | None = None) -> tuple[PsfMixture, tuple]:
+    """The PSF model one fit of a ``survey`` stamp convolves with, and its quality.
+
+    ngauss = 0: :func:`exact_gaussian_psf` (quality NaN, flags 0). ngauss >= 1: the true PSF of
+    total FWHM ``fwhm`` (``shapecube.sim.psf.psf_image``: pixel-convolved, sampled every
+    pixel_scale / oversample arcsec on a stamp_size * oversample image), optionally as a star of
+    optimal S/N ``s2n`` (Gaussian noise of sigma sqrt(sum p^2) / s2n per pixel of the unit-sum
+    image, from ``rng``), fitted by :func:`fit_psf_mixture`; fitted on a finer grid than the
+    stamps' the mixture describes the pixel-convolved PSF, the one the stamps' model evaluates
+    at pixel centres. Quality (``PSF_QUALITY``): flags (0 or ``PSF_FLAG_*``; a flagged PSF is
+    returned as it is, never replaced), the relative pixel residual, and the mixture's size
+    and ellipticity errors against the true PSF's image, both from adaptive moments (GalSim
+    HSM) on the same grid: T_err = (sigma_model / sigma_true)^2 - 1, e_err = g_model - g_true."""
+    from shapecube.sim.psf import psf_image
+
+    if int(ngauss) == 0:
+        return exact_gaussian_psf(survey, fwhm), (0, math.nan, math.nan, (math.nan, math.nan))
+    h = survey.pixel_scale / int(oversample)
+    truth = psf_image(survey, fwhm, oversample=int(oversample))
+    image = truth
+    if s2n is not None:
+        if rng is None:
+            raise ValueError("fitter_psf: a noisy star (s2n) needs an rng")
+        image = truth + rng.standard_normal(truth.shape) * (math.sqrt(float(np.sum(truth * truth))) / float(s2n))
+    psf = fit_psf_mixture(image, h, int(ngauss))
+    if psf.flags:
+        return psf, (int(psf.flags), psf.residual, math.nan, (math.nan, math.nan))
+    st, g1t, g2t = _adaptive(truth, h)
+    sm, g1m, g2m = _adaptive(psf.image(truth.shape, h), h)
+    return psf, (0, psf.residual, (sm / st) ** 2 - 1.0, (g1m - g1t, g2m - g2t))
+
+
+def packed_mixture(psf: PsfMixture, ngauss: int) -> np.ndarray:
+    """(ngauss, 6) float64 rows (``PSF_PARAMS``) of a mixture, NaN rows for a failed one."""
+    out = np.full((int(ngauss), len(PSF_PARAMS)), np.nan)
+    n = min(int(ngauss), psf.ngauss)
+    out[:n, 0] = psf.weights[:n]
+    out[:n, 1:3] = psf.centres[:n]
+    out[:n, 3:6] = psf.covariances[:n]
+    return out
