@@ -176,19 +176,12 @@ def galaxy_psfs(surveys: dict, psf_fwhm: dict | None, g: int, galaxy_index: int,
                 config: FitConfig) -> dict:
     """{survey: (PsfMixture, quality)} of galaxy ``g`` of a batch (``shapecube.fit.psf.fitter_psf``):
     its PSF of FWHM ``psf_fwhm[survey][g]`` (None: the survey's nominal), fitted once per distinct
-    noiseless PSF in a process (cached); a noisy star (``config.psf_s2n``) has its own noise, from
-    galaxy ``galaxy_index``'s stream ``"star:<survey>"``."""
-    from shapecube.fit.psf import fitter_psf
-
+    PSF in a process (cached). ``galaxy_index`` and ``seed`` name the galaxy's streams, for PSF
+    models that will draw noise (none does yet)."""
     out = {}
     for name in ("lsst", "euclid"):
         fwhm = None if psf_fwhm is None or psf_fwhm.get(name) is None else float(psf_fwhm[name][g])
-        if config.psf_s2n is None:
-            out[name] = _noiseless_psf(surveys[name], fwhm, config.psf_ngauss, config.psf_oversample)
-        else:
-            rng = galaxy_rng(seed, int(galaxy_index), f"star:{name}")
-            out[name] = fitter_psf(surveys[name], fwhm, config.psf_ngauss, config.psf_oversample,
-                                   config.psf_s2n, rng)
+        out[name] = _noiseless_psf(surveys[name], fwhm, config.psf_ngauss, config.psf_oversample)
     return out
 
 

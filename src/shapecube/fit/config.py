@@ -109,8 +109,9 @@ class FitConfig:
     The PSF the fits convolve with (docs/decisions.md#psf-model): psf_ngauss = 0 (default, the
     paper's): the true PSF, known exactly as one Gaussian (only for ``psf_profile = "gaussian"``
     surveys; ``shapecube.fit.psf.fitter_psf`` refuses any other); 1 ... 5: a mixture of that
-    many Gaussians fitted by EM to the PSF's image (pixel-convolved, sampled every
-    pixel_scale / psf_oversample arcsec), or, with psf_s2n, to a noisy star image of that S/N.
+    many Gaussians fitted by EM to the PSF's noiseless image (pixel-convolved, sampled every
+    pixel_scale / psf_oversample arcsec; docs/decisions.md#psf-model says why noisy star images
+    are not offered yet).
     start: "truth" (the paper's) or "moments" (adaptive moments of the stamps, STARTS).
     """
 
@@ -129,7 +130,6 @@ class FitConfig:
     sampler: str = "emcee"
     psf_ngauss: int = 0
     psf_oversample: int = 1
-    psf_s2n: float | None = None
     start: str = "truth"
 
     def __post_init__(self):
@@ -174,10 +174,6 @@ class FitConfig:
         if self.psf_ngauss > PSF_NGAUSS_MAX:
             raise ConfigError(f"FitConfig.psf_ngauss must be 0 ... {PSF_NGAUSS_MAX}, got {self.psf_ngauss}")
         _int("psf_oversample", 1)
-        if self.psf_s2n is not None:
-            _pos("psf_s2n")
-            if self.psf_ngauss == 0:
-                raise ConfigError("FitConfig.psf_s2n (a noisy star image) needs a fitted PSF: set psf_ngauss >= 1")
         if self.start not in STARTS:
             raise ConfigError(f"FitConfig.start must be one of {STARTS}, got {self.start!r}")
         _pos("stretch_a")

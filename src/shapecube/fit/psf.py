@@ -301,15 +301,13 @@ def exact_gaussian_psf(survey, fwhm: float | None = None) -> PsfMixture:
     return PsfMixture(np.ones(1), np.zeros((1, 2)), np.array([[ixx, ixy, iyy]]))
 
 
-def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int = 1, s2n: float | None = None,
-               rng: np.random.Generator | None = None) -> tuple[PsfMixture, tuple]:
+def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int = 1) -> tuple[PsfMixture, tuple]:
     """The PSF model one fit of a ``survey`` stamp convolves with, and its quality.
 
     ngauss = 0: :func:`exact_gaussian_psf` (quality NaN, flags 0). ngauss >= 1: the true PSF of
     total FWHM ``fwhm`` (``shapecube.sim.psf.psf_image``: pixel-convolved, sampled every
-    pixel_scale / oversample arcsec on a stamp_size * oversample image), optionally as a star of
-    optimal S/N ``s2n`` (Gaussian noise of sigma sqrt(sum p^2) / s2n per pixel of the unit-sum
-    image, from ``rng``), fitted by :func:`fit_psf_mixture`; fitted on a finer grid than the
+    pixel_scale / oversample arcsec on a stamp_size * oversample image), noiseless, fitted by
+    :func:`fit_psf_mixture`; fitted on a finer grid than the
     stamps' the mixture describes the pixel-convolved PSF, the one the stamps' model evaluates
     at pixel centres. Quality (``PSF_QUALITY``): flags (0 or ``PSF_FLAG_*``; a flagged PSF is
     returned as it is, never replaced), the relative pixel residual, and the mixture's size
@@ -321,12 +319,7 @@ def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int = 1, s2n
         return exact_gaussian_psf(survey, fwhm), (0, math.nan, math.nan, (math.nan, math.nan))
     h = survey.pixel_scale / int(oversample)
     truth = psf_image(survey, fwhm, oversample=int(oversample))
-    image = truth
-    if s2n is not None:
-        if rng is None:
-            raise ValueError("fitter_psf: a noisy star (s2n) needs an rng")
-        image = truth + rng.standard_normal(truth.shape) * (math.sqrt(float(np.sum(truth * truth))) / float(s2n))
-    psf = fit_psf_mixture(image, h, int(ngauss))
+    psf = fit_psf_mixture(truth, h, int(ngauss))
     if psf.flags:
         return psf, (int(psf.flags), psf.residual, math.nan, (math.nan, math.nan))
     st, g1t, g2t = _adaptive(truth, h)

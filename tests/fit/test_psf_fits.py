@@ -1,0 +1,144 @@
+"""The galaxy fitted through the PSF model the fitter would have (issue 21 item 2): the exact
+Gaussian of the paper's reading, EM mixtures fitted to the PSF image, a PSF that cannot be fitted flagged in the methods that use it, the PSF record in the
+cube, and the start from the stamps' adaptive moments. References: GalSim's own profiles and
+moments, the analytic moments of Gaussians."""
+
+import galsim
+import numpy as np
+import pytest
+
+import shapecube as sc
+from shapecube.errors import ConfigError
+from shapecube.fit import batch
+from shapecube.fit.batch import fit_galaxies, moments_start
+from shapecube.fit.config import FLAG_LM_AT_BOUND, FLAG_LM_FAILED, FLAG_PSF_FAILED, FitConfig
+from shapecube.fit.gmix.models import distortion_from_e
+from shapecube.fit.gmix.psfmix import PsfMixture
+from shapecube.fit.psf import PSF_FLAG_NOT_CONVERGED, exact_gaussian_psf, fitter_psf, image_moments
+from shapecube.schema import METHODS
+from shapecube.sim.stamps import SimConfig
+from shapecube.sim.survey import EUCLID, LSST
+
+CHEAP = FitConfig(nwalkers=12, nburn=2, nsteps=2, thin=1)
+REALISTIC = SimConfig(lsst=LSST.replace(psf_profile="kolmogorov"), euclid=EUCLID.replace(psf_profile="airy"))
+
+
+def test_exact_gaussian_is_the_round_psf_bit_for_bit_and_galsims_sheared_gaussian():
+    exact = exact_gaussian_psf(LSST)
+    round_ = PsfMixture.gaussian(LSST.psf_sigma)
+    for a in ("weights", "centres", "covariances"):
+        np.testing.assert_array_equal(getattr(exact, a), getattr(round_, a))
+    # sheared: the covariance of GalSim's sheared Gaussian, from its image's brute-force moments
+    survey = LSST.replace(psf_e1=0.05, psf_e2=-0.03)
+    mix = exact_gaussian_psf(survey, fwhm=0.8)
+    h = 0.01
+    img = galsim.Gaussian(fwhm=0.8).shear(g1=0.05, g2=-0.03).drawImage(nx=600, ny=600, scale=h, method="no_pixel")
+    _, _, mom = image_moments(img.array, h)
+    np.testing.assert_allclose(mix.covariances[0], mom, rtol=0, atol=2e-6 * 0.8**2)
+
+
+def test_a_non_gaussian_psf_needs_a_fitted_model_before_any_work():
+    cube = sc.simulate(4, seed=1, chunk=2, config=REALISTIC)
+    with pytest.raises(ConfigError, match=r"lsst\.psf_profile = 'kolmogorov'.*fit\.psf_ngauss"):
+        cube.shapecube.fit(config=CHEAP)
+    with pytest.raises(ConfigError, match="kolmogorov"):
+        exact_gaussian_psf(REALISTIC.lsst)
+
+
+def test_one_fitted_gaussian_of_a_gaussian_psf_is_the_psf_convolved_with_the_pixel():
+    """EM on the pixel-convolved image: T = 2 sigma^2 + 2 h^2 / 12 (a top-hat pixel's variance)."""
+    for survey, oversample in ((LSST, 4), (LSST.replace(psf_fwhm=0.5), 2)):
+        mix, (flags, resid, t_err, e_err) = fitter_psf(survey, None, 1, oversample)
+        assert flags == 0 and resid < 2e-3
+        expected = 2 * survey.psf_sigma**2 + 2 * survey.pixel_scale**2 / 12
+        assert mix.T == pytest.approx(expected, rel=2e-3)
+        assert abs(t_err) < 2e-3 and np.all(np.abs(e_err) < 1e-6)
+
+
+def test_three_gaussians_follow_realistic_psfs_far_better_than_one():
+    for survey in (REALISTIC.lsst, REALISTIC.euclid):
+        one = fitter_psf(survey, None, 1)[1]
+        three = fitter_psf(survey, None, 3)[1]
+        assert one[0] == three[0] == 0
+        assert three[1] < 0.05 < one[1] and abs(three[2]) < 0.05 < abs(one[2]), (survey.name, one, three)
+
+
+def test_cube_records_the_psf_model_and_seeing_scatter_reaches_it():
+    config = SimConfig(lsst=REALISTIC.lsst.replace(psf_fwhm_scatter=0.1), euclid=REALISTIC.euclid)
+    cube = sc.simulate(4, seed=3, chunk=2, config=config).shapecube.fit(config=CHEAP.replace(psf_ngauss=3))
+    ds = cube.compute()
+    for s in ("lsst", "euclid"):
+        m = ds[f"psf_model_{s}"]
+        assert m.dims == ("galaxy", "psf_gauss", "psf_param") and m.sizes["psf_gauss"] == 3
+        assert list(ds["psf_param"].values) == ["w", "dx", "dy", "Ixx", "Ixy", "Iyy"]
+        np.testing.assert_allclose(m.sel({"psf_param": "w"}).sum("psf_gauss"), 1.0, rtol=1e-12)
+        assert (ds[f"psf_flags_{s}"] == 0).all() and (ds[f"psf_residual_{s}"] < 0.05).all()
+        assert ds[f"psf_e_err_{s}"].dims == ("galaxy", "component")
+        for v in ("psf_model", "psf_flags", "psf_residual", "psf_T_err", "psf_e_err"):
+            assert "units" in ds[f"{v}_{s}"].attrs and s.upper() in ds[f"{v}_{s}"].attrs["long_name"]
+    # LSST's seeing varies per galaxy: the fitted mixture's T follows FWHM^2
+    w, ixx, iyy = (ds["psf_model_lsst"].sel({"psf_param": p}) for p in ("w", "Ixx", "Iyy"))
+    T = (w * (ixx + iyy)).sum("psf_gauss").values
+    fwhm = ds["psf_fwhm_lsst"].values
+    assert np.ptp(fwhm) > 0.02
+    assert np.corrcoef(T, fwhm**2)[0, 1] > 0.99
+    # Euclid's PSF is the same for every galaxy: one fit, the same numbers
+    assert np.ptp(ds["psf_model_euclid"].values, axis=0).max() == 0
+
+
+def _one_galaxy(survey_names=("lsst", "euclid"), seed=5):
+    cube = sc.simulate(1, seed=seed, chunk=1).compute()
+    images = {s: cube[f"image_{s}"].values for s in survey_names}
+    weights = {s: cube[f"weight_{s}"].values for s in survey_names}
+    return cube, images, weights
+
+
+def test_a_psf_that_cannot_be_fitted_flags_the_methods_that_use_it(monkeypatch):
+    cube, images, weights = _one_galaxy()
+    real = batch.galaxy_psfs
+
+    def lsst_fails(*args, **kw):
+        out = real(*args, **kw)
+        bad = PsfMixture(np.full(2, np.nan), np.full((2, 2), np.nan), np.full((2, 3), np.nan), np.nan, 5000, False,
+                         PSF_FLAG_NOT_CONVERGED)
+        return {**out, "lsst": (bad, (PSF_FLAG_NOT_CONVERGED, np.nan, np.nan, (np.nan, np.nan)))}
+
+    monkeypatch.setattr(batch, "galaxy_psfs", lsst_fails)
+    res = fit_galaxies(images, weights, cube.e_lensed.values, np.array([0]), 1, config=CHEAP.replace(psf_ngauss=2))
+    flags = dict(zip(METHODS, res["fit_flags"][0]))
+    assert all(flags[m] & FLAG_PSF_FAILED for m in ("lsst", "catcomb", "jointpix")), flags
+    assert flags["euclid"] & FLAG_PSF_FAILED == 0 and np.all(np.isfinite(res["e"][0, METHODS.index("euclid")]))
+    assert np.all(np.isnan(res["e"][0, METHODS.index("jointpix")]))
+    assert res["psf_flags_lsst"][0] == PSF_FLAG_NOT_CONVERGED and res["psf_flags_euclid"][0] == 0
+    assert np.all(np.isnan(res["psf_model_lsst"][0]))
+
+
+def test_moments_start_is_the_convolved_shape_of_gaussians():
+    """For a Gaussian galaxy and a round Gaussian PSF, adaptive moments are exact: the observed
+    shape is that of the covariance Sigma_gal + sigma_psf^2 I."""
+    e1, e2, sig_g, sig_p, h, n = 0.3, -0.2, 0.5, 0.3, 0.1, 64
+    gal = galsim.Gaussian(sigma=sig_g).shear(g1=e1, g2=e2)
+    img = galsim.Convolve(gal, galsim.Gaussian(sigma=sig_p)).drawImage(nx=n, ny=n, scale=h, method="no_pixel").array
+    survey = EUCLID.replace(stamp_size=n, pixel_scale=h)
+    got = moments_start({"euclid": img}, {"euclid": survey})
+    # the galaxy's covariance (area-preserving shear of a circle of sigma_g), plus the PSF's
+    d1, d2 = distortion_from_e(e1, e2)
+    g2 = e1 * e1 + e2 * e2
+    T = 2 * sig_g**2 * (1 + g2) / (1 - g2)
+    ixx, ixy, iyy = T / 2 * (1 + d1) + sig_p**2, T / 2 * d2, T / 2 * (1 - d1) + sig_p**2
+    chi = np.array([ixx - iyy, 2 * ixy]) / (ixx + iyy)
+    expected = chi / (1 + np.sqrt(1 - chi @ chi))
+    np.testing.assert_allclose(got, expected, atol=1e-4)
+    assert 0 < got[0] < e1 and e2 < got[1] < 0
+
+
+def test_moments_start_reaches_the_same_lm_optimum_as_the_true_start():
+    cube, images, weights = _one_galaxy(seed=11)
+    truth = fit_galaxies(images, weights, cube.e_lensed.values, np.array([0]), 1, config=CHEAP)
+    moments = fit_galaxies(images, weights, np.zeros((1, 2)), np.array([0]), 1, config=CHEAP.replace(start="moments"))
+    lm_bits = FLAG_LM_FAILED | FLAG_LM_AT_BOUND  # the chains here are too short to be judged
+    good = ((truth["fit_flags"][0] & lm_bits) == 0) & ((moments["fit_flags"][0] & lm_bits) == 0)
+    assert good[[METHODS.index(m) for m in ("lsst", "euclid", "jointpix")]].all()
+    np.testing.assert_allclose(moments["e_lm"][0][good], truth["e_lm"][0][good], atol=1e-4)
+    with pytest.raises(ConfigError, match="start"):
+        FitConfig(start="guess")
