@@ -140,7 +140,7 @@ def run_target(target: str, python: str, work: Path, stride=None) -> dict:
     module_rel, tests, timeout = TARGETS[target]
     tree = scratch_copy(work, target)
     module = tree / module_rel
-    test_cmd = (f"cd {tree} && PYTHONPATH={tree}/src NUMBA_NUM_THREADS=1 {python} -m pytest -x -q "
+    test_cmd = (f"cd {tree} && PYTHONPATH={tree}/src NUMBA_NUM_THREADS=1 {python} -m pytest -p no:xdist -x -q "
                 f"-p no:cacheprovider -W ignore::UserWarning {' '.join(tests)}")
     cr_cmd = f"bash -c {shlex.quote(test_cmd)}"  # cosmic-ray runs the command without a shell
     config = work / f"{target}.toml"
@@ -204,7 +204,7 @@ def recheck(target: str, python: str, work: Path) -> list[tuple[str, str, int, s
 
     module_rel, tests, timeout = TARGETS[target]
     tree = scratch_copy(work, f"{target}-recheck")
-    test_cmd = (f"cd {tree} && PYTHONPATH={tree}/src NUMBA_NUM_THREADS=1 {python} -m pytest -x -q "
+    test_cmd = (f"cd {tree} && PYTHONPATH={tree}/src NUMBA_NUM_THREADS=1 {python} -m pytest -p no:xdist -x -q "
                 f"-p no:cacheprovider -W ignore::UserWarning {' '.join(tests)}")
     with use_db(str(work / f"{target}.sqlite"), WorkDB.Mode.open) as db:
         items = {w.job_id: w for w in db.work_items}
