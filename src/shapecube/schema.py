@@ -11,7 +11,7 @@ import json
 
 import numpy as np
 
-__all__ = ["METHODS", "COMPONENTS", "FIT_VARIABLES", "STAMP_VARIABLES", "TRUTH_VARIABLES", "JSON_ATTRS",
+__all__ = ["METHODS", "COMPONENTS", "FIT_VARIABLES", "STAMP_VARIABLES", "TRUTH_VARIABLES", "WCS_VARIABLES", "JSON_ATTRS",
            "SIGMA_SN", "SHEAR_SIGMA", "encode_setting", "decode_setting", "decoded_attrs", "run_seed", "require",
            "pixel_centres"]
 
@@ -26,6 +26,9 @@ SHEAR_SIGMA = 0.02
 
 TRUTH_VARIABLES = ("mag", "size", "sersic_n", "source_id", "e_true", "g_true", "e_lensed", "flux",
                    "psf_fwhm_lsst", "psf_fwhm_euclid", "psf_e_lsst", "psf_e_euclid")
+#: the truth of each frame's registration, recorded only with one (``SimConfig.registered``;
+#: ``shapecube.sim.stamps.wcs_truth``): the galaxy's offset, the grid's rotation, the fitter's offset
+WCS_VARIABLES = tuple(f"wcs_{q}_{s}" for s in ("lsst", "euclid") for q in ("offset", "rotation", "assumed_offset"))
 STAMP_VARIABLES = ("image_lsst", "weight_lsst", "image_euclid", "weight_euclid")
 
 #: name -> (dims after galaxy, dtype, units, long_name)

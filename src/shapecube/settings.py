@@ -80,6 +80,7 @@ UNITS = {
     "psf_obscuration": "linear fraction of the aperture",
     "psf_nstruts": "struts", "psf_jitter_fwhm": "arcsec", "psf_e1": "reduced shear g", "psf_e2": "reduced shear g",
     "psf_fwhm_scatter": "sigma of ln FWHM",
+    "registration_error": "arcsec rms per axis",
 }
 
 

@@ -36,6 +36,10 @@ NEW_SURVEY_FIELDS = {"psf_profile", "psf_beta", "psf_lam_nm", "psf_diam_m", "psf
 #: FitConfig fields added since (issue 21: the PSF model and the start), at their defaults (the
 #: exact Gaussian PSF, the true start) in this run: left out of the recorded fit_config likewise
 NEW_FIT_FIELDS = {"psf_ngauss", "psf_oversample", "start"}
+#: SimConfig fields added since (issue 21: the registration), at their defaults (aligned frames, no
+#: error) in this run: left out of the recorded simulation_config likewise; an aligned run records
+#: no registration variables (``schema.WCS_VARIABLES``), so there are no new digests
+NEW_SIM_FIELDS = {"registration", "registration_error"}
 
 
 def store_digests(path) -> dict:
@@ -60,6 +64,7 @@ def store_digests(path) -> dict:
         config = json.loads(attrs["simulation_config"])
         for survey in ("lsst", "euclid"):
             config[survey] = {k: v for k, v in config[survey].items() if k not in NEW_SURVEY_FIELDS}
+        config = {k: v for k, v in config.items() if k not in NEW_SIM_FIELDS}
         attrs["simulation_config"] = json.dumps(config, sort_keys=True)
     if "fit_config" in attrs:
         config = {k: v for k, v in json.loads(attrs["fit_config"]).items() if k not in NEW_FIT_FIELDS}

@@ -91,10 +91,12 @@ def _empty_result(flags):
 
 def fit_one(images: dict, weights: dict, e_start, galaxy_index: int, seed: int,
             method: str, config: FitConfig | None = None, surveys: dict | None = None,
-            return_chain: bool = False, psfs: dict | None = None) -> dict[str, Any]:
+            return_chain: bool = False, psfs: dict | None = None, wcs: dict | None = None) -> dict[str, Any]:
     """LM + MCMC fit of one galaxy's stamps (``images``: {survey: 2-D}); ``method`` names the MCMC
     stream ("lsst", "euclid", "jointpix"); ``psfs``: {survey: ``PsfMixture``} the model
-    convolves with (default: each survey's round Gaussian of ``psf_sigma``); ``e_start``: the
+    convolves with (default: each survey's round Gaussian of ``psf_sigma``), in each survey's
+    pixel frame; ``wcs``: None or {survey: (theta, assumed offset)}, each frame's known WCS
+    (``make_stampset``: the galaxy's centre and e are then in the sky frame); ``e_start``: the
     start's ellipticity (None: the stamps' adaptive moments, :func:`moments_start`). Never raises
     for bad data: returns flags and NaNs. Keys: e (2,), e_err, e_lm (2,), s2n, T, T_err, F,
     F_err, acceptance, fit_flags, lm_params, lm_cov, chain ((nsteps, nwalkers, 6) if
@@ -106,8 +108,9 @@ def fit_one(images: dict, weights: dict, e_start, galaxy_index: int, seed: int,
     if psfs is not None and any(psfs[n].flags for n in images):
         return _empty_result(FLAG_PSF_FAILED)
     if e_start is None:
-        e_start = moments_start(images, surveys)
-    ss = make_stampset(images, weights, surveys, config, psfs=psfs)
+        e_start = moments_start(images, surveys, None if wcs is None else {n: wcs[n][0] for n in images})
+    ss = make_stampset(images, weights, surveys, config, psfs=psfs,
+                       wcs=None if wcs is None else {n: wcs[n] for n in images})
     guess = start_point(ss, e_start)
     params, cov, flags = _lm_on_stampset(ss, guess, config)
     out = _empty_result(flags)
@@ -149,11 +152,13 @@ def fit_one(images: dict, weights: dict, e_start, galaxy_index: int, seed: int,
     return out
 
 
-def moments_start(images: dict, surveys: dict) -> np.ndarray:
+def moments_start(images: dict, surveys: dict, rotations: dict | None = None) -> np.ndarray:
     """A start ellipticity a pipeline can use (``FitConfig.start = "moments"``): the mean over the
     stamps of the observed (PSF-convolved) shape g of their adaptive moments (GalSim HSM, as
     ngmix's guessers start from), clipped to |e| <= 0.99 by the start point; (0, 0) where HSM
-    fails on every stamp. Biased round by the PSF, which LM then removes."""
+    fails on every stamp. Biased round by the PSF, which LM then removes. ``rotations``: None or
+    {survey: theta}, the angle of each frame's pixel grid against the sky (rad): the shape
+    measured in the frame is turned into the sky's, g_sky = g_frame exp(2 i theta)."""
     import galsim
 
     shapes = []
@@ -161,7 +166,10 @@ def moments_start(images: dict, surveys: dict) -> np.ndarray:
         im = galsim.ImageD(np.ascontiguousarray(image, dtype=np.float64), scale=surveys[name].pixel_scale)
         res = im.FindAdaptiveMom(strict=False)
         if res.moments_status == 0:
-            shapes.append((res.observed_shape.g1, res.observed_shape.g2))
+            g = complex(res.observed_shape.g1, res.observed_shape.g2)
+            if rotations is not None:
+                g *= np.exp(2j * float(rotations[name]))
+            shapes.append((g.real, g.imag))
     return np.mean(shapes, axis=0) if shapes else np.zeros(2)
 
 
@@ -233,7 +241,8 @@ def _check_batch(images, weights, e_start, galaxy_index, surveys):
 def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], e_start: np.ndarray,
                  galaxy_index: np.ndarray, seed: int, config: FitConfig | None = None,
                  surveys: dict | None = None, return_chains: bool = False,
-                 progress: bool = False, psf_fwhm: dict | None = None) -> dict[str, np.ndarray]:
+                 progress: bool = False, psf_fwhm: dict | None = None,
+                 wcs: dict | None = None) -> dict[str, np.ndarray]:
     """images/weights: {"lsst": (n, 32, 32), "euclid": (n, 64, 64)} float arrays; e_start: (n, 2)
     true lensed e; galaxy_index: (n,) int global galaxy indices (for seeds); surveys default
     {"lsst": LSST, "euclid": EUCLID}.
@@ -248,6 +257,10 @@ def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], 
     also holds each galaxy's PSF record (``psf_outputs``), and a PSF that could not be fitted
     flags the methods that use its survey FLAG_PSF_FAILED (NaN outputs, never another PSF).
     ``config.start = "moments"``: e_start is ignored, the fits start from ``moments_start``.
+    wcs: None (every frame aligned with the sky, the galaxy at the stamp centres) or {survey:
+    (theta (n,), offset (n, 2))}, each galaxy's frame rotation (rad) and the offset the fitter
+    assumes (arcsec; the truth's ``wcs_rotation_S``, ``wcs_assumed_offset_S``): the fits then go
+    through those Jacobians (``make_stampset``), e in the sky frame.
     """
     config = config or FitConfig()
     if not isinstance(config, FitConfig):
@@ -294,8 +307,9 @@ def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], 
         for method, names in FIT_METHODS.items():
             ims = {s: images[s][g] for s in names}
             wts = {s: weights[s][g] for s in names}
+            frames = None if wcs is None else {s: (float(wcs[s][0][g]), wcs[s][1][g]) for s in names}
             r = fit_one(ims, wts, start, int(galaxy_index[g]), seed, method, config,
-                        surveys, return_chain=return_chains, psfs=psfs)
+                        surveys, return_chain=return_chains, psfs=psfs, wcs=frames)
             j = mi[method]
             res["e"][g, j] = r["e"]
             res["e_lm"][g, j] = r["e_lm"]

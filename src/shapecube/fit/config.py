@@ -14,6 +14,7 @@ import numpy as np
 
 from shapecube.errors import ConfigError
 from shapecube.fit.gmix.models import MODELS
+from shapecube.fit.gmix.psfmix import PsfMixture
 from shapecube.fit.gmix.stamps import StampSet
 from shapecube.sim.survey import EUCLID, LSST
 
@@ -220,12 +221,35 @@ def stamp_ok(image, weight) -> bool:
     return bool(seen.max() > seen.min())
 
 
-def make_stampset(images: dict, weights: dict, surveys: dict, config: FitConfig, psfs: dict | None = None) -> StampSet:
+def wcs_jacobian(pixel_scale: float, theta: float, offset) -> tuple[np.ndarray, np.ndarray]:
+    """The (J, o) of ``StampSet(..., jacobians=...)`` for a frame whose pixel grid of ``pixel_scale``
+    (arcsec) is rotated counter-clockwise by ``theta`` (rad) against the sky and on which the galaxy
+    sits at ``offset`` (dx, dy; arcsec along the frame's pixel axes) from the stamp centre
+    (``shapecube.sim.stamps.wcs_truth``), the sky frame's origin at the galaxy.
+
+    Pixel p (from the stamp centre) lies h p - offset from the galaxy in the frame, which is
+    R(theta) (h p - offset) on the sky (the frame sees the sky rotated by -theta): J = h R(theta),
+    o = -R(theta) offset. Aligned (theta = 0, offset = 0): J = h I, o = 0, the default grid.
+    """
+    c, s = math.cos(theta), math.sin(theta)
+    R = np.array([[c, -s], [s, c]])
+    return float(pixel_scale) * R, -(R @ np.asarray(offset, dtype=np.float64).reshape(2))
+
+
+def make_stampset(images: dict, weights: dict, surveys: dict, config: FitConfig, psfs: dict | None = None,
+                  wcs: dict | None = None) -> StampSet:
     """A StampSet of one galaxy's stamps for the surveys named in ``images`` (dict order), through
-    ``psfs`` ({survey: ``PsfMixture``}) or, without it, each survey's round Gaussian of
-    ``psf_sigma``."""
+    ``psfs`` ({survey: ``PsfMixture``}, in each survey's pixel frame) or, without it, each survey's
+    round Gaussian of ``psf_sigma``. ``wcs``: None (every grid aligned with the sky, the galaxy at
+    the centre) or {survey: (theta, offset)}, each frame's rotation and the offset the fitter
+    assumes (``wcs_jacobian``): the stamps get those Jacobians, and their PSFs, fixed in the
+    detector, are rotated by theta into the sky frame where the model is convolved."""
     names = list(images)
     common = dict(model=config.model, pixel_response=config.pixel_response)
+    if wcs is not None:
+        common["jacobians"] = [wcs_jacobian(surveys[n].pixel_scale, *wcs[n]) for n in names]
+        psfs = {n: (PsfMixture.gaussian(surveys[n].psf_sigma) if psfs is None else psfs[n]).rotated(wcs[n][0])
+                for n in names}
     if psfs is None:
         return StampSet([images[n] for n in names], [weights[n] for n in names],
                         [surveys[n].pixel_scale for n in names], [surveys[n].psf_sigma for n in names], **common)

@@ -29,6 +29,9 @@ _ANCILLARY = {"e": "e_err", "T": "T_err", "F": "F_err"}
 
 #: the per-galaxy PSF truth the fits read where the cube has it (cubes made before it: nominal PSFs)
 _PSF_TRUTH = ("psf_fwhm_lsst", "psf_fwhm_euclid")
+#: the registration the fits read where the cube has it (a cube of aligned frames has none:
+#: no Jacobians): each frame's rotation and the offset the fitter assumes
+_WCS_TRUTH = ("wcs_rotation_lsst", "wcs_assumed_offset_lsst", "wcs_rotation_euclid", "wcs_assumed_offset_euclid")
 
 
 def _variables(config) -> dict:
@@ -66,8 +69,10 @@ def fit_block(block: xr.Dataset, seed: int, config_json: str) -> xr.Dataset:
     weights = {s: block[f"weight_{s}"].values for s in ("lsst", "euclid")}
     psf_fwhm = ({s: block[f"psf_fwhm_{s}"].values for s in ("lsst", "euclid")}
                 if all(v in block for v in _PSF_TRUTH) else None)
+    wcs = ({s: (block[f"wcs_rotation_{s}"].values, block[f"wcs_assumed_offset_{s}"].values) for s in ("lsst", "euclid")}
+           if all(v in block for v in _WCS_TRUTH) else None)
     res = fit_galaxies(images, weights, block["e_lensed"].values, block["galaxy"].values, seed, config=config,
-                       surveys={"lsst": sim.lsst, "euclid": sim.euclid}, psf_fwhm=psf_fwhm)
+                       surveys={"lsst": sim.lsst, "euclid": sim.euclid}, psf_fwhm=psf_fwhm, wcs=wcs)
     out = xr.Dataset(coords=_out_coords(block, config))
     variables = _variables(config)
     for name, (dims, dtype, _, _) in variables.items():
@@ -117,7 +122,7 @@ def fit_cube(ds: xr.Dataset, config=None) -> xr.Dataset:
     seed = run_seed(ds.attrs, "fit(): the cube")
     if ds.chunks is None or "galaxy" not in ds.chunks:
         ds = ds.chunk({"galaxy": min(256, ds.sizes["galaxy"])})
-    inputs = ds[list(STAMP_VARIABLES) + ["e_lensed"] + [v for v in _PSF_TRUTH if v in ds]]
+    inputs = ds[list(STAMP_VARIABLES) + ["e_lensed"] + [v for v in _PSF_TRUTH + _WCS_TRUTH if v in ds]]
     inputs.attrs = {k: v for k, v in ds.attrs.items() if k == "simulation_config"}
     sim = SimConfig.from_dict(decode_setting(ds.attrs, "simulation_config", "fit(): the cube"))
     check_psf_models(sim, config)

@@ -18,6 +18,17 @@ its PSF FWHM (where it varies) from the stream ``"psf:S"`` only, so any chunk re
 bit-identically whatever the chunking. The PSF drawn is recorded per galaxy (``psf_fwhm_S``,
 ``psf_e_S``): ``shapecube.sim.psf.psf_image(survey, fwhm)`` redraws it from those and the run's
 recorded survey.
+
+Registration (``SimConfig.registration``, docs/decisions.md#registration): by default every
+stamp's pixel grid is aligned with the sky and centred on the galaxy. With "random", survey S's
+frame of galaxy i has its own known WCS, drawn from the stream ``"wcs:S"``: the galaxy sits at
+the offset (dx, dy) (arcsec along the frame's pixel axes, uniform in [-0.5, 0.5) pixels) from
+the stamp centre, and the frame's pixel grid is rotated by theta (uniform in [0, 2 pi)) against
+the sky, so the galaxy is drawn rotated by -theta (a counter-clockwise rotation of the grid
+turns the sky clockwise in the image). The PSF belongs to the telescope, hence to the detector
+frame: it is drawn as the survey describes it, unrotated (``psf_e_S`` is the detector frame's).
+The fitter's assumed offset (``wcs_assumed_offset_S``) is the true one plus a Gaussian error
+of ``registration_error`` arcsec rms per axis (stream ``"wcs-error:S"``). See :func:`wcs_truth`.
 """
 
 from __future__ import annotations
@@ -34,14 +45,17 @@ import xarray as xr
 from shapecube.errors import ConfigError
 from shapecube.schema import SHEAR_SIGMA, encode_setting, pixel_centres
 from shapecube.sim.psf import galsim_psf, psf_fwhm_draws
-from shapecube.sim.seeds import galaxy_seed
+from shapecube.sim.seeds import galaxy_rng, galaxy_seed
 from shapecube.sim.survey import EUCLID, LSST, Survey
 
-__all__ = ["SIZE_CONVENTIONS", "SimConfig", "simulate", "galaxy_profile", "draw_stamp"]
+__all__ = ["SIZE_CONVENTIONS", "REGISTRATIONS", "SimConfig", "simulate", "galaxy_profile", "draw_stamp",
+           "wcs_truth"]
 
 SURVEY_NAMES = ("lsst", "euclid")
 #: How the catalogue's major-axis half-light radius is given to GalSim (see galaxy_profile).
 SIZE_CONVENTIONS = ("circularised", "major_axis")
+#: How each survey's frame is registered on the sky (module docstring, ``wcs_truth``)
+REGISTRATIONS = ("aligned", "random")
 
 
 @dataclass(frozen=True)
@@ -55,6 +69,10 @@ class SimConfig:
     COSMOS catalogue, or None for the embedded sample; size_convention: how the catalogue's
     major-axis half-light radius ``size`` becomes GalSim's ``half_light_radius`` (one of
     :data:`SIZE_CONVENTIONS`; see :func:`galaxy_profile` and docs/decisions.md#population).
+    registration: "aligned" (every frame's pixel grid on the sky's axes, the galaxy at the stamp
+    centre; the paper's) or "random" (per galaxy and survey a sub-pixel offset and a rotation of
+    the pixel grid, :func:`wcs_truth`); registration_error: rms per axis (arcsec, >= 0) of the
+    error of the offset the fitter assumes (docs/decisions.md#registration).
     """
 
     lsst: Survey = LSST
@@ -64,6 +82,8 @@ class SimConfig:
     shear_sigma: float = SHEAR_SIGMA
     catalogue: str | None = None
     size_convention: str = "circularised"
+    registration: str = "aligned"
+    registration_error: float = 0.0
     surveys: tuple = field(default=SURVEY_NAMES, repr=False)
 
     def __post_init__(self):
@@ -74,6 +94,19 @@ class SimConfig:
         if self.size_convention not in SIZE_CONVENTIONS:
             raise ConfigError(f"SimConfig: size_convention must be one of {SIZE_CONVENTIONS}, "
                               f"got {self.size_convention!r}")
+        if self.registration not in REGISTRATIONS:
+            raise ConfigError(f"SimConfig: registration must be one of {REGISTRATIONS}, got {self.registration!r}")
+        err = self.registration_error
+        if (isinstance(err, bool) or not isinstance(err, (int, float, np.integer, np.floating))
+                or not (math.isfinite(err) and err >= 0)):
+            raise ConfigError(f"SimConfig: registration_error must be a finite number >= 0 (arcsec), got {err!r}")
+        object.__setattr__(self, "registration_error", float(err))
+
+    @property
+    def registered(self) -> bool:
+        """Whether the frames carry a WCS of their own (a random registration or an error of the
+        assumed offset): then the cube records it (``wcs_truth``) and the fitter uses it."""
+        return self.registration != "aligned" or self.registration_error > 0
 
     def survey(self, name: str) -> Survey:
         return {"lsst": self.lsst, "euclid": self.euclid}[name]
@@ -120,32 +153,38 @@ def draw_stamp(
     method: str | None = None,
     need_noiseless: bool = False,
     psf: galsim.GSObject | None = None,
+    offset=None,
 ):
     """Draw one stamp in electrons.
 
     galaxy: profile with flux in electrons; seed: noise seed (None -> noiseless FFT drawing);
     method: override ``survey.draw_method``; psf: the PSF (default: the survey's nominal
-    ``galsim_psf(survey)``). Returns (noisy electrons with the sky subtracted, noiseless
+    ``galsim_psf(survey)``); offset: None (the profile at the stamp's true centre) or (dx, dy),
+    the profile's centre in pixels from it (GalSim's ``drawImage(offset=...)``; x along the
+    columns, y along the rows). Returns (noisy electrons with the sky subtracted, noiseless
     electrons or None), both float64 arrays [y, x].
     """
     n = survey.stamp_size
     obj = galsim.Convolve(galaxy, galsim_psf(survey) if psf is None else psf)
     method = method or survey.draw_method
+    # the aligned stamps' call stays the one they were recorded with (no offset argument at all)
+    where = {} if offset is None else {"offset": galsim.PositionD(float(offset[0]), float(offset[1]))}
     if seed is None:
-        im = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto")
+        im = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto", **where)
         return im.array.astype(np.float64), im.array.astype(np.float64)
     rng = galsim.BaseDeviate(int(seed))
     sky = survey.sky_electrons
     noiseless = None
     if method == "phot":
-        im = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="phot", rng=rng)
+        im = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="phot", rng=rng, **where)
         sky_im = galsim.ImageD(n, n, scale=survey.pixel_scale)
         sky_im.addNoise(galsim.PoissonNoise(rng, sky_level=sky))  # Poisson(sky) - sky
         noisy = im.array.astype(np.float64) + sky_im.array
         if need_noiseless:
-            noiseless = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto").array.astype(np.float64)
+            noiseless = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto",
+                                      **where).array.astype(np.float64)
     elif method == "fft":
-        im = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto")
+        im = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto", **where)
         noiseless = im.array.astype(np.float64).copy()
         im.addNoise(galsim.PoissonNoise(rng, sky_level=sky))  # Poisson(image + sky) - sky
         noisy = im.array.astype(np.float64)
@@ -155,7 +194,8 @@ def draw_stamp(
 
 
 def _simulate_arrays(truth: dict, index: np.ndarray, seed: int, config: SimConfig) -> dict:
-    """Stamps and weights (float32, common unit) for the galaxies of one block."""
+    """Stamps and weights (float32, common unit) for the galaxies of one block; with a registration
+    (``config.registered``) ``truth`` holds ``wcs_offset_S`` and ``wcs_rotation_S`` (``wcs_truth``)."""
     out = {}
     e_abs = np.hypot(truth["e_true"][:, 0], truth["e_true"][:, 1])
     for name in SURVEY_NAMES:
@@ -170,9 +210,15 @@ def _simulate_arrays(truth: dict, index: np.ndarray, seed: int, config: SimConfi
             electrons = survey.electrons(truth["mag"][k])
             gal = galaxy_profile(truth["size"][k], truth["sersic_n"][k], e_abs[k], truth["e_lensed"][k], electrons,
                                  config.size_convention)
+            offset = None
+            if config.registered:
+                # the frame's grid is rotated by theta against the sky: the galaxy (not the PSF,
+                # fixed in the detector) appears rotated by -theta, at the offset in pixels
+                gal = gal.rotate(-float(truth[f"wcs_rotation_{name}"][k]) * galsim.radians)
+                offset = np.asarray(truth[f"wcs_offset_{name}"][k], dtype=np.float64) / survey.pixel_scale
             noisy, noiseless = draw_stamp(
                 survey, gal, galaxy_seed(seed, int(i), f"noise:{name}"), need_noiseless=config.weight_includes_source,
-                psf=galsim_psf(survey, float(psf_fwhm[k])),
+                psf=galsim_psf(survey, float(psf_fwhm[k])), offset=offset,
             )
             images[k] = noisy / epfu
             var = sky_var + (np.clip(noiseless, 0.0, None) if config.weight_includes_source else 0.0)
@@ -198,6 +244,50 @@ _TRUTH_ATTRS = {
     **{f"psf_e_{name}": ("1", f"{name.upper()}-like PSF drawn: ellipticity, (a-b)/(a+b) convention (reduced shear g)")
        for name in SURVEY_NAMES},
 }
+
+#: the truth of a registration (``wcs_truth``), recorded only when ``SimConfig.registered``
+_WCS_ATTRS = {
+    **{f"wcs_offset_{name}": ("arcsec", f"{name.upper()}-like frame: the galaxy's true position from the stamp centre "
+                                        f"(dx, dy along the frame's pixel columns, rows)") for name in SURVEY_NAMES},
+    **{f"wcs_rotation_{name}": ("rad", f"{name.upper()}-like frame: rotation of its pixel grid against the sky "
+                                       f"(counter-clockwise; the galaxy is drawn rotated by minus it)")
+       for name in SURVEY_NAMES},
+    **{f"wcs_assumed_offset_{name}": ("arcsec", f"{name.upper()}-like frame: the offset the fitter assumes, the true "
+                                                f"one plus the registration error") for name in SURVEY_NAMES},
+}
+
+
+def wcs_truth(config: SimConfig, seed: int, n_galaxies: int) -> dict:
+    """Each frame's registration, per survey S (arrays over the n galaxies):
+
+    ``wcs_offset_S`` ([n, 2], arcsec): the galaxy's position (dx, dy) from the stamp's true centre,
+    along the frame's pixel axes (x: columns, y: rows); ``wcs_rotation_S`` ([n], rad): the angle
+    theta of the frame's pixel grid against the sky, counter-clockwise, so that a sky vector v is
+    R(-theta) v in the frame; ``wcs_assumed_offset_S`` ([n, 2], arcsec): the offset the fitter
+    uses, ``wcs_offset_S`` plus a N(0, registration_error^2) error per axis.
+
+    "random": offset uniform in [-0.5, 0.5) pixels per axis, then theta uniform in [0, 2 pi), from
+    ``galaxy_rng(seed, i, "wcs:S")``; "aligned": both 0. The error comes from
+    ``galaxy_rng(seed, i, "wcs-error:S")`` (0 without one). New streams: the population, noise and
+    PSF draws are those of an aligned run with the same seed.
+    """
+    out = {}
+    for name in SURVEY_NAMES:
+        h = config.survey(name).pixel_scale
+        offset = np.zeros((n_galaxies, 2))
+        theta = np.zeros(n_galaxies)
+        error = np.zeros((n_galaxies, 2))
+        for i in range(n_galaxies):
+            if config.registration == "random":
+                rng = galaxy_rng(seed, i, f"wcs:{name}")
+                offset[i] = rng.uniform(-0.5, 0.5, 2) * h
+                theta[i] = rng.uniform(0.0, 2.0 * math.pi)
+            if config.registration_error > 0:
+                error[i] = galaxy_rng(seed, i, f"wcs-error:{name}").normal(0.0, config.registration_error, 2)
+        out[f"wcs_offset_{name}"] = offset
+        out[f"wcs_rotation_{name}"] = theta
+        out[f"wcs_assumed_offset_{name}"] = offset + error
+    return out
 
 
 def psf_truth(config: SimConfig, seed: int, n_galaxies: int) -> dict:
@@ -228,7 +318,9 @@ def truth_dataset(pop: dict, n_galaxies: int) -> xr.Dataset:
     """The truth variables as an in-memory Dataset over (galaxy, component)."""
     coords = {"galaxy": np.arange(n_galaxies, dtype=np.int64), "component": np.array([1, 2], dtype=np.int64)}
     data_vars = {}
-    for key, (units, long_name) in _TRUTH_ATTRS.items():
+    for key, (units, long_name) in {**_TRUTH_ATTRS, **_WCS_ATTRS}.items():
+        if key not in pop:  # the registration, only where there is one
+            continue
         arr = pop[key]
         dims = ("galaxy", "component") if arr.ndim == 2 else ("galaxy",)
         data_vars[key] = xr.Variable(dims, arr, {"units": units, "long_name": long_name})
@@ -238,9 +330,18 @@ def truth_dataset(pop: dict, n_galaxies: int) -> xr.Dataset:
     return ds
 
 
+#: the truth variables the stamps are drawn from (plus the registration's, ``_stamp_inputs``)
+_STAMP_INPUTS = ("mag", "size", "sersic_n", "e_true", "e_lensed")
+
+
+def _stamp_inputs(config: SimConfig) -> list:
+    wcs = [f"wcs_{q}_{name}" for name in SURVEY_NAMES for q in ("offset", "rotation")] if config.registered else []
+    return list(_STAMP_INPUTS) + wcs
+
+
 def _stamp_block(block: xr.Dataset, seed: int, config_json: str) -> xr.Dataset:
     config = SimConfig.from_dict(json.loads(config_json))
-    truth = {k: block[k].values for k in ("mag", "size", "sersic_n", "e_true", "e_lensed")}
+    truth = {k: block[k].values for k in _stamp_inputs(config)}
     arrays = _simulate_arrays(truth, block["galaxy"].values, seed, config)
     out = xr.Dataset(coords={"galaxy": block["galaxy"]})
     for name in SURVEY_NAMES:
@@ -319,10 +420,12 @@ def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: Si
         n_galaxies, seed, catalogue, random_rotation=config.random_rotation, shear_sigma=config.shear_sigma
     )
     pop = {**pop, **psf_truth(config, int(seed), n_galaxies)}
+    if config.registered:
+        pop = {**pop, **wcs_truth(config, int(seed), n_galaxies)}
     truth = truth_dataset(pop, n_galaxies).chunk({"galaxy": int(chunk)})
     config_json = encode_setting(config.to_dict())
     stamps = xr.map_blocks(
-        _stamp_block, truth[["mag", "size", "sersic_n", "e_true", "e_lensed"]],
+        _stamp_block, truth[_stamp_inputs(config)],
         kwargs={"seed": int(seed), "config_json": config_json}, template=_stamp_template(truth, config),
     )
     cube = xr.merge([truth, stamps], combine_attrs="override")

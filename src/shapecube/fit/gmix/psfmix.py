@@ -126,6 +126,21 @@ class PsfMixture:
         if not np.all((ixx >= 0) & (iyy >= 0) & (ixx * iyy - ixy * ixy >= 0)):
             raise ValueError("PSF mixture covariances must be positive semi-definite")
 
+    def rotated(self, theta: float) -> PsfMixture:
+        """The mixture rotated counter-clockwise by ``theta`` (radians) about the stamp centre:
+        each centre d -> R d and covariance Psi -> R Psi R^T, R = [[cos, -sin], [sin, cos]];
+        weights and fit quality kept. For a PSF fixed in a detector frame whose grid is rotated
+        by theta against the sky: ``rotated(theta)`` is that PSF in the sky frame, what a stamp
+        with a Jacobian needs (``stamps.StampSet``, ``mixture`` "Registration")."""
+        c, s = math.cos(theta), math.sin(theta)
+        R = np.array([[c, -s], [s, c]])
+        cov = np.empty_like(self.covariances)
+        for j, (ixx, ixy, iyy) in enumerate(self.covariances):
+            m = R @ np.array([[ixx, ixy], [ixy, iyy]]) @ R.T
+            cov[j] = (m[0, 0], 0.5 * (m[0, 1] + m[1, 0]), m[1, 1])
+        return PsfMixture(self.weights, self.centres @ R.T, cov, self.residual, self.niter, self.converged,
+                          self.flags)
+
     def packed(self, extra_var: float = 0.0) -> np.ndarray:
         """(NPSF_MAX, PSF_NCOL) rows (w, dx, dy, Ixx, Ixy, Iyy) for ``mixture``'s geoms (rows
         beyond ngauss zero), ``extra_var`` (arcsec^2, e.g. a pixel's h^2 / 12) added to each

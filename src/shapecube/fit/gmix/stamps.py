@@ -30,7 +30,9 @@ class StampSet:
     default) or (J, o): the 2 x 2 Jacobian J (arcsec per pixel; sky x = o + J p at pixel
     p = (column - (nx-1)/2, row - (ny-1)/2)) and the sky position o (arcsec) of the stamp's
     centre, for rotated or offset pixel grids (``mixture``, "Registration"); the stamp's
-    pixel_scale should then be sqrt|det J| (the prior's width and the LM start read it).
+    pixel_scale should then be sqrt|det J| (the prior's width and the LM start read it). A
+    rotated stamp's PSF must be given in the sky frame (the convolution is done there before the
+    map into pixels): a PSF known in the pixel frame is ``PsfMixture.rotated`` into it.
     ``prior``: a ``Prior``; default
     ``Prior.for_stamps`` (the centre prior's sigma half the smallest angular side over all
     stamps, 3.2" for LSST's and Euclid's 6.4" stamps), or that with sigma ``sigma_c``.
