@@ -48,6 +48,7 @@ def _occupy_8787():
     return sock
 
 
+@pytest.mark.slow  # ~20 s; the same defect in process: test_local_cluster_serves_the_dashboard_only_when_asked
 def test_local_run_says_nothing_about_dashboard_port(tmp_path):
     """A local run while port 8787 is taken (by this test, or by anyone): no 'Port 8787 is
     already in use' (no dashboard was asked for). ~20 s: a LocalCluster of one worker."""

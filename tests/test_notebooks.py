@@ -88,6 +88,7 @@ def test_quickstart(tmp_path, monkeypatch):
     assert all(m in summary for m in ("lsst", "euclid", "catcomb", "jointpix"))
 
 
+@pytest.mark.slow  # ~60 s on 2 cores; the notebooks' machinery: test_quickstart
 def test_reproduce_the_paper(tmp_path, monkeypatch):
     store = tmp_path / "small.zarr"
     nb = run_notebook("02-reproduce-the-paper.ipynb", tmp_path, monkeypatch, SHAPECUBE_NB_GALAXIES=48,

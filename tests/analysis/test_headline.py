@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pandas as pd
+import pytest
 
 import shapecube as sc
 from shapecube.analysis import headline as analysis
@@ -34,6 +35,7 @@ def test_counts_are_frequency_weights():
     assert int(calibrate(ds, edges=edges, counts=counts).n_galaxies.sum()) == int(a.n_galaxies.sum())
 
 
+@pytest.mark.slow  # ~30 s: 34 cubes; a statistical validation of the bootstrap
 def test_bootstrap_errors_match_independent_cubes():
     """The bootstrap error of each headline number from one cube matches the scatter of that
     number over independent cubes (same truth distributions and noise, other seeds): the

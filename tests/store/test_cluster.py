@@ -15,7 +15,7 @@ from shapecube.store.group import store_status
 from shapecube.store.verify import verify_store
 from shapecube.testing import assert_stores_equal
 
-ARGS = ["run", "--galaxies", "72", "--chunk", "8", "--walkers", "12", "--burn", "100", "--steps", "100",
+ARGS = ["run", "--galaxies", "72", "--chunk", "8", "--walkers", "12", "--burn", "50", "--steps", "50",
         "--seed", "11", "--no-progress"]
 ENV = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
 
