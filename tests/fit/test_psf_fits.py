@@ -142,3 +142,23 @@ def test_moments_start_reaches_the_same_lm_optimum_as_the_true_start():
     np.testing.assert_allclose(moments["e_lm"][0][good], truth["e_lm"][0][good], atol=1e-4)
     with pytest.raises(ConfigError, match="start"):
         FitConfig(start="guess")
+
+
+def test_psf_images_only_on_request_and_equal_to_the_drawn_psf():
+    from shapecube.sim.psf import psf_image
+
+    config = CHEAP.replace(psf_ngauss=2, psf_oversample=2)
+    plain = sc.simulate(2, seed=4, chunk=2, config=REALISTIC).shapecube.fit(config=config)
+    assert not [v for v in plain.data_vars if v.startswith("psf_image")]
+    ds = sc.simulate(2, seed=4, chunk=2, config=REALISTIC).shapecube.fit(config=config.replace(psf_images=True))
+    ds = ds.compute()
+    for s in ("lsst", "euclid"):
+        im = ds[f"psf_image_{s}"]
+        side = REALISTIC.survey(s).stamp_size * 2
+        assert im.dims == ("galaxy", f"psf_{s}_y", f"psf_{s}_x") and im.shape == (2, side, side)
+        assert ds[f"psf_{s}_x"].attrs["units"] == "arcsec"
+        np.testing.assert_allclose(np.diff(ds[f"psf_{s}_x"].values), REALISTIC.survey(s).pixel_scale / 2)
+        expected = psf_image(REALISTIC.survey(s), float(ds[f"psf_fwhm_{s}"][0]), oversample=2)
+        np.testing.assert_array_equal(im.values[0], expected.astype(np.float32))
+    with pytest.raises(ConfigError, match="psf_ngauss"):
+        FitConfig(psf_images=True)

@@ -277,6 +277,10 @@ def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], 
         res[k] = np.full((n, nm), np.nan)
     if config.psf_ngauss:
         res.update(psf_outputs(n, config.psf_ngauss))
+    if config.psf_images:
+        for s in ("lsst", "euclid"):
+            side = surveys[s].stamp_size * config.psf_oversample
+            res[f"psf_image_{s}"] = np.full((n, side, side), np.nan, dtype=np.float32)
     chains = None
     if return_chains:
         chains = {m: np.full((n, config.nsteps, config.nwalkers, 6), np.nan) for m in FIT_METHODS}
@@ -303,6 +307,11 @@ def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], 
                     res[f"psf_residual_{s}"][g] = resid
                     res[f"psf_T_err_{s}"][g] = t_err
                     res[f"psf_e_err_{s}"][g] = e_err
+                    if config.psf_images:
+                        from shapecube.sim.psf import psf_image
+
+                        fwhm = None if psf_fwhm is None else float(psf_fwhm[s][g])
+                        res[f"psf_image_{s}"][g] = psf_image(surveys[s], fwhm, oversample=config.psf_oversample)
         start = None if config.start == "moments" else e_start[g]
         for method, names in FIT_METHODS.items():
             ims = {s: images[s][g] for s in names}

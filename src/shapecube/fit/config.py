@@ -112,7 +112,8 @@ class FitConfig:
     surveys; ``shapecube.fit.psf.fitter_psf`` refuses any other); 1 ... 5: a mixture of that
     many Gaussians fitted by EM to the PSF's noiseless image (pixel-convolved, sampled every
     pixel_scale / psf_oversample arcsec; docs/decisions.md#psf-model says why noisy star images
-    are not offered yet).
+    are not offered yet); psf_images: also store each of those PSF images in the cube
+    (``psf_image_S``, float32; ~150 KiB per galaxy for Euclid oversampled by 4).
     start: "truth" (the paper's) or "moments" (adaptive moments of the stamps, STARTS).
     """
 
@@ -131,6 +132,7 @@ class FitConfig:
     sampler: str = "emcee"
     psf_ngauss: int = 0
     psf_oversample: int = 1
+    psf_images: bool = False
     start: str = "truth"
 
     def __post_init__(self):
@@ -175,6 +177,12 @@ class FitConfig:
         if self.psf_ngauss > PSF_NGAUSS_MAX:
             raise ConfigError(f"FitConfig.psf_ngauss must be 0 ... {PSF_NGAUSS_MAX}, got {self.psf_ngauss}")
         _int("psf_oversample", 1)
+        if not isinstance(self.psf_images, (bool, np.bool_)):
+            raise ConfigError(f"FitConfig.psf_images must be a bool, got {self.psf_images!r}")
+        object.__setattr__(self, "psf_images", bool(self.psf_images))
+        if self.psf_images and self.psf_ngauss == 0:
+            raise ConfigError("FitConfig.psf_images stores the PSF images the mixtures are fitted to: "
+                              "it needs psf_ngauss >= 1")
         if self.start not in STARTS:
             raise ConfigError(f"FitConfig.start must be one of {STARTS}, got {self.start!r}")
         _pos("stretch_a")

@@ -15,6 +15,7 @@ from shapecube.schema import (
     STAMP_VARIABLES,
     decode_setting,
     encode_setting,
+    pixel_centres,
     psf_fit_variables,
     run_seed,
 )
@@ -35,17 +36,32 @@ _WCS_TRUTH = ("wcs_rotation_lsst", "wcs_assumed_offset_lsst", "wcs_rotation_eucl
 
 
 def _variables(config) -> dict:
-    """The fit stage's output variables: FIT_VARIABLES, plus the PSF record with fitted mixtures."""
-    return {**FIT_VARIABLES, **(psf_fit_variables() if config.psf_ngauss else {})}
+    """The fit stage's output variables: FIT_VARIABLES, plus the PSF record with fitted mixtures
+    (and the PSF images they were fitted to, with ``psf_images``)."""
+    out = {**FIT_VARIABLES, **(psf_fit_variables() if config.psf_ngauss else {})}
+    if config.psf_images:
+        for s in ("lsst", "euclid"):
+            out[f"psf_image_{s}"] = ((f"psf_{s}_y", f"psf_{s}_x"), np.float32, "arcsec-2",
+                                     f"{s.upper()}-like PSF image the mixture was fitted to (unit sum over its "
+                                     f"pixels, pixel-convolved, sampled every pixel_scale / psf_oversample)")
+    return out
 
 
-def _out_coords(block, config) -> dict:
+def _out_coords(block, config, sim=None) -> dict:
     from shapecube.fit.psf import PSF_PARAMS
 
     coords = {"galaxy": block["galaxy"], "method": _METHOD_COORD, "component": block["component"]}
     if config.psf_ngauss:
         coords["psf_gauss"] = np.arange(config.psf_ngauss, dtype=np.int64)
         coords["psf_param"] = np.array(PSF_PARAMS, dtype=object)
+    if config.psf_images:
+        for s in ("lsst", "euclid"):
+            survey = sim.survey(s)
+            n = survey.stamp_size * config.psf_oversample
+            centres = pixel_centres(n, survey.pixel_scale / config.psf_oversample)
+            for ax in ("y", "x"):
+                coords[f"psf_{s}_{ax}"] = (f"psf_{s}_{ax}", centres,
+                                           {"units": "arcsec", "long_name": f"{s.upper()} PSF image pixel-centre {ax}"})
     return coords
 
 
@@ -73,23 +89,23 @@ def fit_block(block: xr.Dataset, seed: int, config_json: str) -> xr.Dataset:
            if all(v in block for v in _WCS_TRUTH) else None)
     res = fit_galaxies(images, weights, block["e_lensed"].values, block["galaxy"].values, seed, config=config,
                        surveys={"lsst": sim.lsst, "euclid": sim.euclid}, psf_fwhm=psf_fwhm, wcs=wcs)
-    out = xr.Dataset(coords=_out_coords(block, config))
+    out = xr.Dataset(coords=_out_coords(block, config, sim))
     variables = _variables(config)
     for name, (dims, dtype, _, _) in variables.items():
         out[name] = xr.Variable(("galaxy",) + dims, np.asarray(res[name], dtype=dtype), _fit_attrs(name, variables))
     return out
 
 
-def _fit_template(ds: xr.Dataset, config) -> xr.Dataset:
+def _fit_template(ds: xr.Dataset, config, sim) -> xr.Dataset:
     import dask.array as da
 
     chunks = ds.chunks["galaxy"]
     n = ds.sizes["galaxy"]
-    coords = _out_coords(ds, config)
+    coords = _out_coords(ds, config, sim)
     out = xr.Dataset(coords=coords)
     variables = _variables(config)
     for name, (dims, dtype, _, _) in variables.items():
-        shape = (n,) + tuple(len(coords[d]) for d in dims)
+        shape = (n,) + tuple(out.sizes[d] for d in dims)
         out[name] = xr.Variable(("galaxy",) + dims, da.empty(shape, chunks=(chunks,) + shape[1:], dtype=dtype),
                                 _fit_attrs(name, variables))
     return out
@@ -128,7 +144,7 @@ def fit_cube(ds: xr.Dataset, config=None) -> xr.Dataset:
     check_psf_models(sim, config)
     config_json = encode_setting(config.to_dict())
     fitted = xr.map_blocks(fit_block, inputs, kwargs={"seed": seed, "config_json": config_json},
-                           template=_fit_template(ds, config))
+                           template=_fit_template(ds, config, sim))
     out = xr.merge([ds, fitted], combine_attrs="override")
     out.attrs = dict(ds.attrs)
     out.attrs["fit_config"] = config_json
