@@ -195,11 +195,12 @@ def ngmix_exact_logpost(ngmix, images, weights, names, p_sc, prior, coeffs="ngmi
 
 
 # --- data -----------------------------------------------------------------------------------------
-def choose_galaxies(n, seed, pool=256):
-    """n simulated galaxies spread in magnitude (quantiles of a pool of ``pool``)."""
+def choose_galaxies(n, seed, pool=256, config=None):
+    """n simulated galaxies spread in magnitude (quantiles of a pool of ``pool``), drawn with the
+    ``SimConfig`` ``config`` (default: the paper's surveys)."""
     import shapecube as sc
 
-    cube = sc.simulate(pool, seed=seed, chunk=1)
+    cube = sc.simulate(pool, seed=seed, chunk=1, config=config)
     mag = cube["mag"].values
     order = np.argsort(mag)
     idx = np.sort(order[np.linspace(0, pool - 1, n).round().astype(int)])

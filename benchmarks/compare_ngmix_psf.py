@@ -78,6 +78,7 @@ from compare_ngmix import (  # noqa: E402
     random_points,
     sc_to_ng,
 )
+from compare_ngmix import choose_galaxies as _choose_galaxies
 from machine import cpu_model  # noqa: E402
 
 from shapecube.fit.config import FitConfig, make_stampset  # noqa: E402
@@ -237,23 +238,10 @@ def check_em(ngmix, tol, maxiter):
 
 # --- (2) log-posterior through the PSF mixture ----------------------------------------------------
 def choose_galaxies(n, seed, pool=32):
-    import shapecube as sc
+    """compare_ngmix.choose_galaxies with the realistic PSFs (Kolmogorov LSST, Airy Euclid)."""
     from shapecube.sim.stamps import SimConfig
 
-    cube = sc.simulate(pool, seed=seed, chunk=pool, config=SimConfig(lsst=LSST_K, euclid=EUCLID_A))
-    mag = cube["mag"].values
-    idx = np.sort(np.argsort(mag)[np.linspace(0, pool - 1, n).round().astype(int)])
-    sub = cube.isel(galaxy=idx).compute()
-    gals = []
-    for k in range(n):
-        g = {v: sub[v].values[k] for v in ("mag", "size", "sersic_n", "flux")}
-        g["e_lensed"] = sub["e_lensed"].values[k].astype(np.float64)
-        g["e_true"] = sub["e_true"].values[k].astype(np.float64)
-        g["index"] = int(idx[k])
-        g["images"] = {s: sub[f"image_{s}"].values[k].astype(np.float64) for s in SURVEYS}
-        g["weights"] = {s: sub[f"weight_{s}"].values[k].astype(np.float64) for s in SURVEYS}
-        gals.append(g)
-    return gals
+    return _choose_galaxies(n, seed, pool, config=SimConfig(lsst=LSST_K, euclid=EUCLID_A))
 
 
 def ngmix_obs_psf(ngmix, image, weight, survey, psf: PsfMixture):
