@@ -70,6 +70,7 @@ from shapecube.fit.config import (
 )
 from shapecube.fit.lm import _lm_on_stampset, _project, start_point
 from shapecube.fit.mcmc import run_mcmc
+from shapecube.fit.psf import PSF_PARAMS, fitter_psf, packed_mixture
 from shapecube.schema import METHODS
 from shapecube.sim.seeds import galaxy_rng
 
@@ -175,9 +176,15 @@ def moments_start(images: dict, surveys: dict, rotations: dict | None = None) ->
 
 @functools.lru_cache(maxsize=512)
 def _noiseless_psf(survey, fwhm, ngauss: int, oversample: int):
-    from shapecube.fit.psf import fitter_psf
-
     return fitter_psf(survey, fwhm, ngauss, oversample)
+
+
+@functools.lru_cache(maxsize=64)
+def _psf_image(survey, fwhm, oversample: int):
+    """``sim.psf.psf_image`` once per distinct PSF in a process (float32, what the cube stores)."""
+    from shapecube.sim.psf import psf_image
+
+    return psf_image(survey, fwhm, oversample=oversample).astype(np.float32)
 
 
 def galaxy_psfs(surveys: dict, psf_fwhm: dict | None, g: int, galaxy_index: int, seed: int,
@@ -195,8 +202,6 @@ def galaxy_psfs(surveys: dict, psf_fwhm: dict | None, g: int, galaxy_index: int,
 
 def psf_outputs(n: int, ngauss: int) -> dict:
     """The per-galaxy PSF record of a batch with a fitted mixture (``schema.psf_fit_variables``), NaN-filled."""
-    from shapecube.fit.psf import PSF_PARAMS
-
     out = {}
     for name in ("lsst", "euclid"):
         out[f"psf_model_{name}"] = np.full((n, ngauss, len(PSF_PARAMS)), np.nan)
@@ -294,24 +299,20 @@ def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], 
             pass
     mi = {m: METHODS.index(m) for m in METHODS}
     for g in it:
-        psfs = None
-        if config.psf_ngauss or psf_fwhm is not None or any(surveys[s].psf_e1 or surveys[s].psf_e2 for s in surveys):
-            models = galaxy_psfs(surveys, psf_fwhm, g, int(galaxy_index[g]), seed, config)
-            psfs = {s: m[0] for s, m in models.items()}
-            if config.psf_ngauss:
-                from shapecube.fit.psf import packed_mixture
-
-                for s, (mix, (flags, resid, t_err, e_err)) in models.items():
-                    res[f"psf_model_{s}"][g] = packed_mixture(mix, config.psf_ngauss)
-                    res[f"psf_flags_{s}"][g] = flags
-                    res[f"psf_residual_{s}"][g] = resid
-                    res[f"psf_T_err_{s}"][g] = t_err
-                    res[f"psf_e_err_{s}"][g] = e_err
-                    if config.psf_images:
-                        from shapecube.sim.psf import psf_image
-
-                        fwhm = None if psf_fwhm is None else float(psf_fwhm[s][g])
-                        res[f"psf_image_{s}"][g] = psf_image(surveys[s], fwhm, oversample=config.psf_oversample)
+        # the exact Gaussian of psf_ngauss = 0 is the round PSF of psf_sigma itself at the nominal
+        # size (bit for bit), so every configuration goes through the same PSF models
+        models = galaxy_psfs(surveys, psf_fwhm, g, int(galaxy_index[g]), seed, config)
+        psfs = {s: m[0] for s, m in models.items()}
+        if config.psf_ngauss:
+            for s, (mix, (flags, resid, t_err, e_err)) in models.items():
+                res[f"psf_model_{s}"][g] = packed_mixture(mix, config.psf_ngauss)
+                res[f"psf_flags_{s}"][g] = flags
+                res[f"psf_residual_{s}"][g] = resid
+                res[f"psf_T_err_{s}"][g] = t_err
+                res[f"psf_e_err_{s}"][g] = e_err
+                if config.psf_images:
+                    fwhm = None if psf_fwhm is None else float(psf_fwhm[s][g])
+                    res[f"psf_image_{s}"][g] = _psf_image(surveys[s], fwhm, config.psf_oversample)
         start = None if config.start == "moments" else e_start[g]
         for method, names in FIT_METHODS.items():
             ims = {s: images[s][g] for s in names}

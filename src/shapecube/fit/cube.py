@@ -114,11 +114,11 @@ def _fit_template(ds: xr.Dataset, config, sim) -> xr.Dataset:
 def check_psf_models(sim, config) -> None:
     """Refuse, before any work, fits whose PSF model cannot describe the stamps' PSF: the exact
     Gaussian (``fit.psf_ngauss = 0``) of a survey whose PSF is not Gaussian."""
-    for survey in (sim.lsst, sim.euclid):
-        if config.psf_ngauss == 0 and survey.psf_profile != "gaussian":
-            raise ConfigError(f"{survey.name}.psf_profile = {survey.psf_profile!r}: fit.psf_ngauss = 0 fits "
-                              f"through the true PSF as one Gaussian, which this PSF is not; set fit.psf_ngauss "
-                              f"to 1 ... 5 (Gaussians fitted to its image, 3 recommended)")
+    from shapecube.fit.psf import exact_gaussian_psf
+
+    if config.psf_ngauss == 0:
+        for survey in (sim.lsst, sim.euclid):
+            exact_gaussian_psf(survey)  # the ConfigError that names both keys
 
 
 def fit_cube(ds: xr.Dataset, config=None) -> xr.Dataset:
