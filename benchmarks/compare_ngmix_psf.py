@@ -46,7 +46,7 @@ here: get its source and point this script at it, exactly as ``benchmarks/compar
 (3) ``--timing``: CPU seconds per galaxy of the three fits (LSST, Euclid, joint; LM + 50 walkers
     x (300 + 200) steps) with the 3-Gaussian PSFs: ngmix (its LM + emcee on ``calc_lnprob``, as
     compare_ngmix.py's ``ngmix_mcmc``) vs shapecube ``fit_one(..., psfs=...)`` with
-    sampler="emcee" and "stretch", interleaved per galaxy, one core.
+    sampler="emcee", "stretch" and "stretch-da", interleaved per galaxy, one core.
 
 Options: --ngmix-path, --n (galaxies for (2), default 6; for --timing, default 2), --points
 (per galaxy in (2), default 4), --seed, --em-tol, --timing.
@@ -353,8 +353,10 @@ def timing(ngmix, gals, psfs, seed):
     ng_gal(gals[0], warm)
     sc_gal(gals[0], warm)
     sc_gal(gals[0], warm.replace(sampler="stretch"))
+    sc_gal(gals[0], warm.replace(sampler="stretch-da"))
     codes = {"ngmix": (ng_gal, cfg), "shapecube emcee": (sc_gal, cfg),
-             "shapecube stretch": (sc_gal, cfg.replace(sampler="stretch"))}
+             "shapecube stretch": (sc_gal, cfg.replace(sampler="stretch")),
+             "shapecube stretch-da": (sc_gal, cfg.replace(sampler="stretch-da"))}
     t = {k: [] for k in codes}
     for gi, g in enumerate(gals):
         for k, (f, c) in codes.items():
