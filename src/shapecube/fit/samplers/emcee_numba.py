@@ -20,7 +20,7 @@ from numba import njit
 
 from shapecube.fit.samplers.redblue import all_finite
 
-__all__ = ["legacy_step_draws", "run_emcee_stamps"]
+__all__ = ["legacy_step_draws", "run_emcee_kernels", "run_emcee_stamps"]
 
 
 @njit(cache=True, nogil=True)
@@ -147,12 +147,21 @@ def run_emcee_stamps(ss, p0, nburn: int, nsteps: int, a: float, seed, tol: float
     from shapecube.fit.gmix.likelihood import logpost_batch
     from shapecube.fit.samplers.redblue import redblue_run
 
+    return run_emcee_kernels(logpost_batch, redblue_run, ss.data, ss.wts, ss.geoms, ss.pk, ss.fk,
+                             ss.prior_arr, p0, nburn, nsteps, a, seed, tol)
+
+
+def run_emcee_kernels(logpost, runner, data, wts, geoms, pk, fk, prior, p0, nburn: int, nsteps: int,
+                      a: float, seed, tol: float):
+    """``run_emcee_stamps`` for any log-posterior kernel ``logpost`` (``logpost_batch``'s
+    signature) and its step kernel ``runner`` (``redblue.redblue_run`` or ``redblue_run_multi``)
+    on the packed stamps (data, wts, geoms, pk, fk, prior); p0 (nwalkers, ndim), any ndim."""
     x = np.array(p0, dtype=np.float64, order="C")
     nwalkers, ndim = x.shape
     if not all_finite(x):
         raise ValueError("A parameter value was infinite or NaN")
     lp = np.empty(nwalkers)
-    logpost_batch(x, ss.data, ss.wts, ss.geoms, ss.pk, ss.fk, ss.prior_arr, float(tol), lp)
+    logpost(x, data, wts, geoms, pk, fk, prior, float(tol), lp)
     if np.any(np.isnan(lp)):
         raise ValueError("The initial log_prob was NaN")
     ntot = nburn + nsteps
@@ -163,8 +172,8 @@ def run_emcee_stamps(ss, p0, nburn: int, nsteps: int, a: float, seed, tol: float
     logu = np.log(u)
     chain = np.empty((nsteps, nwalkers, ndim))
     nacc = np.zeros(nwalkers, dtype=np.int64)
-    bad = redblue_run(x, lp, nburn, nsteps, inds, jr, zz, factors, logu, ss.data, ss.wts,
-                      ss.geoms, ss.pk, ss.fk, ss.prior_arr, float(tol), chain, nacc)
+    bad = runner(x, lp, nburn, nsteps, inds, jr, zz, factors, logu, data, wts, geoms, pk, fk, prior,
+                 float(tol), chain, nacc)
     if bad >= 0:
         raise ValueError(f"A parameter value was infinite or NaN (step {bad})")
     return chain, nacc

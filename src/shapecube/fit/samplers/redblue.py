@@ -2,7 +2,8 @@
 default ``StretchMove`` (two red-blue splits), step for step and bit for bit, on
 ``shapecube.fit.gmix.likelihood.logpost_batch`` (``FitConfig(sampler="emcee")``, called by
 ``shapecube.fit.samplers.emcee_numba.run_emcee_stamps``; stock emcee is the sampler it
-reproduces).
+reproduces). ``redblue_run_multi``: the same steps on a group's log-posterior of 6 K
+parameters (``gmix.multi``; docs/decisions.md#multi-object).
 
 emcee's per-step Python (its ``sample`` loop, the ``RandomState`` calls, ``State`` objects,
 the backend) costs ~0.05 s per run even when trimmed (``LeanEnsembleSampler``, tests/fit/emcee_reference.py). The
@@ -30,8 +31,9 @@ import numpy as np
 from numba import njit
 
 from shapecube.fit.gmix.likelihood import logpost_batch
+from shapecube.fit.gmix.multi import logpost_multi
 
-__all__ = ["all_finite", "redblue_run"]
+__all__ = ["all_finite", "redblue_run", "redblue_run_multi"]
 
 
 @njit(cache=True, nogil=True)
@@ -47,13 +49,31 @@ def all_finite(q):
 @njit(cache=True, nogil=True)
 def redblue_run(x, lp, nburn, nsteps, inds, jr, zz, factors, logu, data, wts, geoms, pk, fk,
                 prior, tol, chain, nacc):
+    """``_redblue`` on one galaxy's log-posterior (``likelihood.logpost_batch``)."""
+    return _redblue(logpost_batch, x, lp, nburn, nsteps, inds, jr, zz, factors, logu, data, wts,
+                    geoms, pk, fk, prior, tol, chain, nacc)
+
+
+@njit(cache=True, nogil=True)
+def redblue_run_multi(x, lp, nburn, nsteps, inds, jr, zz, factors, logu, data, wts, geoms, pk, fk,
+                      prior, tol, chain, nacc):
+    """``_redblue`` on a group's log-posterior (``gmix.multi.logpost_multi``: x is (nw, 6 K),
+    prior the packed group prior)."""
+    return _redblue(logpost_multi, x, lp, nburn, nsteps, inds, jr, zz, factors, logu, data, wts,
+                    geoms, pk, fk, prior, tol, chain, nacc)
+
+
+@njit(nogil=True, inline="always")
+def _redblue(logpost, x, lp, nburn, nsteps, inds, jr, zz, factors, logu, data, wts, geoms, pk, fk,
+             prior, tol, chain, nacc):
     """Run ``nburn`` unstored then ``nsteps`` stored steps from walkers ``x`` (nw, ndim; moved
     in place) with log-posteriors ``lp`` (nw,; updated in place). ``inds``, ``jr``, ``zz``,
     ``factors``, ``logu``: (nburn + nsteps, nw) per-step draws (module docstring; entries
     [0, n0) belong to the first half, [n0, nw) to the second). chain: (nsteps, nw, ndim)
     output; nacc: (nw,) accepted moves in the stored steps. Returns -1 on success, or the step
     at which a proposal had a non-finite coordinate (emcee raises there; nothing after it is
-    run)."""
+    run). ``logpost``: the jitted log-posterior, called as logpost(q, data, wts, geoms, pk, fk,
+    prior, tol, out) (inlined into the kernels that call this, which so stay cacheable)."""
     nw, nd = x.shape
     idx0 = np.empty(nw, np.int64)
     idx1 = np.empty(nw, np.int64)
@@ -91,7 +111,7 @@ def redblue_run(x, lp, nburn, nsteps, inds, jr, zz, factors, logu, data, wts, ge
                     q[i, d] = c - (c - x[k, d]) * z
             if not all_finite(q):
                 return step
-            logpost_batch(q, data, wts, geoms, pk, fk, prior, tol, new)
+            logpost(q, data, wts, geoms, pk, fk, prior, tol, new)
             for i in range(n):
                 k = idx[i]
                 if factors[step, off + i] + new[i] - lp[k] > logu[step, off + i]:

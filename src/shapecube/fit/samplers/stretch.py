@@ -1,7 +1,8 @@
 """shapecube's own MCMC sampler in numba: the affine-invariant ensemble sampler (Goodman & Weare stretch move)
 run entirely in numba on ``likelihood.logpost_batch``: ``stretch_run`` (``FitConfig(sampler=
 "stretch")``) and its delayed-acceptance form ``stretch_da_run`` (``sampler="stretch-da"``);
-docs/decisions.md#mcmc."""
+docs/decisions.md#mcmc. ``stretch_run_multi``: the same moves (``_stretch_moves``) on a group's
+log-posterior of 6 K parameters (``gmix.multi``; docs/decisions.md#multi-object)."""
 
 from __future__ import annotations
 
@@ -12,9 +13,10 @@ from numba import njit
 
 from shapecube.fit.gmix.likelihood import logpost_batch
 from shapecube.fit.gmix.mixture import _JIT
+from shapecube.fit.gmix.multi import logpost_multi
 from shapecube.fit.gmix.prior import log_prior_nb
 
-__all__ = ["DA_INFLATE", "DA_NU", "DA_REFIT", "stretch_da_run", "stretch_run"]
+__all__ = ["DA_INFLATE", "DA_NU", "DA_REFIT", "stretch_da_run", "stretch_run", "stretch_run_multi"]
 
 #: delayed acceptance's surrogate (``stretch_da_run``): a Student-t density with DA_NU degrees
 #: of freedom and scale matrix DA_INFLATE times the ensemble's covariance (so its own covariance
@@ -35,6 +37,23 @@ def _propose(x, k, j, z, prop, m):
 @njit(**_JIT)
 def stretch_run(p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prior, tol, chain,
                 nacc):
+    """``_stretch_moves`` on one galaxy's log-posterior (``likelihood.logpost_batch``)."""
+    _stretch_moves(logpost_batch, p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prior,
+                   tol, chain, nacc)
+
+
+@njit(**_JIT)
+def stretch_run_multi(p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prior, tol,
+                      chain, nacc):
+    """``_stretch_moves`` on a group's log-posterior (``gmix.multi.logpost_multi``: p0 is
+    (nw, 6 K), prior the packed group prior)."""
+    _stretch_moves(logpost_multi, p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prior,
+                   tol, chain, nacc)
+
+
+@njit(**_JIT, inline="always")
+def _stretch_moves(logpost, p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prior, tol,
+                   chain, nacc):
     """Affine-invariant ensemble sampling with the stretch move of Goodman & Weare (2010,
     CAMCoS 5, 65), parallel red-blue version (their section 5; the move emcee uses by default),
     written from the paper, entirely in numba (no Python per step).
@@ -45,12 +64,15 @@ def stretch_run(p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prio
     accepted when log U < (ndim - 1) log z + log p(y) - log p(x_k).
     uz, uj, ua: (nburn + nsteps, nw) uniforms in [0, 1) for z, partner and acceptance (drawn by
     the caller from the galaxy's Generator). chain: (nsteps, nw, ndim) output; nacc: (nw,)
-    accepted moves during the nsteps sampling steps."""
+    accepted moves during the nsteps sampling steps. ``logpost``: the jitted log-posterior,
+    called as logpost(x, data, wts, geoms, pk, fk, prior, tol, out) on a batch x (n, ndim), any
+    ndim (the kernels that call this inline it, so they stay cacheable: a function argument of a
+    compiled, not inlined, kernel would not be)."""
     nw, nd = p0.shape
     half = nw // 2
     x = p0.copy()
     lp = np.empty(nw)
-    logpost_batch(x, data, wts, geoms, pk, fk, prior, tol, lp)
+    logpost(x, data, wts, geoms, pk, fk, prior, tol, lp)
     prop = np.empty((half, nd))
     lpp = np.empty(half)
     zs = np.empty(half)
@@ -66,7 +88,7 @@ def stretch_run(p0, nburn, nsteps, a, uz, uj, ua, data, wts, geoms, pk, fk, prio
                 z = ((a - 1.0) * u + 1.0) ** 2 / a
                 zs[m] = z
                 _propose(x, k, j, z, prop, m)
-            logpost_batch(prop, data, wts, geoms, pk, fk, prior, tol, lpp)
+            logpost(prop, data, wts, geoms, pk, fk, prior, tol, lpp)
             for m in range(half):
                 k = first + m
                 dl = (nd - 1.0) * math.log(zs[m]) + lpp[m] - lp[k]
