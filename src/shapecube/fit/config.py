@@ -18,7 +18,7 @@ from shapecube.fit.gmix.psfmix import PsfMixture
 from shapecube.fit.gmix.stamps import StampSet
 from shapecube.sim.survey import EUCLID, LSST
 
-__all__ = ["FIT_METHODS", "FLAG_BAD_INPUT", "FLAG_LM_AT_BOUND", "FLAG_LM_COV_BAD", "FLAG_LM_FAILED", "FLAG_LOW_ACCEPTANCE", "FLAG_MCMC_FAILED", "FLAG_NAMES", "FLAG_NONFINITE", "FLAG_PSF_FAILED", "FLAG_STUCK_WALKERS", "MCMC_LOGL_TOL", "SAMPLERS", "FitConfig", "decode_flags", "make_stampset", "mcmc_stream", "stamp_ok"]
+__all__ = ["FIT_METHODS", "FLAG_BAD_INPUT", "FLAG_CENTRE_WANDERED", "FLAG_GROUP_FAILED", "FLAG_GROUP_TOO_LARGE", "FLAG_LM_AT_BOUND", "FLAG_LM_COV_BAD", "FLAG_LM_FAILED", "FLAG_LOW_ACCEPTANCE", "FLAG_MCMC_FAILED", "FLAG_NAMES", "FLAG_NONFINITE", "FLAG_PSF_FAILED", "FLAG_STUCK_WALKERS", "MCMC_LOGL_TOL", "SAMPLERS", "FitConfig", "decode_flags", "make_stampset", "mcmc_stream", "stamp_ok"]
 
 #: the three pixel fits and the surveys each uses
 FIT_METHODS = {"lsst": ("lsst",), "euclid": ("euclid",), "jointpix": ("lsst", "euclid")}
@@ -33,6 +33,10 @@ FLAG_STUCK_WALKERS = 1 << 5  #: some walker accepted no move in the sampling pha
 FLAG_NONFINITE = 1 << 6  #: a non-finite result (e, e_err, T, F)
 FLAG_MCMC_FAILED = 1 << 7  #: the sampler raised; outputs NaN
 FLAG_PSF_FAILED = 1 << 8  #: the PSF model of a stamp could not be fitted (``psf_flags_S``): not fitted, NaN
+# the group (multi-object) fits' bits (``shapecube.fit.multi``, docs/decisions.md#multi-object)
+FLAG_GROUP_TOO_LARGE = 1 << 9  #: the group has more than multi.K_MAX objects: not fitted, NaN (never dropped)
+FLAG_CENTRE_WANDERED = 1 << 10  #: the object's fitted centre is > multi.WANDER_MAX from its start (swapped/merged?)
+FLAG_GROUP_FAILED = 1 << 11  #: the group's fit failed as a whole (bad input, LM or MCMC failure, a non-finite object)
 
 FLAG_NAMES = {
     FLAG_BAD_INPUT: "BAD_INPUT",
@@ -44,6 +48,9 @@ FLAG_NAMES = {
     FLAG_NONFINITE: "NONFINITE",
     FLAG_MCMC_FAILED: "MCMC_FAILED",
     FLAG_PSF_FAILED: "PSF_FAILED",
+    FLAG_GROUP_TOO_LARGE: "GROUP_TOO_LARGE",
+    FLAG_CENTRE_WANDERED: "CENTRE_WANDERED",
+    FLAG_GROUP_FAILED: "GROUP_FAILED",
 }
 
 #: penalty weight (per unit distance outside the hard prior) in the LM residuals

@@ -2,9 +2,11 @@
 
 Modules: ``models`` (mixture coefficients, numpy reference images), ``prior`` (the fit's prior,
 the one definition), ``psfmix`` (``PsfMixture``: a stamp's PSF as a Gaussian mixture),
-``stamps`` (``StampSet``: a fit's stamps packed for the kernels, and the Python entry points);
+``stamps`` (``StampSet``: a fit's stamps packed for the kernels, and the Python entry points;
+``GroupSet``: the same for K objects fitted at once);
 the numba kernels by job: ``mixture`` (a mixture on a pixel grid, shared), ``likelihood``
-(batched log-posteriors, truncation bound), ``render`` (model images, residuals).
+(batched log-posteriors, truncation bound), ``render`` (model images, residuals), ``multi``
+(the group fit's log-posterior, images and residuals: K objects' mixtures on the same stamps).
 The samplers that call these kernels are ``shapecube.fit.samplers``. ``_cache`` keeps numba's
 on-disk cache in step with these sources (numba alone would miss an edit of a callee in another
 module).
@@ -29,13 +31,14 @@ from .models import (
 from .prior import F_MAX, T_MAX, Prior
 from .psfmix import PsfMixture
 from .render import render_flat, residuals_flat
-from .stamps import StampSet, model_image
+from .stamps import GroupSet, StampSet, model_image
 
 __all__ = [
     "CHI2_CUT",
     "EXP_F",
     "EXP_P",
     "F_MAX",
+    "GroupSet",
     "MODELS",
     "Prior",
     "PsfMixture",

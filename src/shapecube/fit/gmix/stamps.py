@@ -1,5 +1,6 @@
 """Packing of one galaxy's stamps (any subset of surveys) for the numba kernels, and the
-Python-level model / log-posterior entry points built on them."""
+Python-level model / log-posterior entry points built on them (``StampSet``); a group of K
+galaxies fitted at once to the same stamps (``GroupSet``, kernels ``multi``)."""
 
 from __future__ import annotations
 
@@ -8,11 +9,12 @@ import numpy as np
 from .likelihood import logpost_batch
 from .mixture import G_H, G_J, G_JAC, G_JO, G_PSF, G_X0, G_Y0, NGEOM, PSF_DX, PSF_DY, PSF_IXX, PSF_IYY, PSF_W
 from .models import get_model, pixel_coords
+from .multi import NPAR, logpost_multi, pack_group_prior, render_multi, residuals_multi
 from .prior import Prior
 from .psfmix import PsfMixture
 from .render import render_flat, residuals_flat
 
-__all__ = ["StampSet", "model_image"]
+__all__ = ["GroupSet", "StampSet", "model_image"]
 
 
 class StampSet:
@@ -187,3 +189,98 @@ def model_image(params, shape, pixel_scale, psf_sigma=None, model="exp", pixel_r
                   None if psf_sigma is None else [psf_sigma], model, pixel_response,
                   psfs=None if psf is None else [psf], jacobians=[jacobian])
     return ss.model_images(params)[0]
+
+
+class GroupSet:
+    """The stamps of one group fit (docs/decisions.md#multi-object): a ``StampSet`` (the stamps,
+    their PSFs and Jacobians, the single-object ``Prior``) and the K objects' start positions
+    ``starts`` ((K, 2) arcsec, (x, y) in the sky frame of the stamps' centres), for the kernels of
+    ``multi`` (parameter vectors of 6 K numbers, object k in columns 6k ... 6k + 5).
+
+    The kernels' arguments are under ``StampSet``'s names (``data``, ``wts``, ``geoms``, ``pk``,
+    ``fk``, ``prior_arr``: here the packed group prior, ``multi.pack_group_prior``), so the
+    samplers take a ``GroupSet`` where they take a ``StampSet``. The prior (``log_prior``) is the
+    product over the objects of ``stamps.prior``, object k's centre prior about its start."""
+
+    def __init__(self, stamps: StampSet, starts):
+        starts = np.array(starts, dtype=np.float64)
+        if starts.ndim != 2 or starts.shape[1] != 2 or starts.shape[0] < 1:
+            raise ValueError(f"GroupSet: starts must have shape (K, 2) with K >= 1, got {starts.shape}")
+        if not np.all(np.isfinite(starts)):
+            raise ValueError("GroupSet: starts must be finite")
+        self.stamps = stamps
+        self.starts = starts
+        self.nobj = starts.shape[0]
+        self.ndim = NPAR * self.nobj
+        for name in ("data", "wts", "sqrtw", "geoms", "pk", "fk", "shapes", "offsets", "pixel_scales",
+                     "psf_T", "prior", "psfs"):
+            setattr(self, name, getattr(stamps, name))
+        self.prior_arr = pack_group_prior(stamps.prior, starts)
+        self._model = np.empty(stamps.npix)
+
+    @property
+    def npix(self) -> int:
+        return self.stamps.npix
+
+    def _batch(self, pars) -> np.ndarray:
+        pars = np.ascontiguousarray(np.atleast_2d(pars), dtype=np.float64)
+        if pars.ndim != 2 or pars.shape[1] != self.ndim:
+            raise ValueError(f"pars must have shape (n, {self.ndim}) or ({self.ndim},), got {pars.shape}")
+        return pars
+
+    def log_posterior(self, pars, tol: float = 0.0) -> np.ndarray:
+        """(nw,) log-posterior (up to a constant) of a (nw, 6 K) batch (``multi.logpost_multi``;
+        tol as ``StampSet.log_posterior``'s)."""
+        pars = self._batch(pars)
+        out = np.empty(pars.shape[0])
+        logpost_multi(pars, self.data, self.wts, self.geoms, self.pk, self.fk, self.prior_arr,
+                      float(tol), out)
+        return out
+
+    def log_prior(self, pars) -> np.ndarray:
+        """(nw,) log prior of a (nw, 6 K) batch: the sum over the objects of ``Prior.log_prior``
+        of each object's block, its centre taken about its start."""
+        pars = self._batch(pars)
+        out = np.zeros(pars.shape[0])
+        for k in range(self.nobj):
+            block = pars[:, NPAR * k: NPAR * (k + 1)].copy()
+            block[:, :2] -= self.starts[k]
+            out += self.prior.log_prior(block)
+        return out
+
+    def model_flat(self, par) -> np.ndarray:
+        """The model of all stamps (flat, as ``data``) for one group vector (6 K,), or for one
+        object's (6,) (its model alone); NaN for an invalid vector."""
+        out = np.empty(self.npix)
+        if not render_multi(np.ascontiguousarray(par, dtype=np.float64), self.geoms, self.pk, self.fk, out):
+            out[:] = np.nan
+        return out
+
+    def model_images(self, par) -> list:
+        flat = self.model_flat(par)
+        return [flat[self.offsets[s]:self.offsets[s + 1]].reshape(self.shapes[s])
+                for s in range(len(self.shapes))]
+
+    def residuals(self, par, out=None) -> np.ndarray:
+        """sqrt(w) (d - m) over all pixels for a group vector (NaN-filled where invalid)."""
+        if out is None:
+            out = np.empty(self.npix)
+        if not residuals_multi(np.ascontiguousarray(par, dtype=np.float64), self.data, self.sqrtw,
+                               self.geoms, self.pk, self.fk, self._model, out):
+            out[: self.npix] = np.nan
+        return out
+
+    def s2n(self, par) -> np.ndarray:
+        """(K,) each object's weighted S/N at the group vector ``par``: ``StampSet.s2n``'s
+        sum(d_k m_k w) / sqrt(sum(m_k^2 w)) with m_k the object's own model and d_k the data
+        less the models of the others (its neighbours' light removed)."""
+        par = np.asarray(par, dtype=np.float64).reshape(self.nobj, NPAR)
+        models = [self.model_flat(p) for p in par]
+        total = np.sum(models, axis=0)
+        out = np.full(self.nobj, np.nan)
+        for k, m in enumerate(models):
+            den = float(np.sum(m * m * self.wts))
+            if den > 0:
+                d = self.data - (total - m)
+                out[k] = float(np.sum(d * m * self.wts)) / np.sqrt(den)
+        return out
