@@ -17,6 +17,12 @@ def fit():
     for sampler in ("emcee", "stretch", "stretch-da"):
         sc.simulate(2, seed=1, chunk=2).shapecube.fit(config=sc.FitConfig(sampler=sampler, **cheap)).compute()
     fit_psf_mixture(np.outer(np.hanning(16), np.hanning(16)) + 1e-3, 0.1, 2)
+    from shapecube.fit.multi import fit_group
+
+    blobs = {n: np.outer(np.hanning(m), np.hanning(m)) + 1e-3 for n, m in (("lsst", 32), ("euclid", 64))}
+    for sampler in ("emcee", "stretch"):  # the group fits' kernels (stretch-da runs as stretch there)
+        fit_group(blobs, {n: np.ones_like(b) for n, b in blobs.items()}, None, None, [[0.0, 0.0], [0.5, 0.0]],
+                  sc.FitConfig(sampler=sampler, **cheap))
 
 
 def analysis():
