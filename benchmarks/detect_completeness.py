@@ -58,7 +58,8 @@ def chi2_detect(ims, kernels):
 
     nu = {}
     for name, S in SURVEYS.items():
-        fwhm_px = det.KERNEL_FWHM_PX if kernels[name] is None else kernels[name] / S.pixel_scale
+        fwhm = max(det.KERNEL_FWHM, det.KERNEL_MIN_FWHM_PX * S.pixel_scale) if kernels[name] is None else kernels[name]
+        fwhm_px = fwhm / S.pixel_scale
         nu[name] = _snr_image(*ims[name], det.gaussian_kernel(fwhm_px))
     up = np.repeat(np.repeat(nu["lsst"], 2, 0), 2, 1)
     chi = np.sqrt(up**2 + nu["euclid"] ** 2)
@@ -137,8 +138,8 @@ def pairs(kernels, rng, n, mag=23.0, hlr=0.2, dmag=0.0):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=100)
-    ap.add_argument("--lsst-kernel", type=float, default=None, help="matched-filter FWHM (arcsec; default 2 px)")
-    ap.add_argument("--euclid-kernel", type=float, default=None, help="matched-filter FWHM (arcsec; default 2 px)")
+    ap.add_argument("--lsst-kernel", type=float, default=None, help="matched-filter FWHM (arcsec; default detect's)")
+    ap.add_argument("--euclid-kernel", type=float, default=None, help="matched-filter FWHM (arcsec; default detect's)")
     ap.add_argument("--hlr", type=float, default=0.25)
     ap.add_argument("--nthresh", type=int, default=32, help="sep's deblend_nthresh")
     ap.add_argument("--only", default="timing,spurious,completeness,pairs")
@@ -146,7 +147,7 @@ def main():
     kernels = {"lsst": args.lsst_kernel, "euclid": args.euclid_kernel}
     NTHRESH[0] = args.nthresh
     rng = np.random.default_rng(2024)
-    print(f"matched-filter FWHM (arcsec, None: {det.KERNEL_FWHM_PX} px): {kernels}; threshold {det.THRESHOLD}, "
+    print(f"matched-filter FWHM (arcsec, None: {det.KERNEL_FWHM}\", >= {det.KERNEL_MIN_FWHM_PX} px): {kernels}; threshold {det.THRESHOLD}, "
           f"minarea {det.MINAREA}, deblend_nthresh {args.nthresh}")
     only = args.only.split(",")
     if "timing" in only:

@@ -31,7 +31,7 @@ import numpy as np
 from shapecube.errors import ConfigError
 from shapecube.sim.survey import FWHM_TO_SIGMA, LSST
 
-__all__ = ["K_MAX", "THRESHOLD", "MINAREA", "KERNEL_FWHM_PX", "LINKING_LENGTH", "MATCH_RADIUS",
+__all__ = ["K_MAX", "THRESHOLD", "MINAREA", "KERNEL_FWHM", "KERNEL_MIN_FWHM_PX", "LINKING_LENGTH", "MATCH_RADIUS",
            "MATCHED", "BLENDED", "UNDETECTED", "DET_MATCHED", "DET_BLEND", "DET_SPURIOUS",
            "TRUTH_OUTCOMES", "DETECTION_OUTCOMES", "GROUP_TOO_LARGE", "GROUP_CENTRE_UNDETECTED",
            "GROUP_EMPTY", "GROUP_TRUNCATED", "GROUP_CENTRE_BLENDED", "GROUP_FLAG_NAMES",
@@ -43,10 +43,14 @@ __all__ = ["K_MAX", "THRESHOLD", "MINAREA", "KERNEL_FWHM_PX", "LINKING_LENGTH", 
 THRESHOLD = 5.0
 #: minimum number of connected pixels above the threshold (SExtractor's DETECT_MINAREA default)
 MINAREA = 5
-#: the matched filter's FWHM (pixels) unless given: SExtractor's default kernel (``default.conv``,
-#: a 3 x 3 Gaussian of FWHM 2 pixels); measured to deblend closer pairs than a PSF-sized one at
-#: no loss of completeness brighter than AB 26.5 in LSST (docs/decisions.md#detection)
-KERNEL_FWHM_PX = 2.0
+#: the matched filter's FWHM unless given: KERNEL_FWHM arcsec, at least KERNEL_MIN_FWHM_PX pixels.
+#: 2 pixels is SExtractor's default kernel (``default.conv``, 3 x 3); 0.3" is the FWHM of the
+#: faint galaxy of the Euclid VIS depth definition (``shapecube.sim.survey``). LSST gets 0.4":
+#: it deblends pairs closer than a PSF-sized 0.7" kernel, complete to AB 26.5 all the same;
+#: Euclid gets 0.3": complete at the catalogue's limit, which 2 pixels is not
+#: (docs/decisions.md#detection)
+KERNEL_FWHM = 0.3
+KERNEL_MIN_FWHM_PX = 2.0
 #: the multi-object fitter's limit on a group's size; larger groups are flagged GROUP_TOO_LARGE
 K_MAX = 4
 #: the friends-of-friends linking length (arcsec): twice the LSST PSF FWHM (docs/decisions.md#detection)
@@ -210,13 +214,13 @@ def detect(image, weight, pixel_scale, *, threshold=THRESHOLD, minarea=MINAREA,
 
     image [ny, nx] (F0 / arcsec^2, sky subtracted), weight (inverse variance, same shape; 0 marks
     a masked pixel), pixel_scale (arcsec). The matched filter is a Gaussian of ``kernel_fwhm``
-    arcsec (default: KERNEL_FWHM_PX pixels), and a pixel is detected when the filtered S/N,
-    sum k d / sigma^2 / sqrt(sum k^2 / sigma^2), exceeds ``threshold`` (sep's "matched" filter
-    with err = weight^-1/2). minarea, deblend_nthresh, deblend_cont, clean: SExtractor's
-    DETECT_MINAREA, DEBLEND_NTHRESH, DEBLEND_MINCONT, CLEAN (its defaults 5, 32, 0.005, but
-    CLEAN off: it removed real neighbours at S/N ~ 35 beside brighter galaxies, and their
-    pixels from the segmentation). Fluxes: SExtractor's FLUX_AUTO, the sum in the ellipse of 2.5
-    Kron radii (at least 3.5 pixels), the other objects' segments masked.
+    arcsec (default: KERNEL_FWHM, at least KERNEL_MIN_FWHM_PX pixels); a pixel is detected when
+    the filtered S/N, sum k d / sigma^2 / sqrt(sum k^2 / sigma^2), exceeds ``threshold`` (sep's
+    "matched" filter with err = weight^-1/2). minarea, deblend_nthresh, deblend_cont, clean:
+    SExtractor's DETECT_MINAREA, DEBLEND_NTHRESH, DEBLEND_MINCONT, CLEAN (its defaults 5, 32,
+    0.005, but CLEAN off: it removed real neighbours at S/N ~ 35 beside brighter galaxies, and
+    their pixels from the segmentation). Fluxes: SExtractor's FLUX_AUTO, the sum in the ellipse
+    of 2.5 Kron radii (at least 3.5 pixels), the other objects' segments masked.
     """
     import sep
 
@@ -225,7 +229,8 @@ def detect(image, weight, pixel_scale, *, threshold=THRESHOLD, minarea=MINAREA,
     _positive(threshold, "threshold", "detect")
     if not (isinstance(minarea, (int, np.integer)) and minarea >= 1):
         raise ConfigError(f"detect: minarea must be an integer >= 1, got {minarea!r}")
-    fwhm_px = KERNEL_FWHM_PX if kernel_fwhm is None else _positive(kernel_fwhm, "kernel_fwhm", "detect") / h
+    fwhm_px = (max(KERNEL_FWHM / h, KERNEL_MIN_FWHM_PX) if kernel_fwhm is None
+               else _positive(kernel_fwhm, "kernel_fwhm", "detect") / h)
     kernel = gaussian_kernel(fwhm_px)
     mask = weight <= 0
     err = np.where(mask, 1.0, 1.0 / np.sqrt(np.where(mask, 1.0, weight)))
