@@ -120,13 +120,6 @@ class Detections:
         """(n, 2) positions (x, y), arcsec."""
         return np.column_stack([self.x, self.y])
 
-    def take(self, index) -> Detections:
-        """The objects ``index`` (no segmentation: its labels refer to the full list)."""
-        index = np.asarray(index, dtype=np.int64)
-        cols = {f: np.asarray(getattr(self, f))[index] for f in _FIELDS}
-        origin = tuple(self.origin[i] for i in index) if self.origin else ()
-        return Detections(**cols, segmentation=None, pixel_scale=self.pixel_scale, source=self.source, origin=origin)
-
 
 # --- input checks -----------------------------------------------------------------------------
 
