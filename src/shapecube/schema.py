@@ -64,6 +64,25 @@ def psf_fit_variables() -> dict:
             for s in ("lsst", "euclid") for k, (dims, dtype, units, long) in PSF_FIT_VARIABLES.items()}
 
 
+#: what a blended scene's fit records per galaxy (``shapecube.fit.blends``), with detection "sep"
+#: also ``detection_S`` for S in lsst, euclid, joint: {name: (dims, dtype, units, long_name)}
+BLEND_FIT_VARIABLES = {
+    "group_size": ((), np.int32, "1", "objects in the friends-of-friends group around the galaxy's stamp centre "
+                                      "(forced: true galaxies; sep: joint detections); 1 = alone"),
+    "group_flags": ((), np.int32, "1", "0 = good; else shapecube.fit.detect GROUP_* bits"),
+}
+
+
+def blend_fit_variables(detection: bool) -> dict:
+    """``BLEND_FIT_VARIABLES``, with ``detection``: plus each catalogue's outcome for the galaxy."""
+    out = dict(BLEND_FIT_VARIABLES)
+    if detection:
+        for d, what in (("lsst", "LSST-like"), ("euclid", "Euclid-like"), ("joint", "joint LSST + Euclid")):
+            out[f"detection_{d}"] = ((), np.int8, "1", f"the galaxy in the {what} detection catalogue: 0 matched, "
+                                                       f"1 unrecognised blend (merged with another galaxy), 2 undetected")
+    return out
+
+
 #: the attrs that hold a JSON-encoded setting (everything else in attrs is a plain value)
 JSON_ATTRS = ("simulation_config", "fit_config", "catalogue")
 

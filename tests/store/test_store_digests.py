@@ -35,7 +35,7 @@ NEW_SURVEY_FIELDS = {"psf_profile", "psf_beta", "psf_lam_nm", "psf_diam_m", "psf
                      "psf_jitter_fwhm", "psf_e1", "psf_e2", "psf_fwhm_scatter"}
 #: FitConfig fields added since (issue 21: the PSF model and the start), at their defaults (the
 #: exact Gaussian PSF, the true start) in this run: left out of the recorded fit_config likewise
-NEW_FIT_FIELDS = {"psf_ngauss", "psf_oversample", "psf_images", "start"}
+NEW_FIT_FIELDS = {"psf_ngauss", "psf_oversample", "psf_images", "start", "deblend", "detection"}
 #: SimConfig fields added since (issue 21: the registration), at their defaults (aligned frames, no
 #: error) in this run: left out of the recorded simulation_config likewise; an aligned run records
 #: no registration variables (``schema.WCS_VARIABLES``), so there are no new digests

@@ -37,6 +37,7 @@ FLAG_PSF_FAILED = 1 << 8  #: the PSF model of a stamp could not be fitted (``psf
 FLAG_GROUP_TOO_LARGE = 1 << 9  #: the group has more than multi.K_MAX objects: not fitted, NaN (never dropped)
 FLAG_CENTRE_WANDERED = 1 << 10  #: the object's fitted centre is > multi.WANDER_MAX from its start (swapped/merged?)
 FLAG_GROUP_FAILED = 1 << 11  #: the group's fit failed as a whole (bad input, LM or MCMC failure, a non-finite object)
+FLAG_UNDETECTED = 1 << 12  #: blended scenes, detection "sep": the galaxy is not detected at its stamp's centre: not fitted
 
 FLAG_NAMES = {
     FLAG_BAD_INPUT: "BAD_INPUT",
@@ -51,6 +52,7 @@ FLAG_NAMES = {
     FLAG_GROUP_TOO_LARGE: "GROUP_TOO_LARGE",
     FLAG_CENTRE_WANDERED: "CENTRE_WANDERED",
     FLAG_GROUP_FAILED: "GROUP_FAILED",
+    FLAG_UNDETECTED: "UNDETECTED",
 }
 
 #: penalty weight (per unit distance outside the hard prior) in the LM residuals
@@ -69,6 +71,11 @@ SAMPLERS = ("emcee", "stretch", "stretch-da")
 #: where the fits start their ellipticity (docs/decisions.md#start-point): the true lensed value
 #: (the paper's shortcut) or the adaptive moments of the stamps (what a pipeline can do)
 STARTS = ("truth", "moments")
+#: how a blended scene's galaxy is fitted (``shapecube.fit.blends``): "none", its stamp as one
+#: object (the paper's fit; neighbours ignored), or "multi", the group around it at once
+DEBLENDS = ("none", "multi")
+#: where a blended scene's objects come from: "forced" (the true positions) or "sep" (detection)
+DETECTIONS = ("forced", "sep")
 #: Gaussians of a fitted PSF mixture (``shapecube.fit.psf.fit_psf_mixture``); 0 = the true PSF as
 #: one Gaussian (exact for a Gaussian profile, the paper's reading; refused for other profiles)
 PSF_NGAUSS_MAX = 5
@@ -122,6 +129,9 @@ class FitConfig:
     are not offered yet); psf_images: also store each of those PSF images in the cube
     (``psf_image_S``, float32; ~150 KiB per galaxy for Euclid oversampled by 4).
     start: "truth" (the paper's) or "moments" (adaptive moments of the stamps, STARTS).
+    deblend, detection: blended scenes only (``shapecube.fit.blends``, DEBLENDS, DETECTIONS):
+    "none" (each stamp one object, neighbours ignored) or "multi" (the group around the galaxy
+    fitted at once); the objects from the "forced" true positions or "sep" detection.
     """
 
     nwalkers: int = 50
@@ -141,6 +151,8 @@ class FitConfig:
     psf_oversample: int = 1
     psf_images: bool = False
     start: str = "truth"
+    deblend: str = "none"
+    detection: str = "forced"
 
     def __post_init__(self):
         def _int(name, lo):
@@ -192,6 +204,10 @@ class FitConfig:
                               "it needs psf_ngauss >= 1")
         if self.start not in STARTS:
             raise ConfigError(f"FitConfig.start must be one of {STARTS}, got {self.start!r}")
+        if self.deblend not in DEBLENDS:
+            raise ConfigError(f"FitConfig.deblend must be one of {DEBLENDS}, got {self.deblend!r}")
+        if self.detection not in DETECTIONS:
+            raise ConfigError(f"FitConfig.detection must be one of {DETECTIONS}, got {self.detection!r}")
         _pos("stretch_a")
         if self.stretch_a <= 1:
             raise ConfigError(f"FitConfig.stretch_a must be > 1, got {self.stretch_a!r}")

@@ -1,0 +1,143 @@
+"""The fits of blended scenes' galaxies (docs/decisions.md#blend-fits): what each galaxy row of a
+``pairs`` or ``field`` cube (``shapecube.sim.scenes``) gets from the group fit around it.
+
+Every galaxy has its own pair of stamps (LSST, Euclid), cut from its scene's tile, the galaxy
+within half a pixel of their centres at the known offsets ``stamp_offset_S``; its neighbours'
+light is on them. Per galaxy row, in the sky frame with the galaxy's true position at the origin:
+
+1. The objects on the stamps: with ``FitConfig.detection = "forced"`` the scene's true galaxies
+   (their positions relative to this one, the minimum image on a field's periodic tile); with
+   ``"sep"`` sep's detections on each stamp and the joint catalogue (``shapecube.fit.detect``),
+   each matched to the truth: the row records its galaxy's outcome in the LSST, Euclid and joint
+   catalogues (matched, unrecognised blend, undetected).
+2. The group: the friends-of-friends group of those objects holding the one nearest the stamp
+   centre (``detect.stamp_group``), with its flags.
+3. ``FitConfig.deblend = "multi"``: the group fitted at once, K objects (``fit.multi.fit_group``:
+   LSST, Euclid, joint-pixel, and catcomb per object); the row gets the object at the stamp
+   centre. A galaxy that detection misses gets no fit (``FLAG_UNDETECTED``, NaN): it is still one
+   row, with what happened to it. ``deblend = "none"``: the paper's single-object fit of the
+   stamp, neighbours ignored (``fit.batch.fit_galaxies``), the baseline blending costs against.
+
+A group of K objects is fitted once per member row (each member's own stamps), so each row's
+fit is that of its own stamps; the cost is K times a once-per-group fit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shapecube.errors import ConfigError
+from shapecube.fit import detect
+from shapecube.fit.batch import galaxy_psfs
+from shapecube.fit.config import FLAG_UNDETECTED, FitConfig, wcs_jacobian
+from shapecube.fit.multi import fit_group, group_arrays
+from shapecube.schema import METHODS
+
+__all__ = ["DETECTION_IMAGES", "scene_members", "fit_scene_galaxies"]
+
+#: the catalogues each galaxy's detection outcome is recorded for (``detection_S`` variables)
+DETECTION_IMAGES = ("lsst", "euclid", "joint")
+
+
+def scene_members(scene: np.ndarray, position: np.ndarray, g: int, side: float | None) -> tuple:
+    """The galaxies of galaxy ``g``'s scene within a block: (their rows, their positions relative
+    to g's [m, 2] arcsec; g itself first, at 0). ``side``: the periodic tile's side (minimum
+    image) or None. Refuses a block that does not hold g's scene whole."""
+    rows = np.flatnonzero(scene == scene[g])
+    rows = np.concatenate([[g], rows[rows != g]])
+    rel = position[rows] - position[g]
+    if side is not None:
+        rel = rel - side * np.round(rel / side)
+    return rows, rel
+
+
+def _results(n: int, with_detection: bool) -> dict:
+    out = {"group_size": np.zeros(n, dtype=np.int32), "group_flags": np.zeros(n, dtype=np.int32)}
+    if with_detection:
+        for d in DETECTION_IMAGES:
+            out[f"detection_{d}"] = np.full(n, -1, dtype=np.int8)
+    return out
+
+
+def _blank(n: int) -> dict:
+    nm = len(METHODS)
+    res = {"e": np.full((n, nm, 2), np.nan), "e_lm": np.full((n, nm, 2), np.nan),
+           "fit_flags": np.zeros((n, nm), dtype=np.int32)}
+    for k in ("e_err", "s2n", "T", "T_err", "F", "F_err", "acceptance"):
+        res[k] = np.full((n, nm), np.nan)
+    return res
+
+
+def fit_scene_galaxies(images: dict, weights: dict, e_start: np.ndarray, galaxy_index: np.ndarray, seed: int,
+                       config: FitConfig, surveys: dict, offsets: dict, scene: np.ndarray, position: np.ndarray,
+                       side: float | None, psf_fwhm: dict | None = None, single: dict | None = None) -> dict:
+    """The rows of one block of a scene cube (module docstring): ``images``/``weights`` {survey:
+    (n, N, N)}, ``e_start`` (n, 2) the true lensed e, ``offsets`` {survey: (n, 2)} the truth's
+    ``stamp_offset_S``, ``scene`` (n,), ``position`` (n, 2) arcsec, ``side`` the periodic tile's
+    side or None, ``psf_fwhm`` {survey: (n,)}. ``single``: with ``deblend = "none"``, the result
+    of ``fit_galaxies`` on the block (the fits themselves), to which the group record is added.
+    Returns ``fit_galaxies``'s arrays plus ``group_size``, ``group_flags`` (``detect`` GROUP_*
+    bits) and, with detection "sep", ``detection_lsst/euclid/joint`` (``detect`` MATCHED,
+    BLENDED, UNDETECTED)."""
+    n = len(galaxy_index)
+    sep = config.detection == "sep"
+    out = _results(n, sep)
+    res = single if single is not None else _blank(n)
+    if config.psf_ngauss and single is None:
+        from shapecube.fit.batch import psf_outputs
+
+        res.update(psf_outputs(n, config.psf_ngauss))
+    for g in range(n):
+        rows, rel = scene_members(scene, position, g, side)
+        if sep:
+            stamps = {s: rel + offsets[s][g] for s in ("lsst", "euclid")}  # truths in each stamp's frame
+            found = detect.detect_scene(images["lsst"][g], weights["lsst"][g], images["euclid"][g],
+                                        weights["euclid"][g], lsst=surveys["lsst"], euclid=surveys["euclid"])
+            for d in DETECTION_IMAGES:
+                m = detect.match_to_truth(found[d], stamps["lsst" if d == "lsst" else "euclid"])
+                out[f"detection_{d}"][g] = m.truth_outcome[0]
+            group = detect.stamp_group(found["joint"], true_positions=stamps["euclid"])
+            starts = np.column_stack([group.x, group.y]) - offsets["euclid"][g]  # the joint grid is Euclid's
+            match = group.match
+            truth_of = {} if match is None else {int(j): int(match.detection_truth[j]) for j in group.index}
+            e0 = np.array([e_start[rows[truth_of[int(j)]]] if truth_of.get(int(j), -1) >= 0 else (0.0, 0.0)
+                           for j in group.index]).reshape(-1, 2)
+        else:
+            group = detect.stamp_group(detect.forced(rel))
+            starts = np.column_stack([group.x, group.y])
+            e0 = e_start[rows[group.index]].reshape(-1, 2)
+        out["group_size"][g] = len(group.index)
+        out["group_flags"][g] = group.flags
+        if single is not None:
+            continue
+        if group.flags & (detect.GROUP_CENTRE_UNDETECTED | detect.GROUP_EMPTY):
+            res["fit_flags"][g] |= FLAG_UNDETECTED
+            continue
+        models = galaxy_psfs(surveys, psf_fwhm, g, int(galaxy_index[g]), seed, config)
+        psfs = {s: m[0] for s, m in models.items()}
+        if config.psf_ngauss:
+            from shapecube.fit.psf import packed_mixture
+
+            for s, (mix, (flags, resid, t_err, e_err)) in models.items():
+                res[f"psf_model_{s}"][g] = packed_mixture(mix, config.psf_ngauss)
+                res[f"psf_flags_{s}"][g] = flags
+                res[f"psf_residual_{s}"][g] = resid
+                res[f"psf_T_err_{s}"][g] = t_err
+                res[f"psf_e_err_{s}"][g] = e_err
+        jac = {s: wcs_jacobian(surveys[s].pixel_scale, 0.0, offsets[s][g]) for s in ("lsst", "euclid")}
+        r = group_arrays(fit_group({s: images[s][g] for s in ("lsst", "euclid")},
+                                   {s: weights[s][g] for s in ("lsst", "euclid")}, surveys, psfs, starts, config,
+                                   seed, int(galaxy_index[g]), jac,
+                                   e_start=e0 if config.start == "truth" else None))
+        for k in res:
+            if k in r:
+                res[k][g] = r[k][0]
+    res.update(out)
+    return res
+
+
+def check_deblend(sim, config: FitConfig) -> None:
+    """Refuse, before any work, a group fit of a cube without scenes."""
+    if (config.deblend != "none" or config.detection != "forced") and sim.scene == "isolated":
+        raise ConfigError(f"fit.deblend = {config.deblend!r} / fit.detection = {config.detection!r} need a blended "
+                          f"cube (sim.scene = 'pairs' or 'field'); this cube's sim.scene is 'isolated'")
