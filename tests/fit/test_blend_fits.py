@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scene_reference import mag_flux, noiseless_scene, noisy_scene
 
 from shapecube.errors import ConfigError
 from shapecube.fit import detect
@@ -14,8 +15,6 @@ from shapecube.fit.blends import check_deblend, fit_scene_galaxies, scene_member
 from shapecube.fit.config import FLAG_LOW_ACCEPTANCE, FLAG_STUCK_WALKERS, FLAG_UNDETECTED, FitConfig
 from shapecube.schema import METHODS
 from shapecube.sim.survey import EUCLID, LSST
-
-from scene_reference import noiseless_scene, noisy_scene, mag_flux
 
 SURVEYS = {"lsst": LSST, "euclid": EUCLID}
 CFG = dict(nwalkers=12, nburn=10, nsteps=10, thin=1, sampler="stretch")
