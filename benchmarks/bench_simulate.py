@@ -16,9 +16,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 
+from shapecube.sim.drawing import draw_stamp, galaxy_profile
 from shapecube.sim.population import draw_population
 from shapecube.sim.seeds import galaxy_seed
-from shapecube.sim.stamps import SimConfig, draw_stamp, galaxy_profile
+from shapecube.sim.stamps import SimConfig
 
 
 def main():

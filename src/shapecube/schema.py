@@ -11,7 +11,8 @@ import json
 
 import numpy as np
 
-__all__ = ["METHODS", "COMPONENTS", "FIT_VARIABLES", "STAMP_VARIABLES", "TRUTH_VARIABLES", "WCS_VARIABLES", "JSON_ATTRS",
+__all__ = ["METHODS", "COMPONENTS", "FIT_VARIABLES", "STAMP_VARIABLES", "TRUTH_VARIABLES", "WCS_VARIABLES",
+           "SCENE_VARIABLES", "JSON_ATTRS",
            "SIGMA_SN", "SHEAR_SIGMA", "encode_setting", "decode_setting", "decoded_attrs", "run_seed", "require",
            "pixel_centres"]
 
@@ -29,6 +30,10 @@ TRUTH_VARIABLES = ("mag", "size", "sersic_n", "source_id", "e_true", "g_true", "
 #: the truth of each frame's registration, recorded only with one (``SimConfig.registered``;
 #: ``shapecube.sim.stamps.wcs_truth``): the galaxy's offset, the grid's rotation, the fitter's offset
 WCS_VARIABLES = tuple(f"wcs_{q}_{s}" for s in ("lsst", "euclid") for q in ("offset", "rotation", "assumed_offset"))
+#: the truth of a blended scene and what its drawing finds, recorded only with one (``SimConfig.scene``
+#: != "isolated"; ``shapecube.sim.scenes``)
+SCENE_VARIABLES = ("scene", "scene_role", "position", "neighbour_distance", "stamp_offset_lsst", "stamp_offset_euclid",
+                   *(f"{q}_{s}" for s in ("lsst", "euclid") for q in ("blendedness", "n_on_stamp", "n_off_stamp")))
 STAMP_VARIABLES = ("image_lsst", "weight_lsst", "image_euclid", "weight_euclid")
 
 #: name -> (dims after galaxy, dtype, units, long_name)

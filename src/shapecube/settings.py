@@ -81,6 +81,8 @@ UNITS = {
     "psf_nstruts": "struts", "psf_jitter_fwhm": "arcsec", "psf_e1": "reduced shear g", "psf_e2": "reduced shear g",
     "psf_fwhm_scatter": "sigma of ln FWHM",
     "registration_error": "arcsec rms per axis",
+    "pair_separation": "arcsec (lo,hi drawn uniformly, or one fixed value)",
+    "field_density": "galaxies per arcmin^2", "field_galaxies": "galaxies per field tile",
 }
 
 
@@ -96,6 +98,8 @@ def _set_text(value) -> str:
         return "none"
     if isinstance(value, bool):
         return "true" if value else "false"
+    if isinstance(value, tuple):
+        return ",".join(_set_text(v) for v in value)
     return repr(value) if isinstance(value, float) else str(value)
 
 
@@ -184,7 +188,36 @@ def _coerce(key: str, value, typ, from_text: bool):
         if isinstance(value, str):
             return value
         raise bad
+    if typing.get_origin(base) is tuple:
+        return _coerce_range(key, value, from_text)
     raise ConfigError(f"{key}: settings of type {base!r} cannot be given here")
+
+
+def _coerce_range(key: str, value, from_text: bool):
+    """A range setting (``sim.pair_separation``): one number, or two as ``lo,hi``, ``lo-hi`` or
+    ``[lo, hi]`` (text) or a TOML number or array; the dataclass checks the values."""
+    bad = ConfigError(f"{key}: expected a number or a range lo,hi (two numbers), got {value!r}")
+    if not from_text:
+        items = value if isinstance(value, list) else [value]
+        if not items or len(items) > 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                  for v in items):
+            raise bad
+        numbers = [float(v) for v in items]
+    else:
+        text = str(value).strip().strip("[]()").strip()
+        splits = [text.split(",")] if "," in text else [[text]] + [
+            [text[:i], text[i + 1:]] for i, c in enumerate(text) if c == "-" and 0 < i < len(text) - 1]
+        for parts in splits:
+            try:
+                numbers = [float(p) for p in parts]
+                break
+            except ValueError:
+                continue
+        else:
+            raise bad
+        if not 1 <= len(numbers) <= 2:
+            raise bad
+    return numbers[0] if len(numbers) == 1 else tuple(numbers)
 
 
 def parse_set(items) -> dict:
@@ -328,6 +361,8 @@ def _toml_value(v) -> str:
         return repr(v)  # shortest round-tripping form, always with '.' or an exponent
     if isinstance(v, str):
         return json.dumps(v)  # a JSON string is a valid TOML basic string
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     raise ConfigError(f"cannot write {v!r} as a TOML value")
 
 

@@ -69,8 +69,8 @@ import pytest
 from shapecube.fit.config import FIT_METHODS, FitConfig, make_stampset
 from shapecube.fit.lm import _lm_on_stampset, start_point
 from shapecube.fit.psf import fitter_psf
+from shapecube.sim.drawing import draw_stamp
 from shapecube.sim.population import lens
-from shapecube.sim.stamps import draw_stamp
 from shapecube.sim.survey import EUCLID, LSST
 
 SHEAR = 0.02

@@ -10,8 +10,8 @@ import numpy as np
 import shapecube as sc
 from shapecube.fit.batch import fit_one
 from shapecube.fit.config import FitConfig
+from shapecube.sim.drawing import draw_stamp, galaxy_profile
 from shapecube.sim.population import lens
-from shapecube.sim.stamps import draw_stamp, galaxy_profile
 
 SHEAR = 0.02
 N_SETS = 30

@@ -7,7 +7,7 @@ import pytest
 import shapecube as sc
 from shapecube import settings as config
 from shapecube.sim.depth import DEPTH_MAG, aperture_snr, depth_zeta, s2n_w_sample, with_depth
-from shapecube.sim.stamps import draw_stamp, galaxy_profile
+from shapecube.sim.drawing import draw_stamp, galaxy_profile
 from shapecube.sim.survey import sky_electrons_per_pixel
 
 

@@ -15,8 +15,9 @@ import pytest
 import shapecube as sc
 from shapecube import settings
 from shapecube.errors import ConfigError
+from shapecube.sim.drawing import draw_stamp, galaxy_profile
 from shapecube.sim.psf import galsim_psf, nominal_psf_fwhm, psf_fwhm_draws, psf_image
-from shapecube.sim.stamps import SimConfig, draw_stamp, galaxy_profile, simulate
+from shapecube.sim.stamps import SimConfig, simulate
 
 LSST, EUCLID = sc.LSST, sc.EUCLID
 

@@ -13,8 +13,9 @@ from scipy import stats
 from shapecube import settings
 from shapecube.errors import ConfigError
 from shapecube.schema import WCS_VARIABLES
+from shapecube.sim.drawing import draw_stamp, galaxy_profile
 from shapecube.sim.psf import galsim_psf
-from shapecube.sim.stamps import SimConfig, draw_stamp, galaxy_profile, simulate, wcs_truth
+from shapecube.sim.stamps import SimConfig, simulate, wcs_truth
 from shapecube.sim.survey import EUCLID, LSST
 
 RANDOM = SimConfig(registration="random")

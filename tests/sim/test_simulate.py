@@ -6,7 +6,8 @@ import pytest
 import xarray as xr
 
 import shapecube as sc
-from shapecube.sim.stamps import SimConfig, _stamp_block, draw_stamp, galaxy_profile, simulate
+from shapecube.sim.drawing import draw_stamp, galaxy_profile
+from shapecube.sim.stamps import SimConfig, _stamp_block, simulate
 
 
 @pytest.fixture(scope="module")

@@ -36,10 +36,11 @@ NEW_SURVEY_FIELDS = {"psf_profile", "psf_beta", "psf_lam_nm", "psf_diam_m", "psf
 #: FitConfig fields added since (issue 21: the PSF model and the start), at their defaults (the
 #: exact Gaussian PSF, the true start) in this run: left out of the recorded fit_config likewise
 NEW_FIT_FIELDS = {"psf_ngauss", "psf_oversample", "psf_images", "start"}
-#: SimConfig fields added since (issue 21: the registration), at their defaults (aligned frames, no
-#: error) in this run: left out of the recorded simulation_config likewise; an aligned run records
-#: no registration variables (``schema.WCS_VARIABLES``), so there are no new digests
-NEW_SIM_FIELDS = {"registration", "registration_error"}
+#: SimConfig fields added since (issue 21: the registration; issue 22: the scenes), at their defaults
+#: (aligned frames, no error, isolated galaxies) in this run: left out of the recorded
+#: simulation_config likewise; an aligned run of isolated galaxies records no registration or scene
+#: variables (``schema.WCS_VARIABLES``, ``schema.SCENE_VARIABLES``), so there are no new digests
+NEW_SIM_FIELDS = {"registration", "registration_error", "scene", "pair_separation", "field_density", "field_galaxies"}
 
 
 def store_digests(path) -> dict:

@@ -33,6 +33,9 @@ _PSF_TRUTH = ("psf_fwhm_lsst", "psf_fwhm_euclid")
 #: the registration the fits read where the cube has it (a cube of aligned frames has none:
 #: no Jacobians): each frame's rotation and the offset the fitter assumes
 _WCS_TRUTH = ("wcs_rotation_lsst", "wcs_assumed_offset_lsst", "wcs_rotation_euclid", "wcs_assumed_offset_euclid")
+#: a blended scene's stamps, cut from its tile, hold the galaxy within half a pixel of their centres,
+#: at these known offsets (``shapecube.sim.scenes``): the fits take them as aligned frames' offsets
+_SCENE_TRUTH = ("stamp_offset_lsst", "stamp_offset_euclid")
 
 
 def _variables(config) -> dict:
@@ -87,6 +90,8 @@ def fit_block(block: xr.Dataset, seed: int, config_json: str) -> xr.Dataset:
                 if all(v in block for v in _PSF_TRUTH) else None)
     wcs = ({s: (block[f"wcs_rotation_{s}"].values, block[f"wcs_assumed_offset_{s}"].values) for s in ("lsst", "euclid")}
            if all(v in block for v in _WCS_TRUTH) else None)
+    if wcs is None and all(v in block for v in _SCENE_TRUTH):
+        wcs = {s: (np.zeros(block.sizes["galaxy"]), block[f"stamp_offset_{s}"].values) for s in ("lsst", "euclid")}
     res = fit_galaxies(images, weights, block["e_lensed"].values, block["galaxy"].values, seed, config=config,
                        surveys={"lsst": sim.lsst, "euclid": sim.euclid}, psf_fwhm=psf_fwhm, wcs=wcs)
     out = xr.Dataset(coords=_out_coords(block, config, sim))
@@ -138,7 +143,7 @@ def fit_cube(ds: xr.Dataset, config=None) -> xr.Dataset:
     seed = run_seed(ds.attrs, "fit(): the cube")
     if ds.chunks is None or "galaxy" not in ds.chunks:
         ds = ds.chunk({"galaxy": min(256, ds.sizes["galaxy"])})
-    inputs = ds[list(STAMP_VARIABLES) + ["e_lensed"] + [v for v in _PSF_TRUTH + _WCS_TRUTH if v in ds]]
+    inputs = ds[list(STAMP_VARIABLES) + ["e_lensed"] + [v for v in _PSF_TRUTH + _WCS_TRUTH + _SCENE_TRUTH if v in ds]]
     inputs.attrs = {k: v for k, v in ds.attrs.items() if k == "simulation_config"}
     sim = SimConfig.from_dict(decode_setting(ds.attrs, "simulation_config", "fit(): the cube"))
     check_psf_models(sim, config)

@@ -95,7 +95,7 @@ def ideal_s2n_w(survey: Survey, mag: float = DEPTH_MAG, n_galaxies: int = S2N_W_
 def _s2n_w_per_zeta(survey: Survey, n_galaxies: int) -> np.ndarray:
     import galsim
 
-    from shapecube.sim.stamps import draw_stamp, galaxy_profile
+    from shapecube.sim.drawing import draw_stamp, galaxy_profile
 
     if not survey.sky_electrons > 0:
         raise ConfigError(f"{survey.name}.depth_definition = 's2n_w' needs a sky above zero")

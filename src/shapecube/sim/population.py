@@ -26,13 +26,23 @@ from shapecube.errors import CatalogueError, ConfigError
 from shapecube.schema import SHEAR_SIGMA
 from shapecube.sim.seeds import population_rng
 
-__all__ = ["Catalogue", "load_default_catalogue", "load_galsim_catalogue", "draw_population", "lens", "clip_sersic_n"]
+__all__ = ["Catalogue", "load_default_catalogue", "load_galsim_catalogue", "draw_population", "lens", "clip_sersic_n",
+           "COSMOS_ACS_AREA_DEG2", "EMBEDDED_OBJECTS", "EMBEDDED_DENSITY"]
 
 #: Per-component rms of the applied reduced shear (paper 2.1).
 #: Columns a GalSim COSMOS parametric catalogue must have for shapecube.
 REQUIRED_COLUMNS = ("IDENT", "mag_auto", "sersicfit", "use_bulgefit", "viable_sersic")
 _TABLE_COLUMNS = ("ident", "mag", "size", "sersic_n", "q", "beta")
 _COSMOS_PIXEL = 0.03  # arcsec per pixel of the COSMOS sersicfit radii
+#: area of the COSMOS HST/ACS F814W mosaic the catalogue was selected from, deg^2 (Koekemoer et
+#: al. 2007, ApJS 172, 196: 583 orbits "covering a field that is 1.64 degrees^2 in area"; the
+#: nominal COSMOS field is 2 deg^2, its ACS-imaged square 1.8 deg^2, Scoville et al. 2007, ApJS 172, 38)
+COSMOS_ACS_AREA_DEG2 = 1.64
+#: objects of the embedded sample (``load_default_catalogue``; F814W 16.65-25.20)
+EMBEDDED_OBJECTS = 58_074
+#: the embedded sample's own sky density, galaxies per arcmin^2: its objects over the ACS area,
+#: 58,074 / (1.64 x 3600) = 9.836 (the default ``sim.field_density``, docs/decisions.md#scenes)
+EMBEDDED_DENSITY = EMBEDDED_OBJECTS / (COSMOS_ACS_AREA_DEG2 * 3600.0)
 
 
 @dataclass(frozen=True)

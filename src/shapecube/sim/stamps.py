@@ -1,17 +1,11 @@
-"""GalSim stamps of every galaxy in both surveys (paper 2.1; docs/decisions.md#stamps).
+"""GalSim stamps of every galaxy in both surveys (paper 2.1; docs/decisions.md#stamps): the
+settings (``SimConfig``) and the lazy cube (``simulate``).
 
-Each galaxy is a GalSim Sersic profile with the catalogue's index and half-light radius, given
-the lensed ellipticity, convolved with the survey's PSF (the paper's circular Gaussian by
-default; the profiles of ``shapecube.sim.psf`` otherwise, with the galaxy's own FWHM where the
-seeing varies) and drawn with the pixel response into a stamp centred on the galaxy. Noise is
-Poisson on the electrons of galaxy + sky; the sky is subtracted; stamps are rescaled to surface
-brightness in the common flux unit F0 (flux of an AB 24 source) per arcsec^2 (``Survey.electrons_per_flux_unit``), and carry
-inverse-variance weights in the same unit.
-
-Drawing method per survey (``Survey.draw_method``): LSST-like stamps by FFT (the 0.7" PSF keeps
-the FFT small: 1-4 ms); Euclid-like stamps by photon shooting, whose cost is bounded for every
-Sersic index (an FFT with the 0.06" PSF explodes for n = 6: seconds and GBs), and which produces
-the source's Poisson noise exactly; the sky's Poisson noise is added to it.
+Each galaxy is drawn by ``shapecube.sim.drawing`` (its Sersic profile, the survey's PSF, the
+drawing method and the noise) into a stamp centred on it, or, in a blended scene, cut from its
+scene's tile (``shapecube.sim.scenes``); the sky is subtracted; stamps are rescaled to surface
+brightness in the common flux unit F0 (flux of an AB 24 source) per arcsec^2
+(``Survey.electrons_per_flux_unit``), and carry inverse-variance weights in the same unit.
 
 Randomness: galaxy i's noise in survey S comes from ``galaxy_seed(seed, i, "noise:S")`` only, and
 its PSF FWHM (where it varies) from the stream ``"psf:S"`` only, so any chunk recomputes
@@ -44,20 +38,17 @@ import xarray as xr
 
 from shapecube.errors import ConfigError
 from shapecube.schema import SHEAR_SIGMA, encode_setting, pixel_centres
+from shapecube.sim import scenes
+from shapecube.sim.drawing import SIZE_CONVENTIONS, draw_stamp, galaxy_profile
+from shapecube.sim.population import EMBEDDED_DENSITY
 from shapecube.sim.psf import galsim_psf, psf_fwhm_draws
 from shapecube.sim.seeds import galaxy_rng, galaxy_seed
-from shapecube.sim.survey import EUCLID, LSST, Survey
+from shapecube.sim.survey import EUCLID, LSST, SURVEY_NAMES, Survey
 
-__all__ = ["SIZE_CONVENTIONS", "REGISTRATIONS", "SimConfig", "simulate", "galaxy_profile", "draw_stamp",
-           "wcs_truth"]
+__all__ = ["REGISTRATIONS", "SimConfig", "simulate", "wcs_truth"]
 
-SURVEY_NAMES = ("lsst", "euclid")
-#: How the catalogue's major-axis half-light radius is given to GalSim (see galaxy_profile).
-SIZE_CONVENTIONS = ("circularised", "major_axis")
 #: How each survey's frame is registered on the sky (module docstring, ``wcs_truth``)
 REGISTRATIONS = ("aligned", "random")
-
-
 @dataclass(frozen=True)
 class SimConfig:
     """Simulation settings.
@@ -73,6 +64,12 @@ class SimConfig:
     centre; the paper's) or "random" (per galaxy and survey a sub-pixel offset and a rotation of
     the pixel grid, :func:`wcs_truth`); registration_error: rms per axis (arcsec, >= 0) of the
     error of the offset the fitter assumes (docs/decisions.md#registration).
+    scene: one of ``scenes.SCENES`` (docs/decisions.md#scenes): "isolated" (the default, one galaxy
+    per stamp), "pairs" (each galaxy 2k with a neighbour, galaxy 2k + 1, at a separation drawn
+    uniformly in ``pair_separation`` = (lo, hi) arcsec, a number being a fixed separation, at a
+    uniform angle) or "field" (``field_galaxies`` galaxies uniform on a periodic square tile of
+    area field_galaxies / field_density; field_density in galaxies per arcmin^2, default the
+    embedded catalogue's own, ``population.EMBEDDED_DENSITY``). Scenes need aligned frames.
     """
 
     lsst: Survey = LSST
@@ -84,6 +81,10 @@ class SimConfig:
     size_convention: str = "circularised"
     registration: str = "aligned"
     registration_error: float = 0.0
+    scene: str = "isolated"
+    pair_separation: tuple[float, float] = (0.2, 3.0)
+    field_density: float = EMBEDDED_DENSITY
+    field_galaxies: int = 8
     surveys: tuple = field(default=SURVEY_NAMES, repr=False)
 
     def __post_init__(self):
@@ -101,6 +102,13 @@ class SimConfig:
                 or not (math.isfinite(err) and err >= 0)):
             raise ConfigError(f"SimConfig: registration_error must be a finite number >= 0 (arcsec), got {err!r}")
         object.__setattr__(self, "registration_error", float(err))
+        self._check_scene()
+
+    def _check_scene(self):
+        """The scene fields (``shapecube.sim.scenes.scene_fields``; each refusal names its field)."""
+        for key, value in scenes.scene_fields(self).items():
+            object.__setattr__(self, key, value)
+        scenes.scene_tile(self)  # a layout that cannot be cut into stamps is refused before any work
 
     @property
     def registered(self) -> bool:
@@ -122,75 +130,6 @@ class SimConfig:
         d["lsst"] = Survey.from_dict(d["lsst"])
         d["euclid"] = Survey.from_dict(d["euclid"])
         return cls(**d)
-
-
-def galaxy_profile(size: float, sersic_n: float, e_true_abs: float, e_lensed, flux: float,
-                   size_convention: str = "circularised") -> galsim.GSObject:
-    """The lensed Sersic galaxy, with total ``flux``.
-
-    ``size`` is the catalogue's half-light radius along the major axis. size_convention
-    "circularised" (the default, GalSim's COSMOS convention): Sersic(n, half_light_radius =
-    size * sqrt(q)), whose sheared image has ``size`` as its major-axis radius; "major_axis":
-    ``size`` given to GalSim as the (circular) half_light_radius unchanged, so that the sheared
-    galaxy is 1/sqrt(q) larger along its major axis (a reading of the paper, docs/decisions.md).
-    The circular profile is sheared to the intrinsic shape and the lensing shear then acts on
-    it; the composition of the two shears is a shear to e_lensed plus a rotation, invisible on
-    the circular profile, so the lensed galaxy is the circular profile sheared directly to
-    e_lensed.
-    """
-    if size_convention not in SIZE_CONVENTIONS:
-        raise ConfigError(f"size_convention must be one of {SIZE_CONVENTIONS}, got {size_convention!r}")
-    q = (1.0 - e_true_abs) / (1.0 + e_true_abs)
-    hlr = float(size) * (math.sqrt(q) if size_convention == "circularised" else 1.0)
-    gal = galsim.Sersic(n=float(sersic_n), half_light_radius=hlr, flux=float(flux))
-    return gal.shear(g1=float(e_lensed[0]), g2=float(e_lensed[1]))
-
-
-def draw_stamp(
-    survey: Survey,
-    galaxy: galsim.GSObject,
-    seed: int | None,
-    method: str | None = None,
-    need_noiseless: bool = False,
-    psf: galsim.GSObject | None = None,
-    offset=None,
-):
-    """Draw one stamp in electrons.
-
-    galaxy: profile with flux in electrons; seed: noise seed (None -> noiseless FFT drawing);
-    method: override ``survey.draw_method``; psf: the PSF (default: the survey's nominal
-    ``galsim_psf(survey)``); offset: None (the profile at the stamp's true centre) or (dx, dy),
-    the profile's centre in pixels from it (GalSim's ``drawImage(offset=...)``; x along the
-    columns, y along the rows). Returns (noisy electrons with the sky subtracted, noiseless
-    electrons or None), both float64 arrays [y, x].
-    """
-    n = survey.stamp_size
-    obj = galsim.Convolve(galaxy, galsim_psf(survey) if psf is None else psf)
-    method = method or survey.draw_method
-    # the aligned stamps' call stays the one they were recorded with (no offset argument at all)
-    where = {} if offset is None else {"offset": galsim.PositionD(float(offset[0]), float(offset[1]))}
-    if seed is None:
-        im = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto", **where)
-        return im.array.astype(np.float64), im.array.astype(np.float64)
-    rng = galsim.BaseDeviate(int(seed))
-    sky = survey.sky_electrons
-    noiseless = None
-    if method == "phot":
-        im = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="phot", rng=rng, **where)
-        sky_im = galsim.ImageD(n, n, scale=survey.pixel_scale)
-        sky_im.addNoise(galsim.PoissonNoise(rng, sky_level=sky))  # Poisson(sky) - sky
-        noisy = im.array.astype(np.float64) + sky_im.array
-        if need_noiseless:
-            noiseless = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto",
-                                      **where).array.astype(np.float64)
-    elif method == "fft":
-        im = obj.drawImage(nx=n, ny=n, scale=survey.pixel_scale, method="auto", **where)
-        noiseless = im.array.astype(np.float64).copy()
-        im.addNoise(galsim.PoissonNoise(rng, sky_level=sky))  # Poisson(image + sky) - sky
-        noisy = im.array.astype(np.float64)
-    else:
-        raise ConfigError(f"draw method must be 'fft' or 'phot', got {method!r}")
-    return noisy, noiseless
 
 
 def _simulate_arrays(truth: dict, index: np.ndarray, seed: int, config: SimConfig) -> dict:
@@ -314,12 +253,13 @@ def stamp_attrs(name: str, survey: Survey) -> dict:
     }
 
 
-def truth_dataset(pop: dict, n_galaxies: int) -> xr.Dataset:
-    """The truth variables as an in-memory Dataset over (galaxy, component)."""
+def truth_dataset(pop: dict, n_galaxies: int, extra_attrs: dict | None = None) -> xr.Dataset:
+    """The truth variables as an in-memory Dataset over (galaxy, component); ``extra_attrs``:
+    {name: (units, long_name)} of further truth variables (a scene's)."""
     coords = {"galaxy": np.arange(n_galaxies, dtype=np.int64), "component": np.array([1, 2], dtype=np.int64)}
     data_vars = {}
-    for key, (units, long_name) in {**_TRUTH_ATTRS, **_WCS_ATTRS}.items():
-        if key not in pop:  # the registration, only where there is one
+    for key, (units, long_name) in {**_TRUTH_ATTRS, **_WCS_ATTRS, **(extra_attrs or {})}.items():
+        if key not in pop:  # the registration or the scene, only where there is one
             continue
         arr = pop[key]
         dims = ("galaxy", "component") if arr.ndim == 2 else ("galaxy",)
@@ -336,13 +276,26 @@ _STAMP_INPUTS = ("mag", "size", "sersic_n", "e_true", "e_lensed")
 
 def _stamp_inputs(config: SimConfig) -> list:
     wcs = [f"wcs_{q}_{name}" for name in SURVEY_NAMES for q in ("offset", "rotation")] if config.registered else []
-    return list(_STAMP_INPUTS) + wcs
+    scene = ["position"] + [f"psf_fwhm_{name}" for name in SURVEY_NAMES] if config.scene != "isolated" else []
+    return list(_STAMP_INPUTS) + wcs + scene
+
+
+def _blend_attrs(config: SimConfig) -> dict:
+    """{name: (dtype, attrs)} of the variables a scene's drawing adds beside the stamps (none for
+    isolated galaxies)."""
+    if config.scene == "isolated":
+        return {}
+    return {k: (scenes.SCENE_BLEND_DTYPES[k], {"units": u, "long_name": ln})
+            for k, (u, ln) in scenes.SCENE_BLEND_ATTRS.items()}
 
 
 def _stamp_block(block: xr.Dataset, seed: int, config_json: str) -> xr.Dataset:
     config = SimConfig.from_dict(json.loads(config_json))
     truth = {k: block[k].values for k in _stamp_inputs(config)}
-    arrays = _simulate_arrays(truth, block["galaxy"].values, seed, config)
+    if config.scene == "isolated":
+        arrays = _simulate_arrays(truth, block["galaxy"].values, seed, config)
+    else:
+        arrays = scenes.scene_arrays(truth, block["galaxy"].values, seed, config)
     out = xr.Dataset(coords={"galaxy": block["galaxy"]})
     for name in SURVEY_NAMES:
         survey = config.survey(name)
@@ -350,6 +303,8 @@ def _stamp_block(block: xr.Dataset, seed: int, config_json: str) -> xr.Dataset:
         attrs = stamp_attrs(name, survey)
         for var in (f"image_{name}", f"weight_{name}"):
             out[var] = xr.Variable(dims, arrays[var], attrs[var])
+    for var, (_, attrs) in _blend_attrs(config).items():
+        out[var] = xr.Variable(("galaxy",), arrays[var], attrs)
     return out
 
 
@@ -357,6 +312,7 @@ def _stamp_template(truth: xr.Dataset, config: SimConfig) -> xr.Dataset:
     import dask.array as da
 
     chunks = truth.chunks["galaxy"]
+    n_galaxies = truth.sizes["galaxy"]
     out = xr.Dataset(coords={"galaxy": truth["galaxy"]})
     for name in SURVEY_NAMES:
         survey = config.survey(name)
@@ -364,7 +320,9 @@ def _stamp_template(truth: xr.Dataset, config: SimConfig) -> xr.Dataset:
         dims = ("galaxy", f"{name}_y", f"{name}_x")
         attrs = stamp_attrs(name, survey)
         for var in (f"image_{name}", f"weight_{name}"):
-            out[var] = xr.Variable(dims, da.empty((truth.sizes["galaxy"], n, n), chunks=(chunks, n, n), dtype=np.float32), attrs[var])
+            out[var] = xr.Variable(dims, da.empty((n_galaxies, n, n), chunks=(chunks, n, n), dtype=np.float32), attrs[var])
+    for var, (dtype, attrs) in _blend_attrs(config).items():
+        out[var] = xr.Variable(("galaxy",), da.empty(n_galaxies, chunks=(chunks,), dtype=dtype), attrs)
     return out
 
 
@@ -404,7 +362,9 @@ def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: Si
 
     n_galaxies: number of galaxies; seed: master seed; chunk: galaxies per dask chunk;
     config: SimConfig (default: Table 1 surveys, the embedded COSMOS sample).
-    The truth is drawn eagerly (cheap); the stamps are ``xr.map_blocks`` with a template.
+    The truth is drawn eagerly (cheap); the stamps are ``xr.map_blocks`` with a template. With a
+    scene (``config.scene``, ``shapecube.sim.scenes``) n_galaxies and chunk must be multiples of
+    the galaxies per scene, and a chunk draws its scenes whole.
     """
     from shapecube._version import __version__
     from shapecube.sim.population import draw_population, load_default_catalogue, load_galsim_catalogue
@@ -415,6 +375,9 @@ def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: Si
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
     check_memory(n_galaxies)
+    in_scenes = config.scene != "isolated"
+    if in_scenes:
+        scenes.check_scene_chunks(n_galaxies, chunk, config)
     catalogue = load_galsim_catalogue(config.catalogue) if config.catalogue else load_default_catalogue()
     pop = draw_population(
         n_galaxies, seed, catalogue, random_rotation=config.random_rotation, shear_sigma=config.shear_sigma
@@ -422,7 +385,9 @@ def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: Si
     pop = {**pop, **psf_truth(config, int(seed), n_galaxies)}
     if config.registered:
         pop = {**pop, **wcs_truth(config, int(seed), n_galaxies)}
-    truth = truth_dataset(pop, n_galaxies).chunk({"galaxy": int(chunk)})
+    if in_scenes:
+        pop = scenes.scene_truth(config, int(seed), pop)
+    truth = truth_dataset(pop, n_galaxies, scenes.SCENE_TRUTH_ATTRS if in_scenes else None).chunk({"galaxy": int(chunk)})
     config_json = encode_setting(config.to_dict())
     stamps = xr.map_blocks(
         _stamp_block, truth[_stamp_inputs(config)],
@@ -444,6 +409,8 @@ def simulate(n_galaxies: int = 4096, seed: int = 1, chunk: int = 256, config: Si
         "simulation_config": config_json,
         "references": "Schuhmann, Heymans & Zuntz 2019, MNRAS; GalSim (Rowe et al. 2015)",
     }
+    if in_scenes:
+        cube.attrs["scene_tile_side"] = scenes.scene_tile(config).side  # arcsec, docs/cube.md
     return cube
 
 

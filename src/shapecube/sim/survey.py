@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 from shapecube.errors import ConfigError
 
-__all__ = ["Survey", "LSST", "EUCLID", "DEPTH_DEFINITIONS", "PSF_PROFILES", "FWHM_TO_SIGMA", "sky_electrons_per_pixel"]
+__all__ = ["Survey", "LSST", "EUCLID", "SURVEY_NAMES", "DEPTH_DEFINITIONS", "PSF_PROFILES", "FWHM_TO_SIGMA", "sky_electrons_per_pixel"]
 
 #: sigma = FWHM * FWHM_TO_SIGMA for a Gaussian.
 FWHM_TO_SIGMA = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
@@ -304,3 +304,5 @@ EUCLID = Survey(
 )
 
 SURVEYS = {"lsst": LSST, "euclid": EUCLID}
+#: the surveys of a run, in the order of their variables and loops
+SURVEY_NAMES = tuple(SURVEYS)
