@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from shapecube.errors import ConfigError
+from shapecube.errors import ConfigError, CubeError
 from shapecube.fit import detect
 from shapecube.fit.batch import galaxy_psfs
 from shapecube.fit.config import FLAG_UNDETECTED, FitConfig, wcs_jacobian
@@ -39,11 +39,16 @@ __all__ = ["DETECTION_IMAGES", "scene_members", "fit_scene_galaxies"]
 DETECTION_IMAGES = ("lsst", "euclid", "joint")
 
 
-def scene_members(scene: np.ndarray, position: np.ndarray, g: int, side: float | None) -> tuple:
+def scene_members(scene: np.ndarray, position: np.ndarray, g: int, side: float | None,
+                  per_scene: int | None = None) -> tuple:
     """The galaxies of galaxy ``g``'s scene within a block: (their rows, their positions relative
     to g's [m, 2] arcsec; g itself first, at 0). ``side``: the periodic tile's side (minimum
-    image) or None. Refuses a block that does not hold g's scene whole."""
+    image) or None. ``per_scene``: the galaxies a scene holds; a block that does not hold g's
+    scene whole is refused (CubeError: chunks must never split a scene)."""
     rows = np.flatnonzero(scene == scene[g])
+    if per_scene is not None and rows.size != per_scene:
+        raise CubeError(f"galaxy row {g}'s scene {int(scene[g])} has {rows.size} of its {per_scene} galaxies in this "
+                        f"block: the cube's chunks split a scene (its chunk must be a multiple of {per_scene})")
     rows = np.concatenate([[g], rows[rows != g]])
     rel = position[rows] - position[g]
     if side is not None:
@@ -70,7 +75,8 @@ def _blank(n: int) -> dict:
 
 def fit_scene_galaxies(images: dict, weights: dict, e_start: np.ndarray, galaxy_index: np.ndarray, seed: int,
                        config: FitConfig, surveys: dict, offsets: dict, scene: np.ndarray, position: np.ndarray,
-                       side: float | None, psf_fwhm: dict | None = None, single: dict | None = None) -> dict:
+                       side: float | None, psf_fwhm: dict | None = None, single: dict | None = None,
+                       per_scene: int | None = None) -> dict:
     """The rows of one block of a scene cube (module docstring): ``images``/``weights`` {survey:
     (n, N, N)}, ``e_start`` (n, 2) the true lensed e, ``offsets`` {survey: (n, 2)} the truth's
     ``stamp_offset_S``, ``scene`` (n,), ``position`` (n, 2) arcsec, ``side`` the periodic tile's
@@ -87,8 +93,12 @@ def fit_scene_galaxies(images: dict, weights: dict, e_start: np.ndarray, galaxy_
         from shapecube.fit.batch import psf_outputs
 
         res.update(psf_outputs(n, config.psf_ngauss))
+        if config.psf_images:
+            for s in ("lsst", "euclid"):
+                side_px = surveys[s].stamp_size * config.psf_oversample
+                res[f"psf_image_{s}"] = np.full((n, side_px, side_px), np.nan, dtype=np.float32)
     for g in range(n):
-        rows, rel = scene_members(scene, position, g, side)
+        rows, rel = scene_members(scene, position, g, side, per_scene)
         if sep:
             stamps = {s: rel + offsets[s][g] for s in ("lsst", "euclid")}  # truths in each stamp's frame
             found = detect.detect_scene(images["lsst"][g], weights["lsst"][g], images["euclid"][g],
@@ -96,21 +106,32 @@ def fit_scene_galaxies(images: dict, weights: dict, e_start: np.ndarray, galaxy_
             for d in DETECTION_IMAGES:
                 m = detect.match_to_truth(found[d], stamps["lsst" if d == "lsst" else "euclid"])
                 out[f"detection_{d}"][g] = m.truth_outcome[0]
-            group = detect.stamp_group(found["joint"], true_positions=stamps["euclid"])
-            starts = np.column_stack([group.x, group.y]) - offsets["euclid"][g]  # the joint grid is Euclid's
-            match = group.match
-            truth_of = {} if match is None else {int(j): int(match.detection_truth[j]) for j in group.index}
-            e0 = np.array([e_start[rows[truth_of[int(j)]]] if truth_of.get(int(j), -1) >= 0 else (0.0, 0.0)
-                           for j in group.index]).reshape(-1, 2)
+            joint = found["joint"]
+            group = detect.stamp_group(joint, true_positions=stamps["euclid"])
+            own = int(group.match.truth_detection[0]) if len(joint) else -1  # the detection holding this galaxy
+            if own < 0:  # undetected: no group of its own
+                members = np.zeros(0, dtype=np.int64)
+            else:  # its friends-of-friends group, its own detection first (a merged one included)
+                labels = detect.fof_groups(joint.positions)
+                others = np.flatnonzero((labels == labels[own]) & (np.arange(len(joint)) != own))
+                members = np.concatenate([[own], others[np.argsort(np.hypot(joint.x[others] - joint.x[own],
+                                                                            joint.y[others] - joint.y[own]))]])
+            starts = np.column_stack([joint.x[members], joint.y[members]]) - offsets["euclid"][g]  # Euclid's grid
+            truth_of = group.match.detection_truth
+            e0 = np.array([e_start[rows[truth_of[j]]] if truth_of[j] >= 0 else (0.0, 0.0)
+                           for j in members]).reshape(-1, 2)
+            undetected = own < 0
         else:
             group = detect.stamp_group(detect.forced(rel))
+            members = group.index
             starts = np.column_stack([group.x, group.y])
-            e0 = e_start[rows[group.index]].reshape(-1, 2)
-        out["group_size"][g] = len(group.index)
+            e0 = e_start[rows[members]].reshape(-1, 2)
+            undetected = False
+        out["group_size"][g] = len(members)
         out["group_flags"][g] = group.flags
         if single is not None:
             continue
-        if group.flags & (detect.GROUP_CENTRE_UNDETECTED | detect.GROUP_EMPTY):
+        if undetected:
             res["fit_flags"][g] |= FLAG_UNDETECTED
             continue
         models = galaxy_psfs(surveys, psf_fwhm, g, int(galaxy_index[g]), seed, config)
@@ -124,6 +145,11 @@ def fit_scene_galaxies(images: dict, weights: dict, e_start: np.ndarray, galaxy_
                 res[f"psf_residual_{s}"][g] = resid
                 res[f"psf_T_err_{s}"][g] = t_err
                 res[f"psf_e_err_{s}"][g] = e_err
+                if config.psf_images:
+                    from shapecube.fit.batch import _psf_image
+
+                    res[f"psf_image_{s}"][g] = _psf_image(surveys[s], None if psf_fwhm is None else
+                                                          float(psf_fwhm[s][g]), config.psf_oversample)
         jac = {s: wcs_jacobian(surveys[s].pixel_scale, 0.0, offsets[s][g]) for s in ("lsst", "euclid")}
         r = group_arrays(fit_group({s: images[s][g] for s in ("lsst", "euclid")},
                                    {s: weights[s][g] for s in ("lsst", "euclid")}, surveys, psfs, starts, config,

@@ -16,6 +16,7 @@ from shapecube.schema import (
     decode_setting,
     encode_setting,
     pixel_centres,
+    blend_fit_variables,
     psf_fit_variables,
     run_seed,
 )
@@ -36,12 +37,17 @@ _WCS_TRUTH = ("wcs_rotation_lsst", "wcs_assumed_offset_lsst", "wcs_rotation_eucl
 #: a blended scene's stamps, cut from its tile, hold the galaxy within half a pixel of their centres,
 #: at these known offsets (``shapecube.sim.scenes``): the fits take them as aligned frames' offsets
 _SCENE_TRUTH = ("stamp_offset_lsst", "stamp_offset_euclid")
+#: what the group around each galaxy of a blended scene is found from (``shapecube.fit.blends``)
+_GROUP_TRUTH = ("scene", "position")
 
 
-def _variables(config) -> dict:
+def _variables(config, sim=None) -> dict:
     """The fit stage's output variables: FIT_VARIABLES, plus the PSF record with fitted mixtures
-    (and the PSF images they were fitted to, with ``psf_images``)."""
+    (and the PSF images they were fitted to, with ``psf_images``), plus a blended scene's group
+    record (``schema.blend_fit_variables``)."""
     out = {**FIT_VARIABLES, **(psf_fit_variables() if config.psf_ngauss else {})}
+    if sim is not None and sim.scene != "isolated":
+        out.update(blend_fit_variables(config.detection == "sep"))
     if config.psf_images:
         for s in ("lsst", "euclid"):
             out[f"psf_image_{s}"] = ((f"psf_{s}_y", f"psf_{s}_x"), np.float32, "arcsec-2",
@@ -92,10 +98,23 @@ def fit_block(block: xr.Dataset, seed: int, config_json: str) -> xr.Dataset:
            if all(v in block for v in _WCS_TRUTH) else None)
     if wcs is None and all(v in block for v in _SCENE_TRUTH):
         wcs = {s: (np.zeros(block.sizes["galaxy"]), block[f"stamp_offset_{s}"].values) for s in ("lsst", "euclid")}
-    res = fit_galaxies(images, weights, block["e_lensed"].values, block["galaxy"].values, seed, config=config,
-                       surveys={"lsst": sim.lsst, "euclid": sim.euclid}, psf_fwhm=psf_fwhm, wcs=wcs)
+    surveys = {"lsst": sim.lsst, "euclid": sim.euclid}
+    res = None
+    if config.deblend == "none":
+        res = fit_galaxies(images, weights, block["e_lensed"].values, block["galaxy"].values, seed, config=config,
+                           surveys=surveys, psf_fwhm=psf_fwhm, wcs=wcs)
+    if sim.scene != "isolated":
+        from shapecube.fit.blends import fit_scene_galaxies
+        from shapecube.sim.scenes import n_per_scene, scene_tile
+
+        tile = scene_tile(sim)
+        res = fit_scene_galaxies(images, weights, block["e_lensed"].values, block["galaxy"].values, seed, config,
+                                 surveys, {s: block[f"stamp_offset_{s}"].values for s in ("lsst", "euclid")},
+                                 block["scene"].values, block["position"].values,
+                                 tile.side if tile.periodic else None, psf_fwhm=psf_fwhm, single=res,
+                                 per_scene=n_per_scene(sim))
     out = xr.Dataset(coords=_out_coords(block, config, sim))
-    variables = _variables(config)
+    variables = _variables(config, sim)
     for name, (dims, dtype, _, _) in variables.items():
         out[name] = xr.Variable(("galaxy",) + dims, np.asarray(res[name], dtype=dtype), _fit_attrs(name, variables))
     return out
@@ -108,7 +127,7 @@ def _fit_template(ds: xr.Dataset, config, sim) -> xr.Dataset:
     n = ds.sizes["galaxy"]
     coords = _out_coords(ds, config, sim)
     out = xr.Dataset(coords=coords)
-    variables = _variables(config)
+    variables = _variables(config, sim)
     for name, (dims, dtype, _, _) in variables.items():
         shape = (n,) + tuple(out.sizes[d] for d in dims)
         out[name] = xr.Variable(("galaxy",) + dims, da.empty(shape, chunks=(chunks,) + shape[1:], dtype=dtype),
@@ -143,10 +162,14 @@ def fit_cube(ds: xr.Dataset, config=None) -> xr.Dataset:
     seed = run_seed(ds.attrs, "fit(): the cube")
     if ds.chunks is None or "galaxy" not in ds.chunks:
         ds = ds.chunk({"galaxy": min(256, ds.sizes["galaxy"])})
-    inputs = ds[list(STAMP_VARIABLES) + ["e_lensed"] + [v for v in _PSF_TRUTH + _WCS_TRUTH + _SCENE_TRUTH if v in ds]]
+    inputs = ds[list(STAMP_VARIABLES) + ["e_lensed"]
+                + [v for v in _PSF_TRUTH + _WCS_TRUTH + _SCENE_TRUTH + _GROUP_TRUTH if v in ds]]
     inputs.attrs = {k: v for k, v in ds.attrs.items() if k == "simulation_config"}
     sim = SimConfig.from_dict(decode_setting(ds.attrs, "simulation_config", "fit(): the cube"))
     check_psf_models(sim, config)
+    from shapecube.fit.blends import check_deblend
+
+    check_deblend(sim, config)
     config_json = encode_setting(config.to_dict())
     fitted = xr.map_blocks(fit_block, inputs, kwargs={"seed": seed, "config_json": config_json},
                            template=_fit_template(ds, config, sim))
