@@ -13,10 +13,10 @@ from shapecube.schema import (
     FIT_VARIABLES,
     METHODS,
     STAMP_VARIABLES,
+    blend_fit_variables,
     decode_setting,
     encode_setting,
     pixel_centres,
-    blend_fit_variables,
     psf_fit_variables,
     run_seed,
 )
