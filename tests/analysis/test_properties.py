@@ -99,4 +99,7 @@ def test_wls_line_ignores_bad_points(x, k):
     assume(np.ptp(x[keep]) > 1e-3)  # a well-posed line (degenerate x: both NaN or ill-conditioned)
     got = wls_line(x, y_bad, bad_sigma)
     want = wls_line(x[keep], y[keep], sigma[keep])
-    np.testing.assert_allclose(got, want, rtol=1e-12, equal_nan=True)
+    # the same sums in another order: near-constant x (ptp 0.05 of 12 points, found by hypothesis)
+    # conditions the normal equations to cond ~1e3, whose solve loses ~3 digits (measured 2.2e-12);
+    # a bad point not skipped changes the line at O(1) or makes it NaN
+    np.testing.assert_allclose(got, want, rtol=1e-9, equal_nan=True)
