@@ -212,6 +212,35 @@ def psf_outputs(n: int, ngauss: int) -> dict:
     return out
 
 
+def psf_records(n: int, config: FitConfig, surveys: dict) -> dict:
+    """A batch's PSF record arrays for ``config`` (NaN-filled): ``psf_outputs`` with a fitted
+    mixture, and the PSF images with ``psf_images``; empty for the exact Gaussian."""
+    out = psf_outputs(n, config.psf_ngauss) if config.psf_ngauss else {}
+    if config.psf_images:
+        for s in ("lsst", "euclid"):
+            side = surveys[s].stamp_size * config.psf_oversample
+            out[f"psf_image_{s}"] = np.full((n, side, side), np.nan, dtype=np.float32)
+    return out
+
+
+def recorded_psfs(res: dict, g: int, surveys: dict, psf_fwhm: dict | None, galaxy_index: int, seed: int,
+                  config: FitConfig) -> dict:
+    """Galaxy ``g``'s PSF models ({survey: PsfMixture}, ``galaxy_psfs``), their record (with a
+    fitted mixture) written into row g of ``res`` (``psf_records``)."""
+    models = galaxy_psfs(surveys, psf_fwhm, g, galaxy_index, seed, config)
+    if config.psf_ngauss:
+        for s, (mix, (flags, resid, t_err, e_err)) in models.items():
+            res[f"psf_model_{s}"][g] = packed_mixture(mix, config.psf_ngauss)
+            res[f"psf_flags_{s}"][g] = flags
+            res[f"psf_residual_{s}"][g] = resid
+            res[f"psf_T_err_{s}"][g] = t_err
+            res[f"psf_e_err_{s}"][g] = e_err
+            if config.psf_images:
+                fwhm = None if psf_fwhm is None else float(psf_fwhm[s][g])
+                res[f"psf_image_{s}"][g] = _psf_image(surveys[s], fwhm, config.psf_oversample)
+    return {s: m[0] for s, m in models.items()}
+
+
 # --- batch ----------------------------------------------------------------------------------------
 def _check_batch(images, weights, e_start, galaxy_index, surveys):
     for name in ("lsst", "euclid"):
@@ -280,12 +309,7 @@ def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], 
     }
     for k in _OUTPUT_KEYS_F:
         res[k] = np.full((n, nm), np.nan)
-    if config.psf_ngauss:
-        res.update(psf_outputs(n, config.psf_ngauss))
-    if config.psf_images:
-        for s in ("lsst", "euclid"):
-            side = surveys[s].stamp_size * config.psf_oversample
-            res[f"psf_image_{s}"] = np.full((n, side, side), np.nan, dtype=np.float32)
+    res.update(psf_records(n, config, surveys))
     chains = None
     if return_chains:
         chains = {m: np.full((n, config.nsteps, config.nwalkers, 6), np.nan) for m in FIT_METHODS}
@@ -301,18 +325,7 @@ def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], 
     for g in it:
         # the exact Gaussian of psf_ngauss = 0 is the round PSF of psf_sigma itself at the nominal
         # size (bit for bit), so every configuration goes through the same PSF models
-        models = galaxy_psfs(surveys, psf_fwhm, g, int(galaxy_index[g]), seed, config)
-        psfs = {s: m[0] for s, m in models.items()}
-        if config.psf_ngauss:
-            for s, (mix, (flags, resid, t_err, e_err)) in models.items():
-                res[f"psf_model_{s}"][g] = packed_mixture(mix, config.psf_ngauss)
-                res[f"psf_flags_{s}"][g] = flags
-                res[f"psf_residual_{s}"][g] = resid
-                res[f"psf_T_err_{s}"][g] = t_err
-                res[f"psf_e_err_{s}"][g] = e_err
-                if config.psf_images:
-                    fwhm = None if psf_fwhm is None else float(psf_fwhm[s][g])
-                    res[f"psf_image_{s}"][g] = _psf_image(surveys[s], fwhm, config.psf_oversample)
+        psfs = recorded_psfs(res, g, surveys, psf_fwhm, int(galaxy_index[g]), seed, config)
         start = None if config.start == "moments" else e_start[g]
         for method, names in FIT_METHODS.items():
             ims = {s: images[s][g] for s in names}

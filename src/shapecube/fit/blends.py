@@ -28,7 +28,7 @@ import numpy as np
 
 from shapecube.errors import ConfigError, CubeError
 from shapecube.fit import detect
-from shapecube.fit.batch import galaxy_psfs
+from shapecube.fit.batch import psf_records, recorded_psfs
 from shapecube.fit.config import FLAG_UNDETECTED, FitConfig, wcs_jacobian
 from shapecube.fit.multi import fit_group, group_arrays
 from shapecube.schema import METHODS
@@ -89,14 +89,8 @@ def fit_scene_galaxies(images: dict, weights: dict, e_start: np.ndarray, galaxy_
     sep = config.detection == "sep"
     out = _results(n, sep)
     res = single if single is not None else _blank(n)
-    if config.psf_ngauss and single is None:
-        from shapecube.fit.batch import psf_outputs
-
-        res.update(psf_outputs(n, config.psf_ngauss))
-        if config.psf_images:
-            for s in ("lsst", "euclid"):
-                side_px = surveys[s].stamp_size * config.psf_oversample
-                res[f"psf_image_{s}"] = np.full((n, side_px, side_px), np.nan, dtype=np.float32)
+    if single is None:
+        res.update(psf_records(n, config, surveys))
     for g in range(n):
         rows, rel = scene_members(scene, position, g, side, per_scene)
         if sep:
@@ -134,22 +128,7 @@ def fit_scene_galaxies(images: dict, weights: dict, e_start: np.ndarray, galaxy_
         if undetected:
             res["fit_flags"][g] |= FLAG_UNDETECTED
             continue
-        models = galaxy_psfs(surveys, psf_fwhm, g, int(galaxy_index[g]), seed, config)
-        psfs = {s: m[0] for s, m in models.items()}
-        if config.psf_ngauss:
-            from shapecube.fit.psf import packed_mixture
-
-            for s, (mix, (flags, resid, t_err, e_err)) in models.items():
-                res[f"psf_model_{s}"][g] = packed_mixture(mix, config.psf_ngauss)
-                res[f"psf_flags_{s}"][g] = flags
-                res[f"psf_residual_{s}"][g] = resid
-                res[f"psf_T_err_{s}"][g] = t_err
-                res[f"psf_e_err_{s}"][g] = e_err
-                if config.psf_images:
-                    from shapecube.fit.batch import _psf_image
-
-                    res[f"psf_image_{s}"][g] = _psf_image(surveys[s], None if psf_fwhm is None else
-                                                          float(psf_fwhm[s][g]), config.psf_oversample)
+        psfs = recorded_psfs(res, g, surveys, psf_fwhm, int(galaxy_index[g]), seed, config)
         jac = {s: wcs_jacobian(surveys[s].pixel_scale, 0.0, offsets[s][g]) for s in ("lsst", "euclid")}
         r = group_arrays(fit_group({s: images[s][g] for s in ("lsst", "euclid")},
                                    {s: weights[s][g] for s in ("lsst", "euclid")}, surveys, psfs, starts, config,
