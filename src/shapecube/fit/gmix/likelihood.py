@@ -60,6 +60,7 @@ from .mixture import (
     _JIT_NORC,
     CHI2_CUT,
     G_JAC,
+    G_NPSF,
     G_NX,
     G_NY,
     G_SUM_W,
@@ -81,9 +82,10 @@ from .prior import log_prior_nb
 __all__ = ["NARROW_MAX", "RHO_MAX", "ColWork", "logpost_batch"]
 
 #: the column kernel's scratch (``_col_workspace``): the model of the largest stamp (kept
-#: zeroed between calls), per-column values v and factors S, the exps (with vexp's int scratch)
-#: and the per-component boxes (ilo, ihi, jlo, jhi)
-ColWork = namedtuple("ColWork", ["mbuf", "v", "S", "ex", "bits", "box"])
+#: zeroed between calls), per-column values v and factors S (NFUSE rows of the largest stamp's
+#: width: one per component of a fused sweep, ``_cols_fused``), the exps (with vexp's int
+#: scratch), the per-component boxes (ilo, ihi, jlo, jhi) and the fused path's component order
+ColWork = namedtuple("ColWork", ["mbuf", "v", "S", "ex", "bits", "box", "order"])
 
 
 @njit(**_JIT_NORC)
@@ -121,6 +123,10 @@ def _stamp_cross(data, wts, g, cm, ncomp, rw, cut):
 RHO_MAX = 0.85
 NARROW_MAX = 50.0
 NEX_COL = 6
+#: the most components one fused sweep of ``_cols_fused`` carries
+NFUSE = 3
+#: ``_cols_fused`` (the split form) for stamps whose components all have norm <= SPLIT_NORM_MAX
+SPLIT_NORM_MAX = 1e200
 
 
 @njit(**_JIT)
@@ -131,12 +137,369 @@ def _col_workspace(geoms, ncomp):
     for s in range(geoms.shape[0]):
         maxnx = max(maxnx, int(geoms[s, G_NX]))
         maxpix = max(maxpix, int(geoms[s, G_NY]) * int(geoms[s, G_NX]))
-    return ColWork(np.zeros(maxpix), np.empty(maxnx), np.empty(maxnx), np.empty(NEX_COL * ncomp),
-                   np.empty(NEX_COL * ncomp, np.int64), np.empty(4 * ncomp, np.int64))
+    return ColWork(np.zeros(maxpix), np.empty(NFUSE * maxnx), np.empty(NFUSE * maxnx),
+                   np.empty(NEX_COL * ncomp), np.empty(NEX_COL * ncomp, np.int64),
+                   np.empty(4 * ncomp, np.int64), np.empty(ncomp, np.int64))
+
+
+@njit(**_JIT, inline="always")
+def _col_first_row(row, v, S, nb, va, e1, qk, sa, sr):
+    """The first box row of one component, as ``_stamp_cols`` computes it: row[:nb] += its
+    values, v[:nb] = them, S[:nb] = the column factors (va: the value at the box's first
+    column, e1 the ratio to the next, qk = exp(-A h^2), sa the first column factor and sr its
+    ratio; two interleaved chains, even and odd columns)."""
+    vb = va * e1
+    ra = e1 * e1 * qk
+    rb = ra * qk * qk
+    q4 = qk * qk
+    q4 = q4 * q4
+    sb = sa * sr
+    sr2 = sr * sr
+    j = 0
+    while j + 1 < nb:
+        v[j] = va
+        S[j] = sa
+        row[j] += va
+        v[j + 1] = vb
+        S[j + 1] = sb
+        row[j + 1] += vb
+        va *= ra
+        vb *= rb
+        ra *= q4
+        rb *= q4
+        sa *= sr2
+        sb *= sr2
+        j += 2
+    if j < nb:
+        v[j] = va
+        S[j] = sa
+        row[j] += va
+
+
+@njit(**_JIT, inline="always")
+def _col_first_row4(row, v, S, nb, va, e1, qk, sa, sr):
+    """``_col_first_row`` as four interleaved chains (columns j, j+1, j+2, j+3; from j to j + 4
+    the value's ratio is r_j^4 q^6, updated by q^16, as in ``mixture._accumulate_row``), which
+    LLVM can put in one vector: for nb >= 8 and q >= 1e-17 (q^16 >= 1e-272; the ratios are
+    ratios of box values, so no overflow)."""
+    q2 = qk * qk
+    q4 = q2 * q2
+    q16 = q4 * q4
+    q16 = q16 * q16
+    a = va
+    b = a * e1
+    c = b * e1 * qk
+    d = c * e1 * q2
+    r4 = e1 * e1
+    r4 = r4 * r4
+    Ra = r4 * q4 * q2
+    Rb = Ra * q4
+    Rc = Rb * q4
+    Rd = Rc * q4
+    s0 = sa
+    s1 = s0 * sr
+    s2 = s1 * sr
+    s3 = s2 * sr
+    sr4 = sr * sr
+    sr4 = sr4 * sr4
+    j = 0
+    while j + 4 <= nb:
+        v[j] = a
+        v[j + 1] = b
+        v[j + 2] = c
+        v[j + 3] = d
+        S[j] = s0
+        S[j + 1] = s1
+        S[j + 2] = s2
+        S[j + 3] = s3
+        row[j] += a
+        row[j + 1] += b
+        row[j + 2] += c
+        row[j + 3] += d
+        a *= Ra
+        b *= Rb
+        c *= Rc
+        d *= Rd
+        Ra *= q16
+        Rb *= q16
+        Rc *= q16
+        Rd *= q16
+        s0 *= sr4
+        s1 *= sr4
+        s2 *= sr4
+        s3 *= sr4
+        j += 4
+    if j < nb:
+        v[j] = a
+        S[j] = s0
+        row[j] += a
+    if j + 1 < nb:
+        v[j + 1] = b
+        S[j + 1] = s1
+        row[j + 1] += b
+    if j + 2 < nb:
+        v[j + 2] = c
+        S[j + 2] = s2
+        row[j + 2] += c
+
+
+@njit(**_JIT, inline="always")
+def _same_box(box, a, b):
+    return (box[4 * a] == box[4 * b] and box[4 * a + 1] == box[4 * b + 1]
+            and box[4 * a + 2] == box[4 * b + 2] and box[4 * a + 3] == box[4 * b + 3])
+
+
+@njit(**_JIT, inline="always")
+def _box_less(box, a, b):
+    for u in range(4):
+        if box[4 * a + u] != box[4 * b + u]:
+            return box[4 * a + u] < box[4 * b + u]
+    return False
 
 
 @njit(**_JIT_NORC)
-def _stamp_cols(data, wts, g, cm, ncomp, cw, cut, wconst):
+def _cols_fused(mbuf, v, S, ex, box, order, norm, q, ncomp, nx):
+    """The pixel loops of ``_stamp_cols`` for a mixture PSF's stamp (``fuse``): the same
+    per-component values (the same recurrences, operation for operation), added to ``mbuf`` in
+    another order. Components with identical boxes (``box``, from ``_stamp_cols``; a wide PSF
+    Gaussian makes its ncomp_gal components cover the whole stamp) are swept together, up to
+    NFUSE at a time: per pixel, each one's v *= S T, and the row gets their sum, so the model
+    row is loaded and stored once per NFUSE components instead of once per component (the
+    sweep's cost is its loads and stores). ``order``: int scratch (>= ncomp)."""
+    n = 0
+    for k in range(ncomp):
+        if box[4 * k] <= box[4 * k + 1]:
+            order[n] = k
+            n += 1
+    for a in range(1, n):  # insertion sort by box: identical boxes adjacent, in component order
+        k = order[a]
+        b = a - 1
+        while b >= 0 and _box_less(box, k, order[b]):
+            order[b + 1] = order[b]
+            b -= 1
+        order[b + 1] = k
+    nv = v.size // NFUSE
+    a = 0
+    while a < n:
+        k0 = order[a]
+        e = a + 1
+        while e < n and _same_box(box, order[e], k0):
+            e += 1
+        ilo = box[4 * k0]
+        ihi = box[4 * k0 + 1]
+        jlo = box[4 * k0 + 2]
+        nb = box[4 * k0 + 3] - jlo + 1
+        first = mbuf[ilo * nx + jlo: ilo * nx + jlo + nb]
+        while a < e:
+            m = min(e - a, NFUSE)
+            for u in range(m):
+                k = order[a + u]
+                t = NEX_COL * k
+                if nb >= 8 and q[k] >= 1e-17:
+                    _col_first_row4(first, v[u * nv: u * nv + nb], S[u * nv: u * nv + nb], nb, norm[k] * ex[t],
+                                    ex[t + 1], q[k], ex[t + 2], ex[t + 3])
+                else:
+                    _col_first_row(first, v[u * nv: u * nv + nb], S[u * nv: u * nv + nb], nb, norm[k] * ex[t],
+                                   ex[t + 1], q[k], ex[t + 2], ex[t + 3])
+            ta = NEX_COL * order[a]
+            if m == 1:
+                _fsweep1(mbuf, v[:nb], S[:nb], nb, nx, jlo, ilo, ihi, ex[ta + 4], ex[ta + 5])
+            elif m == 2:
+                tb = NEX_COL * order[a + 1]
+                _fsweep2(mbuf, v[:nb], S[:nb], v[nv: nv + nb], S[nv: nv + nb], nb, nx, jlo, ilo, ihi,
+                         ex[ta + 4], ex[ta + 5], ex[tb + 4], ex[tb + 5])
+            else:
+                tb = NEX_COL * order[a + 1]
+                tc = NEX_COL * order[a + 2]
+                _fsweep3(mbuf, v[:nb], S[:nb], v[nv: nv + nb], S[nv: nv + nb], v[2 * nv: 2 * nv + nb],
+                         S[2 * nv: 2 * nv + nb], nb, nx, jlo, ilo, ihi, ex[ta + 4], ex[ta + 5], ex[tb + 4],
+                         ex[tb + 5], ex[tc + 4], ex[tc + 5])
+            a += m
+
+
+@njit(**_JIT, inline="always")
+def _fsweep1(mbuf, u, S, nb, nx, jlo, ilo, ihi, T, qc):
+    """Rows ilo + 1 ... ihi of one component's box in the split form (``_cols_fused``): value
+    u_j P_i with u_j *= S_j per row and the row factor P (P *= T, T *= qc); four rows at a time."""
+    P = T
+    i = ilo + 1
+    while i + 3 <= ihi:
+        T = T * qc
+        P2 = P * T
+        T = T * qc
+        P3 = P2 * T
+        T = T * qc
+        P4 = P3 * T
+        T = T * qc
+        r1 = mbuf[i * nx + jlo: i * nx + jlo + nb]
+        r2 = mbuf[(i + 1) * nx + jlo: (i + 1) * nx + jlo + nb]
+        r3 = mbuf[(i + 2) * nx + jlo: (i + 2) * nx + jlo + nb]
+        r4 = mbuf[(i + 3) * nx + jlo: (i + 3) * nx + jlo + nb]
+        for j in range(nb):
+            sj = S[j]
+            x1 = u[j] * sj
+            x2 = x1 * sj
+            x3 = x2 * sj
+            x4 = x3 * sj
+            u[j] = x4
+            r1[j] += x1 * P
+            r2[j] += x2 * P2
+            r3[j] += x3 * P3
+            r4[j] += x4 * P4
+        P = P4 * T
+        i += 4
+    while i <= ihi:
+        r1 = mbuf[i * nx + jlo: i * nx + jlo + nb]
+        for j in range(nb):
+            x1 = u[j] * S[j]
+            u[j] = x1
+            r1[j] += x1 * P
+        T = T * qc
+        P = P * T
+        i += 1
+
+
+@njit(**_JIT, inline="always")
+def _fsweep2(mbuf, ua, Sa, ub, Sb, nb, nx, jlo, ilo, ihi, Ta, qa, Tb, qb):
+    """``_fsweep1`` for two components of one box, their values summed per pixel."""
+    Pa = Ta
+    Pb = Tb
+    i = ilo + 1
+    while i + 3 <= ihi:
+        Ta = Ta * qa
+        Pa2 = Pa * Ta
+        Ta = Ta * qa
+        Pa3 = Pa2 * Ta
+        Ta = Ta * qa
+        Pa4 = Pa3 * Ta
+        Ta = Ta * qa
+        Tb = Tb * qb
+        Pb2 = Pb * Tb
+        Tb = Tb * qb
+        Pb3 = Pb2 * Tb
+        Tb = Tb * qb
+        Pb4 = Pb3 * Tb
+        Tb = Tb * qb
+        r1 = mbuf[i * nx + jlo: i * nx + jlo + nb]
+        r2 = mbuf[(i + 1) * nx + jlo: (i + 1) * nx + jlo + nb]
+        r3 = mbuf[(i + 2) * nx + jlo: (i + 2) * nx + jlo + nb]
+        r4 = mbuf[(i + 3) * nx + jlo: (i + 3) * nx + jlo + nb]
+        for j in range(nb):
+            sa = Sa[j]
+            a1 = ua[j] * sa
+            a2 = a1 * sa
+            a3 = a2 * sa
+            a4 = a3 * sa
+            ua[j] = a4
+            sb = Sb[j]
+            b1 = ub[j] * sb
+            b2 = b1 * sb
+            b3 = b2 * sb
+            b4 = b3 * sb
+            ub[j] = b4
+            r1[j] += a1 * Pa + b1 * Pb
+            r2[j] += a2 * Pa2 + b2 * Pb2
+            r3[j] += a3 * Pa3 + b3 * Pb3
+            r4[j] += a4 * Pa4 + b4 * Pb4
+        Pa = Pa4 * Ta
+        Pb = Pb4 * Tb
+        i += 4
+    while i <= ihi:
+        r1 = mbuf[i * nx + jlo: i * nx + jlo + nb]
+        for j in range(nb):
+            a1 = ua[j] * Sa[j]
+            ua[j] = a1
+            b1 = ub[j] * Sb[j]
+            ub[j] = b1
+            r1[j] += a1 * Pa + b1 * Pb
+        Ta = Ta * qa
+        Pa = Pa * Ta
+        Tb = Tb * qb
+        Pb = Pb * Tb
+        i += 1
+
+
+@njit(**_JIT, inline="always")
+def _fsweep3(mbuf, ua, Sa, ub, Sb, uc, Sc, nb, nx, jlo, ilo, ihi, Ta, qa, Tb, qb, Tc, qc):
+    """``_fsweep1`` for three components of one box, their values summed per pixel."""
+    Pa = Ta
+    Pb = Tb
+    Pc = Tc
+    i = ilo + 1
+    while i + 3 <= ihi:
+        Ta = Ta * qa
+        Pa2 = Pa * Ta
+        Ta = Ta * qa
+        Pa3 = Pa2 * Ta
+        Ta = Ta * qa
+        Pa4 = Pa3 * Ta
+        Ta = Ta * qa
+        Tb = Tb * qb
+        Pb2 = Pb * Tb
+        Tb = Tb * qb
+        Pb3 = Pb2 * Tb
+        Tb = Tb * qb
+        Pb4 = Pb3 * Tb
+        Tb = Tb * qb
+        Tc = Tc * qc
+        Pc2 = Pc * Tc
+        Tc = Tc * qc
+        Pc3 = Pc2 * Tc
+        Tc = Tc * qc
+        Pc4 = Pc3 * Tc
+        Tc = Tc * qc
+        r1 = mbuf[i * nx + jlo: i * nx + jlo + nb]
+        r2 = mbuf[(i + 1) * nx + jlo: (i + 1) * nx + jlo + nb]
+        r3 = mbuf[(i + 2) * nx + jlo: (i + 2) * nx + jlo + nb]
+        r4 = mbuf[(i + 3) * nx + jlo: (i + 3) * nx + jlo + nb]
+        for j in range(nb):
+            sa = Sa[j]
+            a1 = ua[j] * sa
+            a2 = a1 * sa
+            a3 = a2 * sa
+            a4 = a3 * sa
+            ua[j] = a4
+            sb = Sb[j]
+            b1 = ub[j] * sb
+            b2 = b1 * sb
+            b3 = b2 * sb
+            b4 = b3 * sb
+            ub[j] = b4
+            sc = Sc[j]
+            c1 = uc[j] * sc
+            c2 = c1 * sc
+            c3 = c2 * sc
+            c4 = c3 * sc
+            uc[j] = c4
+            r1[j] += a1 * Pa + b1 * Pb + c1 * Pc
+            r2[j] += a2 * Pa2 + b2 * Pb2 + c2 * Pc2
+            r3[j] += a3 * Pa3 + b3 * Pb3 + c3 * Pc3
+            r4[j] += a4 * Pa4 + b4 * Pb4 + c4 * Pc4
+        Pa = Pa4 * Ta
+        Pb = Pb4 * Tb
+        Pc = Pc4 * Tc
+        i += 4
+    while i <= ihi:
+        r1 = mbuf[i * nx + jlo: i * nx + jlo + nb]
+        for j in range(nb):
+            a1 = ua[j] * Sa[j]
+            ua[j] = a1
+            b1 = ub[j] * Sb[j]
+            ub[j] = b1
+            c1 = uc[j] * Sc[j]
+            uc[j] = c1
+            r1[j] += a1 * Pa + b1 * Pb + c1 * Pc
+        Ta = Ta * qa
+        Pa = Pa * Ta
+        Tb = Tb * qb
+        Pb = Pb * Tb
+        Tc = Tc * qc
+        Pc = Pc * Tc
+        i += 1
+
+
+@njit(**_JIT_NORC)
+def _stamp_cols(data, wts, g, cm, ncomp, cw, cut, wconst, fuse=False):
     """Same quantity as ``_stamp_cross`` (sum over the stamp of w m (m - 2 d), components
     k < ``ncomp`` of ``cm``), computed with
     SIMD-friendly column recurrences (scratch ``cw``: ``ColWork``; ``wconst``: the stamp's one
@@ -163,7 +526,7 @@ def _stamp_cols(data, wts, g, cm, ncomp, cw, cut, wconst):
     kernel)."""
     off, ny, nx, x0, y0, h = g
     A, B, C, Syy, norm, q, cx, cy = cm
-    mbuf, v, S, ex, bits, box = cw
+    mbuf, v, S, ex, bits, box, order = cw
     h2 = h * h
     uilo = ny
     uihi = -1
@@ -218,7 +581,12 @@ def _stamp_cols(data, wts, g, cm, ncomp, cw, cut, wconst):
     if uihi < 0:
         return 0.0
     vexp_fma(ex, bits, NEX_COL * ncomp)
-    for k in range(ncomp):
+    if fuse:
+        for k in range(ncomp):
+            fuse = fuse and norm[k] <= SPLIT_NORM_MAX
+    if fuse:
+        _cols_fused(mbuf, v, S, ex, box, order, norm, q, ncomp, nx)
+    for k in range(0 if fuse else ncomp):
         ilo = box[4 * k]
         ihi = box[4 * k + 1]
         if ilo > ihi:
@@ -364,7 +732,7 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
                 _to_pixel_frame(geoms, s, cm, nc)
             if tol_s > 0.0:
                 _cuts(tol_s, geoms[s, G_SUM_WABSD], geoms[s, G_SUM_W], nc, cm.norm, cut)
-            cr = _stamp_cols(data, wts, g, cm, nc, cw, cut, geoms[s, G_WCONST])
+            cr = _stamp_cols(data, wts, g, cm, nc, cw, cut, geoms[s, G_WCONST], geoms[s, G_NPSF] > 1.0)
             if cr != cr:  # column kernel not applicable (very elongated / narrow component)
                 cr = _stamp_cross(data, wts, g, cm, nc, rw, cut)
             chi2 += geoms[s, G_SUM_WD2] + cr
