@@ -139,7 +139,7 @@ def _col_workspace(geoms, ncomp):
         maxpix = max(maxpix, int(geoms[s, G_NY]) * int(geoms[s, G_NX]))
     return ColWork(np.zeros(maxpix), np.empty(NFUSE * maxnx), np.empty(NFUSE * maxnx),
                    np.empty(NEX_COL * ncomp), np.empty(NEX_COL * ncomp, np.int64),
-                   np.empty(4 * ncomp, np.int64), np.empty(ncomp, np.int64))
+                   np.empty(4 * ncomp, np.int64), np.empty(2 * ncomp, np.int64))
 
 
 @njit(**_JIT, inline="always")
@@ -155,22 +155,23 @@ def _col_first_row(row, v, S, nb, va, e1, qk, sa, sr):
     q4 = q4 * q4
     sb = sa * sr
     sr2 = sr * sr
-    j = 0
-    while j + 1 < nb:
+    one = np.uint64(1)
+    for m in range(nb // 2):  # unsigned indices: no negative-index wraparound per access
+        j = np.uint64(2 * m)
         v[j] = va
         S[j] = sa
         row[j] += va
-        v[j + 1] = vb
-        S[j + 1] = sb
-        row[j + 1] += vb
+        v[j + one] = vb
+        S[j + one] = sb
+        row[j + one] += vb
         va *= ra
         vb *= rb
         ra *= q4
         rb *= q4
         sa *= sr2
         sb *= sr2
-        j += 2
-    if j < nb:
+    if nb % 2:
+        j = np.uint64(nb - 1)
         v[j] = va
         S[j] = sa
         row[j] += va
@@ -202,20 +203,23 @@ def _col_first_row4(row, v, S, nb, va, e1, qk, sa, sr):
     s3 = s2 * sr
     sr4 = sr * sr
     sr4 = sr4 * sr4
-    j = 0
-    while j + 4 <= nb:
+    one = np.uint64(1)
+    two = np.uint64(2)
+    three = np.uint64(3)
+    for m in range(nb // 4):  # unsigned indices: no negative-index wraparound per access
+        j = np.uint64(4 * m)
         v[j] = a
-        v[j + 1] = b
-        v[j + 2] = c
-        v[j + 3] = d
+        v[j + one] = b
+        v[j + two] = c
+        v[j + three] = d
         S[j] = s0
-        S[j + 1] = s1
-        S[j + 2] = s2
-        S[j + 3] = s3
+        S[j + one] = s1
+        S[j + two] = s2
+        S[j + three] = s3
         row[j] += a
-        row[j + 1] += b
-        row[j + 2] += c
-        row[j + 3] += d
+        row[j + one] += b
+        row[j + two] += c
+        row[j + three] += d
         a *= Ra
         b *= Rb
         c *= Rc
@@ -228,33 +232,26 @@ def _col_first_row4(row, v, S, nb, va, e1, qk, sa, sr):
         s1 *= sr4
         s2 *= sr4
         s3 *= sr4
-        j += 4
-    if j < nb:
+    j = np.uint64(nb - nb % 4)
+    n = np.uint64(nb)
+    if j < n:
         v[j] = a
         S[j] = s0
         row[j] += a
-    if j + 1 < nb:
-        v[j + 1] = b
-        S[j + 1] = s1
-        row[j + 1] += b
-    if j + 2 < nb:
-        v[j + 2] = c
-        S[j + 2] = s2
-        row[j + 2] += c
+    if j + one < n:
+        v[j + one] = b
+        S[j + one] = s1
+        row[j + one] += b
+    if j + two < n:
+        v[j + two] = c
+        S[j + two] = s2
+        row[j + two] += c
 
 
 @njit(**_JIT, inline="always")
 def _same_box(box, a, b):
     return (box[4 * a] == box[4 * b] and box[4 * a + 1] == box[4 * b + 1]
             and box[4 * a + 2] == box[4 * b + 2] and box[4 * a + 3] == box[4 * b + 3])
-
-
-@njit(**_JIT, inline="always")
-def _box_less(box, a, b):
-    for u in range(4):
-        if box[4 * a + u] != box[4 * b + u]:
-            return box[4 * a + u] < box[4 * b + u]
-    return False
 
 
 @njit(**_JIT_NORC)
@@ -265,19 +262,24 @@ def _cols_fused(mbuf, v, S, ex, box, order, norm, q, ncomp, nx):
     Gaussian makes its ncomp_gal components cover the whole stamp) are swept together, up to
     NFUSE at a time: per pixel, each one's v *= S T, and the row gets their sum, so the model
     row is loaded and stored once per NFUSE components instead of once per component (the
-    sweep's cost is its loads and stores). ``order``: int scratch (>= ncomp)."""
+    sweep's cost is its loads and stores). ``order``: int scratch (>= 2 ncomp)."""
     n = 0
+    key = order[ncomp: 2 * ncomp]  # one int per box: (ilo, ihi, jlo, jhi) in 15 bits each
     for k in range(ncomp):
         if box[4 * k] <= box[4 * k + 1]:
             order[n] = k
+            key[n] = ((box[4 * k] * 32768 + box[4 * k + 1]) * 32768 + box[4 * k + 2]) * 32768 + box[4 * k + 3]
             n += 1
-    for a in range(1, n):  # insertion sort by box: identical boxes adjacent, in component order
+    for a in range(1, n):  # insertion sort by box (stable): identical boxes adjacent, in component order
         k = order[a]
-        b = a - 1
-        while b >= 0 and _box_less(box, k, order[b]):
-            order[b + 1] = order[b]
+        kk = key[a]
+        b = a
+        while b > 0 and kk < key[b - 1]:
+            order[b] = order[b - 1]
+            key[b] = key[b - 1]
             b -= 1
-        order[b + 1] = k
+        order[b] = k
+        key[b] = kk
     nv = v.size // NFUSE
     a = 0
     while a < n:
@@ -320,7 +322,9 @@ def _cols_fused(mbuf, v, S, ex, box, order, norm, q, ncomp, nx):
 @njit(**_JIT, inline="always")
 def _fsweep1(mbuf, u, S, nb, nx, jlo, ilo, ihi, T, qc):
     """Rows ilo + 1 ... ihi of one component's box in the split form (``_cols_fused``): value
-    u_j P_i with u_j *= S_j per row and the row factor P (P *= T, T *= qc); four rows at a time."""
+    u_j P_i with u_j *= S_j per row and the row factor P (P *= T, T *= qc); four rows at a time.
+    The model rows are indexed from unsigned offsets into ``mbuf`` (no slice per row, no
+    negative-index wraparound: ~1.15x on boxes of 7-40 columns, benchmarks/RESULTS.md)."""
     P = T
     i = ilo + 1
     while i + 3 <= ihi:
@@ -331,29 +335,31 @@ def _fsweep1(mbuf, u, S, nb, nx, jlo, ilo, ihi, T, qc):
         T = T * qc
         P4 = P3 * T
         T = T * qc
-        r1 = mbuf[i * nx + jlo: i * nx + jlo + nb]
-        r2 = mbuf[(i + 1) * nx + jlo: (i + 1) * nx + jlo + nb]
-        r3 = mbuf[(i + 2) * nx + jlo: (i + 2) * nx + jlo + nb]
-        r4 = mbuf[(i + 3) * nx + jlo: (i + 3) * nx + jlo + nb]
-        for j in range(nb):
+        r1 = np.uint64(i * nx + jlo)
+        r2 = r1 + np.uint64(nx)
+        r3 = r2 + np.uint64(nx)
+        r4 = r3 + np.uint64(nx)
+        for jj in range(nb):
+            j = np.uint64(jj)
             sj = S[j]
             x1 = u[j] * sj
             x2 = x1 * sj
             x3 = x2 * sj
             x4 = x3 * sj
             u[j] = x4
-            r1[j] += x1 * P
-            r2[j] += x2 * P2
-            r3[j] += x3 * P3
-            r4[j] += x4 * P4
+            mbuf[r1 + j] += x1 * P
+            mbuf[r2 + j] += x2 * P2
+            mbuf[r3 + j] += x3 * P3
+            mbuf[r4 + j] += x4 * P4
         P = P4 * T
         i += 4
     while i <= ihi:
-        r1 = mbuf[i * nx + jlo: i * nx + jlo + nb]
-        for j in range(nb):
+        r1 = np.uint64(i * nx + jlo)
+        for jj in range(nb):
+            j = np.uint64(jj)
             x1 = u[j] * S[j]
             u[j] = x1
-            r1[j] += x1 * P
+            mbuf[r1 + j] += x1 * P
         T = T * qc
         P = P * T
         i += 1
@@ -380,11 +386,12 @@ def _fsweep2(mbuf, ua, Sa, ub, Sb, nb, nx, jlo, ilo, ihi, Ta, qa, Tb, qb):
         Tb = Tb * qb
         Pb4 = Pb3 * Tb
         Tb = Tb * qb
-        r1 = mbuf[i * nx + jlo: i * nx + jlo + nb]
-        r2 = mbuf[(i + 1) * nx + jlo: (i + 1) * nx + jlo + nb]
-        r3 = mbuf[(i + 2) * nx + jlo: (i + 2) * nx + jlo + nb]
-        r4 = mbuf[(i + 3) * nx + jlo: (i + 3) * nx + jlo + nb]
-        for j in range(nb):
+        r1 = np.uint64(i * nx + jlo)
+        r2 = r1 + np.uint64(nx)
+        r3 = r2 + np.uint64(nx)
+        r4 = r3 + np.uint64(nx)
+        for jj in range(nb):
+            j = np.uint64(jj)
             sa = Sa[j]
             a1 = ua[j] * sa
             a2 = a1 * sa
@@ -397,21 +404,22 @@ def _fsweep2(mbuf, ua, Sa, ub, Sb, nb, nx, jlo, ilo, ihi, Ta, qa, Tb, qb):
             b3 = b2 * sb
             b4 = b3 * sb
             ub[j] = b4
-            r1[j] += a1 * Pa + b1 * Pb
-            r2[j] += a2 * Pa2 + b2 * Pb2
-            r3[j] += a3 * Pa3 + b3 * Pb3
-            r4[j] += a4 * Pa4 + b4 * Pb4
+            mbuf[r1 + j] += a1 * Pa + b1 * Pb
+            mbuf[r2 + j] += a2 * Pa2 + b2 * Pb2
+            mbuf[r3 + j] += a3 * Pa3 + b3 * Pb3
+            mbuf[r4 + j] += a4 * Pa4 + b4 * Pb4
         Pa = Pa4 * Ta
         Pb = Pb4 * Tb
         i += 4
     while i <= ihi:
-        r1 = mbuf[i * nx + jlo: i * nx + jlo + nb]
-        for j in range(nb):
+        r1 = np.uint64(i * nx + jlo)
+        for jj in range(nb):
+            j = np.uint64(jj)
             a1 = ua[j] * Sa[j]
             ua[j] = a1
             b1 = ub[j] * Sb[j]
             ub[j] = b1
-            r1[j] += a1 * Pa + b1 * Pb
+            mbuf[r1 + j] += a1 * Pa + b1 * Pb
         Ta = Ta * qa
         Pa = Pa * Ta
         Tb = Tb * qb
@@ -448,11 +456,12 @@ def _fsweep3(mbuf, ua, Sa, ub, Sb, uc, Sc, nb, nx, jlo, ilo, ihi, Ta, qa, Tb, qb
         Tc = Tc * qc
         Pc4 = Pc3 * Tc
         Tc = Tc * qc
-        r1 = mbuf[i * nx + jlo: i * nx + jlo + nb]
-        r2 = mbuf[(i + 1) * nx + jlo: (i + 1) * nx + jlo + nb]
-        r3 = mbuf[(i + 2) * nx + jlo: (i + 2) * nx + jlo + nb]
-        r4 = mbuf[(i + 3) * nx + jlo: (i + 3) * nx + jlo + nb]
-        for j in range(nb):
+        r1 = np.uint64(i * nx + jlo)
+        r2 = r1 + np.uint64(nx)
+        r3 = r2 + np.uint64(nx)
+        r4 = r3 + np.uint64(nx)
+        for jj in range(nb):
+            j = np.uint64(jj)
             sa = Sa[j]
             a1 = ua[j] * sa
             a2 = a1 * sa
@@ -471,24 +480,25 @@ def _fsweep3(mbuf, ua, Sa, ub, Sb, uc, Sc, nb, nx, jlo, ilo, ihi, Ta, qa, Tb, qb
             c3 = c2 * sc
             c4 = c3 * sc
             uc[j] = c4
-            r1[j] += a1 * Pa + b1 * Pb + c1 * Pc
-            r2[j] += a2 * Pa2 + b2 * Pb2 + c2 * Pc2
-            r3[j] += a3 * Pa3 + b3 * Pb3 + c3 * Pc3
-            r4[j] += a4 * Pa4 + b4 * Pb4 + c4 * Pc4
+            mbuf[r1 + j] += a1 * Pa + b1 * Pb + c1 * Pc
+            mbuf[r2 + j] += a2 * Pa2 + b2 * Pb2 + c2 * Pc2
+            mbuf[r3 + j] += a3 * Pa3 + b3 * Pb3 + c3 * Pc3
+            mbuf[r4 + j] += a4 * Pa4 + b4 * Pb4 + c4 * Pc4
         Pa = Pa4 * Ta
         Pb = Pb4 * Tb
         Pc = Pc4 * Tc
         i += 4
     while i <= ihi:
-        r1 = mbuf[i * nx + jlo: i * nx + jlo + nb]
-        for j in range(nb):
+        r1 = np.uint64(i * nx + jlo)
+        for jj in range(nb):
+            j = np.uint64(jj)
             a1 = ua[j] * Sa[j]
             ua[j] = a1
             b1 = ub[j] * Sb[j]
             ub[j] = b1
             c1 = uc[j] * Sc[j]
             uc[j] = c1
-            r1[j] += a1 * Pa + b1 * Pb + c1 * Pc
+            mbuf[r1 + j] += a1 * Pa + b1 * Pb + c1 * Pc
         Ta = Ta * qa
         Pa = Pa * Ta
         Tb = Tb * qb
@@ -581,7 +591,8 @@ def _stamp_cols(data, wts, g, cm, ncomp, cw, cut, wconst, fuse=False):
     if uihi < 0:
         return 0.0
     vexp_fma(ex, bits, NEX_COL * ncomp)
-    if fuse:
+    if fuse:  # (boxes are sorted by 15-bit edges: stamps of < 32768 pixels a side)
+        fuse = nx < 32768 and ny < 32768
         for k in range(ncomp):
             fuse = fuse and norm[k] <= SPLIT_NORM_MAX
     if fuse:
