@@ -9,7 +9,9 @@ copied into a temporary package and imported beside this tree's, so both kernels
 process, interleaved. Per galaxy of the real COSMOS mix (seed 20190101) and fit (LSST, Euclid,
 joint): a batch of 25 walkers drawn from Normal(LM point, LM covariance), as the sampler calls
 it, ``logpost_batch(..., tol=MCMC_LOGL_TOL)`` called ``--reps`` (40) times from numba (no
-dispatch overhead), best of ``--rounds`` (7) rounds, microseconds per evaluation; the two
+dispatch overhead), best of ``--rounds`` (7) rounds, microseconds per evaluation (CPU time of
+the process, ``time.process_time``: on a shared machine the wall clock also counts other
+processes' time slices); the two
 versions alternate which runs first in a round (on a shared machine the second of a pair was
 measured ~10% faster with both versions the same code). The speed-up column: mean, median and
 range over the galaxies of the per-galaxy ratio. Also checks that both versions stay within
@@ -19,6 +21,12 @@ the truncation bound of the exact (tol = 0) log-posterior of this tree.
 mixture of the same T (``PSF3_SPLIT``: weights 0.5, 0.3, 0.2 at 0.6, 1.0, 1.9 times the variance,
 rescaled) on the same walkers, interleaved in the same rounds, and prints its cost relative to
 the one-Gaussian PSF.
+
+``--realistic-psf``: both versions fit through the 3-Gaussian mixtures of the realistic PSFs
+(``fit_psf_mixture`` of LSST's Kolmogorov and Euclid's Airy PSF images, as
+``compare_ngmix_psf.py``), on the same stamps; the reference must know mixture PSFs (868577a on).
+The speed-up column is then also given as the median over interleaved rounds of the paired
+per-round ratio (robust to a load that changes between rounds).
 """
 
 from __future__ import annotations
@@ -115,6 +123,7 @@ def main():
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--reps", type=int, default=40)
     ap.add_argument("--npsf3", action="store_true")
+    ap.add_argument("--realistic-psf", action="store_true")
     args = ap.parse_args()
     import shapecube as sc
 
@@ -128,13 +137,22 @@ def main():
     wts = {s: cube[f"weight_{s}"].values.astype(np.float64) for s in SURVEYS}
     e0 = cube["e_lensed"].values
     cfg = FitConfig()
+    psfs = None
+    if args.realistic_psf:
+        from shapecube.fit.psf import fit_psf_mixture
+        from shapecube.sim.psf import psf_image
+
+        real = {"lsst": LSST.replace(psf_profile="kolmogorov"), "euclid": EUCLID.replace(psf_profile="airy")}
+        psfs = {s: fit_psf_mixture(psf_image(sv), sv.pixel_scale, 3) for s, sv in real.items()}
     rows = []
     rows3 = []
+    paired = {}
+    load0 = os.getloadavg()[0]
     for fit, names in FITS.items():
         t = {k: [] for k in kernels}
         worst = {k: 0.0 for k in ("reference", "this tree")}
         for g in range(n):
-            ss = make_stampset({s: ims[s][g] for s in names}, {s: wts[s][g] for s in names}, SURVEYS, cfg)
+            ss = make_stampset({s: ims[s][g] for s in names}, {s: wts[s][g] for s in names}, SURVEYS, cfg, psfs=psfs)
             p, c, _ = _lm_on_stampset(ss, start_point(ss, e0[g]), cfg)
             try:
                 x = p + np.random.default_rng(g).standard_normal((25, 6)) @ np.linalg.cholesky(c).T
@@ -153,11 +171,14 @@ def main():
                 fin = np.isfinite(exact)
                 worst[k] = max(worst[k], float(np.max(np.abs(out[fin] - exact[fin]), initial=0.0)))
             order = list(kernels.items())
+            rt = {k: [] for k in kernels}
             for rnd in range(args.rounds):
                 for k, f in order[::-1] if rnd % 2 else order:
-                    t0 = time.perf_counter()
+                    t0 = time.process_time()
                     f(args.reps, x, ss.data, ss.wts, geoms[k], ss.pk, ss.fk, ss.prior_arr, MCMC_LOGL_TOL, out)
-                    best[k] = min(best[k], time.perf_counter() - t0)
+                    rt[k].append(time.process_time() - t0)
+                    best[k] = min(best[k], rt[k][-1])
+            paired.setdefault(fit, []).extend(np.array(rt["reference"]) / np.array(rt["this tree"]))
             for k in kernels:
                 t[k].append(best[k] / args.reps / 25 * 1e6)
         a, b = np.array(t["reference"]), np.array(t["this tree"])
@@ -166,7 +187,8 @@ def main():
         if args.npsf3:
             c = np.array(t["this tree, 3-Gaussian PSF"])
             rows3.append((fit, c.mean(), (c / b).mean(), np.median(c / b), (c / b).min(), (c / b).max()))
-    print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs; {n} galaxies of the real mix, batches of 25 "
+    print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, load average {load0:.2f} -> "
+          f"{os.getloadavg()[0]:.2f}; {n} galaxies of the real mix, batches of 25 "
           f"walkers about the LM point, tol = {MCMC_LOGL_TOL:g}, best of {args.rounds} interleaved rounds of "
           f"{args.reps} calls\n")
     print("| fit | galaxies | reference µs / eval | this tree µs / eval | speed-up (mean, median, min-max per "
@@ -175,6 +197,11 @@ def main():
     for fit, ng, a, b, r, rmed, rmin, rmax, wa, wb in rows:
         print(f"| {fit} | {ng} | {a:.2f} | {b:.2f} | {r:.3f}, {rmed:.3f} ({rmin:.2f}-{rmax:.2f}) "
               f"| {wa:.1e} / {wb:.1e} |")
+    if args.realistic_psf:
+        print("\nPaired per-round ratio reference / this tree (median, quartiles, over galaxies x rounds):\n")
+        for fit, v in paired.items():
+            q = np.percentile(v, [25, 50, 75])
+            print(f"- {fit}: {q[1]:.3f} ({q[0]:.3f}-{q[2]:.3f})")
     if rows3:
         print("\n| fit | 3-Gaussian PSF µs / eval | cost / 1-Gaussian PSF (mean, median, min-max per galaxy) |")
         print("| --- | --- | --- |")

@@ -14,6 +14,18 @@ Speed (see benchmarks/RESULTS.md):
   and runs down. Components with |correlation| > RHO_MAX or A h^2, C h^2 > NARROW_MAX (range
   safety, see ``_stamp_cols``) send their stamp to the row kernel (``_stamp_cross``, on the
   row recurrence of ``mixture``);
+* mixture-PSF stamps (n_psf > 1, ``_cols_fused``): the same boxes and per-component values,
+  other roundings. Components whose boxes are identical (a wide PSF Gaussian makes all its
+  ncomp_gal components cover the whole stamp: ~2/3 of the pixel work with the realistic PSFs'
+  fits) are swept together, up to NFUSE = 3 per sweep, in the split form value = u_j P_i
+  (u_j *= S_j per row, the row factor P_i = prod T: one multiply and one fused multiply-add per
+  pixel and component instead of two multiplies and an add), four rows per sweep; the first rows
+  as four chains. Results agree with the per-component kernel to ~1e-13 relative (tested,
+  tests/fit/test_psf_fused.py); one-Gaussian stamps keep the per-component kernel bit for bit.
+  Range of the split form (cut <= CHI2_CUT, |rho| <= RHO_MAX): in the box |ln P_i| <=
+  cut / (2 (1 - rho^2)) < 133 and u_j = value / P_i, so u in [norm e^-624, norm e^133]: no
+  overflow for norm <= SPLIT_NORM_MAX (stamps with a larger norm take the per-component path),
+  subnormal intermediates only for norm < ~1e-37 (speed only: their values are < 1e-265);
 * exact mode (tol = 0): each component is evaluated where its value exceeds
   exp(-CHI2_CUT / 2) = 1e-16 of its own peak (row kernel: ranges computed analytically, see
   ``mixture``; column kernel: the ellipse's bounding box, a superset);
@@ -256,13 +268,13 @@ def _same_box(box, a, b):
 
 @njit(**_JIT_NORC)
 def _cols_fused(mbuf, v, S, ex, box, order, norm, q, ncomp, nx):
-    """The pixel loops of ``_stamp_cols`` for a mixture PSF's stamp (``fuse``): the same
-    per-component values (the same recurrences, operation for operation), added to ``mbuf`` in
-    another order. Components with identical boxes (``box``, from ``_stamp_cols``; a wide PSF
-    Gaussian makes its ncomp_gal components cover the whole stamp) are swept together, up to
-    NFUSE at a time: per pixel, each one's v *= S T, and the row gets their sum, so the model
-    row is loaded and stored once per NFUSE components instead of once per component (the
-    sweep's cost is its loads and stores). ``order``: int scratch (>= 2 ncomp)."""
+    """The pixel loops of ``_stamp_cols`` for a mixture PSF's stamp (``fuse``; module
+    docstring, "Speed"): every component over the same box as there, its first row as there
+    (``_col_first_row4`` / ``_col_first_row``), its other rows in the split form u_j P_i
+    (``_fsweep1``); components with identical boxes (``box``, sorted by one integer key, stable)
+    swept together, up to NFUSE at a time (``_fsweep2``, ``_fsweep3``: the row gets their summed
+    values, loaded and stored once). Values and sums in other roundings than the per-component
+    path (~1e-16 relative per value). ``order``: int scratch (>= 2 ncomp)."""
     n = 0
     key = order[ncomp: 2 * ncomp]  # one int per box: (ilo, ihi, jlo, jhi) in 15 bits each
     for k in range(ncomp):
