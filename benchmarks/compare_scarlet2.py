@@ -5,9 +5,9 @@ several observations with their own PSFs and pixel grids ("multi-resolution"), i
 optional peer, never a dependency: nothing in ``src/`` imports it. Install it into a venv of its
 own (jax may move numpy, and the project's store digests are bit-exact):
 
-    python3 -m venv /work/scarlet-venv
-    /work/scarlet-venv/bin/pip install -e '.[dev,scarlet]'        # scarlet = ["scarlet2>=0.5.1"]
-    nice -n 19 /work/scarlet-venv/bin/python benchmarks/compare_scarlet2.py --n 16 --out s2.csv
+    python3 -m venv ../scarlet-venv
+    ../scarlet-venv/bin/pip install -e '.[dev,scarlet]'        # scarlet = ["scarlet2>=0.5.1"]
+    nice -n 19 ../scarlet-venv/bin/python benchmarks/compare_scarlet2.py --n 16 --out s2.csv
 
 Only scarlet2's public API is used (``Observation``, ``Frame.from_observations``, ``Scene``,
 ``Source``, ``SersicMorphology``, ``Parameters``/``Parameter``, ``Scene.fit``, the renderers
@@ -45,7 +45,7 @@ scarlet2 settings (docs/decisions.md#scarlet2 says why):
 - LSST in the joint fit: ``ResamplingRenderer(padding = --padding = 2)`` (the default 4 is ~8x
   slower for the same shapes), after a ``ChannelRenderer``; each observation is re-matched to
   each scene's new model frame. scarlet2 0.5.1's resampler misplaces the model by twice the
-  sub-pixel shift between the frames' central pixels (a half LSST pixel here): measured on a
+  sub-pixel shift between the frames' central pixels (half an LSST pixel here): measured on a
   test Gaussian and undone by moving the observation's CRPIX (:func:`registered_match`);
 - morphology boxes set by hand (:func:`box_side`); amplitudes started by linear least squares
   at the start morphology; sizes from shapecube's group start (second moments of each object's

@@ -3,7 +3,7 @@ that are ours: the ellipticity conventions, the CD-matrix WCS, the boxes and the
 checked against GalSim and analytic results; they need no scarlet2. The checks that run scarlet2
 itself (an optional peer, never a dependency) skip cleanly without it:
 
-    /work/scarlet-venv/bin/python -m pytest tests/fit/test_scarlet2_compare.py --run-slow
+    <scarlet2 venv>/bin/python -m pytest tests/fit/test_scarlet2_compare.py --run-slow
 """
 
 from __future__ import annotations
