@@ -212,6 +212,16 @@ def psf_outputs(n: int, ngauss: int) -> dict:
     return out
 
 
+def batch_results(n: int) -> dict:
+    """A batch's per-method result arrays (``fit_galaxies``'s), NaN-filled, flags 0."""
+    nm = len(METHODS)
+    res = {"e": np.full((n, nm, 2), np.nan), "e_lm": np.full((n, nm, 2), np.nan),
+           "fit_flags": np.zeros((n, nm), dtype=np.int32)}
+    for k in _OUTPUT_KEYS_F:
+        res[k] = np.full((n, nm), np.nan)
+    return res
+
+
 def psf_records(n: int, config: FitConfig, surveys: dict) -> dict:
     """A batch's PSF record arrays for ``config`` (NaN-filled): ``psf_outputs`` with a fitted
     mixture, and the PSF images with ``psf_images``; empty for the exact Gaussian."""
@@ -301,15 +311,7 @@ def fit_galaxies(images: dict[str, np.ndarray], weights: dict[str, np.ndarray], 
         raise ConfigError(f"fit_galaxies: config must be a FitConfig, got {type(config).__name__}")
     surveys = _default_surveys(surveys)
     n, e_start, galaxy_index = _check_batch(images, weights, e_start, galaxy_index, surveys)
-    nm = len(METHODS)
-    res = {
-        "e": np.full((n, nm, 2), np.nan),
-        "e_lm": np.full((n, nm, 2), np.nan),
-        "fit_flags": np.zeros((n, nm), dtype=np.int32),
-    }
-    for k in _OUTPUT_KEYS_F:
-        res[k] = np.full((n, nm), np.nan)
-    res.update(psf_records(n, config, surveys))
+    res = {**batch_results(n), **psf_records(n, config, surveys)}
     chains = None
     if return_chains:
         chains = {m: np.full((n, config.nsteps, config.nwalkers, 6), np.nan) for m in FIT_METHODS}

@@ -28,10 +28,9 @@ import numpy as np
 
 from shapecube.errors import ConfigError, CubeError
 from shapecube.fit import detect
-from shapecube.fit.batch import psf_records, recorded_psfs
+from shapecube.fit.batch import batch_results, psf_records, recorded_psfs
 from shapecube.fit.config import FLAG_UNDETECTED, FitConfig, wcs_jacobian
 from shapecube.fit.multi import fit_group, group_arrays
-from shapecube.schema import METHODS
 
 __all__ = ["DETECTION_IMAGES", "scene_members", "fit_scene_galaxies"]
 
@@ -64,15 +63,6 @@ def _results(n: int, with_detection: bool) -> dict:
     return out
 
 
-def _blank(n: int) -> dict:
-    nm = len(METHODS)
-    res = {"e": np.full((n, nm, 2), np.nan), "e_lm": np.full((n, nm, 2), np.nan),
-           "fit_flags": np.zeros((n, nm), dtype=np.int32)}
-    for k in ("e_err", "s2n", "T", "T_err", "F", "F_err", "acceptance"):
-        res[k] = np.full((n, nm), np.nan)
-    return res
-
-
 def fit_scene_galaxies(images: dict, weights: dict, e_start: np.ndarray, galaxy_index: np.ndarray, seed: int,
                        config: FitConfig, surveys: dict, offsets: dict, scene: np.ndarray, position: np.ndarray,
                        side: float | None, psf_fwhm: dict | None = None, single: dict | None = None,
@@ -88,7 +78,7 @@ def fit_scene_galaxies(images: dict, weights: dict, e_start: np.ndarray, galaxy_
     n = len(galaxy_index)
     sep = config.detection == "sep"
     out = _results(n, sep)
-    res = single if single is not None else _blank(n)
+    res = single if single is not None else batch_results(n)
     if single is None:
         res.update(psf_records(n, config, surveys))
     for g in range(n):
