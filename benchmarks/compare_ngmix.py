@@ -166,6 +166,18 @@ def ngmix_fitmodel(ngmix, obs, guess_sc, prior):
     return FitModel(obs=obs, model="exp", guess=sc_to_ng(guess_sc), prior=prior)
 
 
+def ngmix_exp(ngmix, pn, coeffs="ngmix"):
+    """The "exp" model at ngmix parameters pn as an ngmix GMix: ngmix's own GMixModel
+    (coeffs="ngmix") or one 'gauss' GMixModel per component with shapecube's coefficients."""
+    if coeffs == "ngmix":
+        return ngmix.GMixModel(pn, "exp")
+    from shapecube.fit.gmix.models import get_model
+
+    pk, fk = get_model("exp")
+    return ngmix.gmix.gmix_concat([ngmix.GMixModel([pn[0], pn[1], pn[2], pn[3], pn[4] * f, pn[5] * q], "gauss")
+                                   for q, f in zip(pk, fk)])
+
+
 def ngmix_exact_logpost(ngmix, images, weights, names, p_sc, prior, coeffs="ngmix"):
     """ngmix's model rendered with numpy exp (``make_image(fast_exp=False)``: no fast exp, no
     apodization): -0.5 chi^2 + ngmix's ln prior. coeffs="ngmix": ngmix's own "exp" GMixModel;
@@ -176,14 +188,7 @@ def ngmix_exact_logpost(ngmix, images, weights, names, p_sc, prior, coeffs="ngmi
         lp = prior.get_lnprob_scalar(pn)
     except ngmix.GMixRangeError:
         return -np.inf
-    if coeffs == "ngmix":
-        gm0 = ngmix.GMixModel(pn, "exp")
-    else:
-        from shapecube.fit.gmix.models import get_model
-
-        pk, fk = get_model("exp")
-        gm0 = ngmix.gmix.gmix_concat([ngmix.GMixModel([pn[0], pn[1], pn[2], pn[3], pn[4] * f, pn[5] * q], "gauss")
-                                      for q, f in zip(pk, fk)])
+    gm0 = ngmix_exp(ngmix, pn, coeffs)
     chi2 = 0.0
     for n in names:
         s = SURVEYS[n]

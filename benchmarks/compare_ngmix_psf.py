@@ -72,6 +72,7 @@ from compare_ngmix import (  # noqa: E402
     import_ngmix,
     md_table,
     ngmix_commit,
+    ngmix_exp,
     ngmix_fitmodel,
     ngmix_mcmc,
     ngmix_prior,
@@ -280,14 +281,7 @@ def ngmix_exact_logpost_psf(ngmix, obs_by_name, p_sc, prior, psfs, coeffs):
         q = pn.copy()
         q[0] += dbar[1]
         q[1] += dbar[0]
-        if coeffs == "ngmix":
-            gm0 = ngmix.GMixModel(q, "exp")
-        else:
-            from shapecube.fit.gmix.models import get_model
-
-            pk, fk = get_model("exp")
-            gm0 = ngmix.gmix.gmix_concat([ngmix.GMixModel([q[0], q[1], q[2], q[3], q[4] * f, q[5] * w], "gauss")
-                                          for w, f in zip(pk, fk)])
+        gm0 = ngmix_exp(ngmix, q, coeffs)
         m = gm0.convolve(obs.psf.gmix).make_image(obs.image.shape, jacobian=obs.jacobian, fast_exp=False)
         chi2 += float(np.sum(obs.weight * (obs.image - m) ** 2))
     return lp - 0.5 * chi2
