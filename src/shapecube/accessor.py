@@ -75,6 +75,13 @@ class ShapecubeAccessor:
 
         return neff(self._ds, snr_min=snr_min, **kwargs)
 
+    def blending(self, by: str = "separation", **kwargs) -> xr.Dataset:
+        """delta_e, m, c per bin of a blending variable and method, with bootstrap errors; the error
+        inflation against an isolated ``reference`` cube (``shapecube.analysis.blends``)."""
+        from shapecube.analysis.blends import blending
+
+        return blending(self._ds, by=by, **kwargs)
+
     @property
     def plot(self) -> _PlotNamespace:
         return _PlotNamespace(self._ds)

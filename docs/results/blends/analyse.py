@@ -1,0 +1,144 @@
+"""The tables of the blended-scenes study (docs/results/blends.md) from its stores (run.sh).
+
+Every number comes from ``shapecube.analysis.blends.blending`` (per-bin m, c, delta_e with a
+paired bootstrap against a reference cube of the same galaxies) and
+``shapecube.analysis.blends.detection_fractions``; N_eff comes from ``shapecube compare`` (its
+command is printed at the end). Stores that are missing or unfinished are skipped and named.
+
+Usage: python analyse.py STUDY_DIR [--out tables.md] [--json tables.json] [--bootstrap 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from shapecube.analysis.blends import blending, detection_fractions
+from shapecube.analysis.pending import pending_count
+from shapecube.schema import METHODS
+from shapecube.store.group import open_cube
+
+BLENDED = ("pairs-multi", "pairs-none", "pairs-sep-multi", "field-multi", "field-sep-multi")
+SEPARATION = [0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.5]  # LSST PSF FWHM (0.7"); the pairs' 0.2-3" is 0.29-4.3
+COARSE = [0.25, 1.0, 2.0, 4.5]
+FLUX = [0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 1e6]
+WIDE = [0.0, 1e3]
+
+
+def _open(study: Path, name: str):
+    path = study / f"{name}.zarr"
+    if not path.exists():
+        return None, f"{name}: no store"
+    ds = open_cube(path)
+    pending, n = pending_count(ds)
+    if pending:
+        return None, f"{name}: {pending:,} of {n:,} galaxies pending"
+    return ds.load(), None
+
+
+def _pm(v, e, digits=3):
+    return "n/a" if not np.isfinite(v) else f"{v:.{digits}f} ± {e:.{digits}f}"
+
+
+def _table(res, value, title, edges_label, extra=None):
+    rows = [f"**{title}**", "", f"| {edges_label} | n | " + " | ".join(METHODS) + (f" | {extra[0]} |" if extra else " |"),
+            "|---" * (len(METHODS) + 2 + bool(extra)) + "|"]
+    for i in range(res.sizes["bin"]):
+        b = res.isel(bin=i)
+        lo, hi = float(b["bin_lo"]), float(b["bin_hi"])
+        label = f"{lo:g}-{hi:g}" if hi < 1e2 else f"> {lo:g}"
+        n = int(b["n_galaxies"].sel({"method": "jointpix"}))
+        cells = [_pm(float(b[value].sel({"method": m})), float(b[f"{value}_err"].sel({"method": m}))) for m in METHODS]
+        if extra:
+            cells.append(_pm(float(b[extra[1]]), float(b[f"{extra[1]}_err"])))
+        rows.append(f"| {label} | {n:,} | " + " | ".join(cells) + " |")
+    return rows + [""]
+
+
+def _record(res):
+    return {k: res[k].values.tolist() for k in res.data_vars} | {"bin_lo": res["bin_lo"].values.tolist(),
+                                                                  "bin_hi": res["bin_hi"].values.tolist()}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("study", type=Path)
+    p.add_argument("--out", type=Path, default=Path(__file__).with_name("tables.md"))
+    p.add_argument("--json", type=Path, default=Path(__file__).with_name("tables.json"))
+    p.add_argument("--bootstrap", type=int, default=200)
+    a = p.parse_args(argv)
+    iso, why = _open(a.study, "isolated")
+    if iso is None:
+        raise SystemExit(f"the reference store is needed first ({why})")
+    lines, record, skipped = ["# Blended-scenes study: tables", "",
+                              f"Made by `docs/results/blends/analyse.py` from the stores of `run.sh`; "
+                              f"{a.bootstrap} bootstrap resamplings (paired with the isolated reference).", ""], {}, []
+    cubes = {}
+    for name in BLENDED:
+        ds, why = _open(a.study, name)
+        if ds is None:
+            skipped.append(why)
+            continue
+        cubes[name] = ds
+        kw = dict(reference=iso, n_bootstrap=a.bootstrap, seed=0)
+        lines += [f"## {name} ({ds.sizes['galaxy']:,} galaxies)", ""]
+        whole = blending(ds, by="separation", edges=WIDE, **kw)
+        sep = blending(ds, by="separation", edges=SEPARATION, **kw)
+        coarse = blending(ds, by="separation", edges=COARSE, **kw)
+        flux = blending(ds, by="flux_ratio", edges=FLUX, **kw)
+        record[name] = {"whole": _record(whole), "separation": _record(sep), "coarse": _record(coarse),
+                        "flux_ratio": _record(flux)}
+        lines += _table(whole, "inflation", "error inflation delta_e / delta_e(isolated), all galaxies", "separation",
+                        ("jointpix gain (isolated)", "jointpix_gain_ref"))
+        lines += _table(whole, "inflation_mad", "the same with the outlier-proof MAD: delta_e_mad / delta_e_mad(isolated)",
+                        "separation", ("jointpix gain (MAD, isolated)", "jointpix_gain_mad_ref"))
+        lines += _table(whole, "delta_e", "delta_e, all galaxies", "separation", ("jointpix gain", "jointpix_gain"))
+        lines += _table(whole, "delta_e_mad", "delta_e_mad, all galaxies", "separation",
+                        ("jointpix gain (MAD)", "jointpix_gain_mad"))
+        lines += _table(sep, "inflation", "error inflation against separation (LSST PSF FWHM)", "separation",
+                        ("jointpix gain", "jointpix_gain"))
+        lines += _table(sep, "inflation_mad", "the same with the MAD", "separation",
+                        ("jointpix gain (MAD)", "jointpix_gain_mad"))
+        lines += _table(flux, "inflation", "error inflation against the neighbour's flux ratio", "flux ratio",
+                        ("jointpix gain", "jointpix_gain"))
+        lines += _table(coarse, "m", "m against separation (LSST PSF FWHM)", "separation")
+        lines += _table(coarse, "m_ref", "m of the same galaxies isolated", "separation")
+        excluded = {m: int(whole["n_excluded"].sel({"method": m}).sum()) for m in METHODS}
+        lines += [f"flagged fits (excluded above): {excluded} of {ds.sizes['galaxy']:,}", ""]
+        if "detection_joint" in ds:
+            det = detection_fractions(ds)
+            record[name]["detection"] = {k: float(det[k]) for k in det.data_vars}
+            lines += ["**detection** (fractions of every galaxy of the truth)", "", "| catalogue | unrecognised blends | undetected |", "|---|---|---|"]
+            for cat in ("lsst", "euclid", "joint"):
+                lines.append(f"| {cat} | {_pm(float(det[f'fraction_blended_{cat}']), float(det[f'fraction_blended_{cat}_err']))} "
+                             f"| {_pm(float(det[f'fraction_undetected_{cat}']), float(det[f'fraction_undetected_{cat}_err']))} |")
+            lines.append("")
+            rows = ["| separation | " + " | ".join(f"blended {c}" for c in ("lsst", "euclid", "joint")) + " |",
+                    "|---|---|---|---|"]
+            for i in range(sep.sizes["bin"]):
+                b = sep.isel(bin=i)
+                rows.append(f"| {float(b['bin_lo']):g}-{float(b['bin_hi']):g} | " + " | ".join(
+                    _pm(float(b[f"fraction_blended_{c}"]), float(b[f"fraction_blended_{c}_err"])) for c in
+                    ("lsst", "euclid", "joint")) + " |")
+            lines += ["**unrecognised blends against separation (LSST PSF FWHM)**", ""] + rows + [""]
+    for sep_name, forced_name in (("pairs-sep-multi", "pairs-multi"), ("field-sep-multi", "field-multi")):
+        if sep_name in cubes and forced_name in cubes:
+            res = blending(cubes[sep_name], by="separation", edges=SEPARATION, reference=cubes[forced_name],
+                           n_bootstrap=a.bootstrap, seed=0)
+            record[f"{sep_name}/{forced_name}"] = _record(res)
+            lines += [f"## detection against forced positions: {sep_name} / {forced_name}", ""]
+            lines += _table(res, "inflation", "delta_e(sep detection) / delta_e(forced), the same galaxies", "separation")
+    if skipped:
+        lines += ["Not in these tables (yet): " + "; ".join(skipped), ""]
+    stores = " ".join(str(a.study / f"{n}.zarr") for n in ("isolated", *cubes))
+    lines += ["N_eff and the headline numbers: `shapecube compare " + stores + " --out <dir> --precision-grid 14 5`", ""]
+    a.out.write_text("\n".join(lines))
+    a.json.write_text(json.dumps(record, indent=1, default=float))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
