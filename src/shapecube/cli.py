@@ -139,6 +139,10 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--gelman-rubin", nargs=2, type=_positive_int, metavar=("GALAXIES", "REPEATS"),
                         help="also refit the first GALAXIES galaxies REPEATS times from different walker starts "
                         "(the run's chain settings) and report Gelman-Rubin R (paper: 1024 x 32; default: no refits)")
+    report.add_argument("--isolated", type=Path, metavar="STORE",
+                        help="a blended store only: the store of the same galaxies fitted in isolation (same seed, "
+                        "galaxy count and catalogue, sim.scene = isolated), for the error inflation per separation (default: "
+                        "none, the blended store's own precision only)")
     report.add_argument("--partial", action="store_true",
                         help="report on the finished galaxies of an unfinished store (refused otherwise); the report "
                         "says so in its first line and its table")
@@ -354,7 +358,13 @@ def cmd_report(args) -> int:
         print(f"bootstrap: {args.bootstrap} resamplings of the galaxies for the errors ...", flush=True)
         errors = bootstrap(cube, edges=edges_of(cal), n_resamples=args.bootstrap, seed=args.bootstrap_seed,
                            residuals=args.residuals)
-    path = write_report(cube, out, cal=cal, cal_acc=cal_acc, gr=gr, errors=errors, grids=choice)
+    reference = None
+    if args.isolated:
+        if "scene" not in cube.variables:
+            raise ConfigError(f"--isolated: {args.path} is not a blended store (sim.scene = 'isolated'); the option "
+                              "pairs a pairs or field store with its isolated twin")
+        reference = open_cube(args.isolated)
+    path = write_report(cube, out, cal=cal, cal_acc=cal_acc, gr=gr, errors=errors, grids=choice, reference=reference)
     st = store_status(args.path)
     secs = st["compute_seconds"]
     with open(path, "a") as fh:

@@ -14,10 +14,10 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
 from shapecube.analysis.blends import blending, detection_fractions
 from shapecube.analysis.pending import pending_count
+from shapecube.report.figures import blend_figure
+from shapecube.report.markdown import blend_table, plus_minus
 from shapecube.schema import METHODS
 from shapecube.store.group import open_cube
 
@@ -39,23 +39,8 @@ def _open(study: Path, name: str):
     return ds.load(), None
 
 
-def _pm(v, e, digits=3):
-    return "n/a" if not np.isfinite(v) else f"{v:.{digits}f} ± {e:.{digits}f}"
-
-
-def _table(res, value, title, edges_label, extra=None):
-    rows = [f"**{title}**", "", f"| {edges_label} | n | " + " | ".join(METHODS) + (f" | {extra[0]} |" if extra else " |"),
-            "|---" * (len(METHODS) + 2 + bool(extra)) + "|"]
-    for i in range(res.sizes["bin"]):
-        b = res.isel(bin=i)
-        lo, hi = float(b["bin_lo"]), float(b["bin_hi"])
-        label = f"{lo:g}-{hi:g}" if hi < 1e2 else f"> {lo:g}"
-        n = int(b["n_galaxies"].sel({"method": "jointpix"}))
-        cells = [_pm(float(b[value].sel({"method": m})), float(b[f"{value}_err"].sel({"method": m}))) for m in METHODS]
-        if extra:
-            cells.append(_pm(float(b[extra[1]]), float(b[f"{extra[1]}_err"])))
-        rows.append(f"| {label} | {n:,} | " + " | ".join(cells) + " |")
-    return rows + [""]
+def _table(res, value, title, extra=None):
+    return [f"**{title}**", "", blend_table(res, value, extra), ""]
 
 
 def _record(res):
@@ -89,23 +74,25 @@ def main(argv=None):
         sep = blending(ds, by="separation", edges=SEPARATION, **kw)
         coarse = blending(ds, by="separation", edges=COARSE, **kw)
         flux = blending(ds, by="flux_ratio", edges=FLUX, **kw)
+        for res, what in ((sep, "separation"), (flux, "flux_ratio")):
+            blend_figure(res).savefig(a.out.with_name(f"{name}-{what}.png"), dpi=110, bbox_inches="tight")
         record[name] = {"whole": _record(whole), "separation": _record(sep), "coarse": _record(coarse),
                         "flux_ratio": _record(flux)}
-        lines += _table(whole, "inflation", "error inflation delta_e / delta_e(isolated), all galaxies", "separation",
+        lines += _table(whole, "inflation", "error inflation delta_e / delta_e(isolated), all galaxies",
                         ("jointpix gain (isolated)", "jointpix_gain_ref"))
         lines += _table(whole, "inflation_mad", "the same with the outlier-proof MAD: delta_e_mad / delta_e_mad(isolated)",
-                        "separation", ("jointpix gain (MAD, isolated)", "jointpix_gain_mad_ref"))
-        lines += _table(whole, "delta_e", "delta_e, all galaxies", "separation", ("jointpix gain", "jointpix_gain"))
-        lines += _table(whole, "delta_e_mad", "delta_e_mad, all galaxies", "separation",
+                        ("jointpix gain (MAD, isolated)", "jointpix_gain_mad_ref"))
+        lines += _table(whole, "delta_e", "delta_e, all galaxies", ("jointpix gain", "jointpix_gain"))
+        lines += _table(whole, "delta_e_mad", "delta_e_mad, all galaxies",
                         ("jointpix gain (MAD)", "jointpix_gain_mad"))
-        lines += _table(sep, "inflation", "error inflation against separation (LSST PSF FWHM)", "separation",
+        lines += _table(sep, "inflation", "error inflation against separation (LSST PSF FWHM)",
                         ("jointpix gain", "jointpix_gain"))
-        lines += _table(sep, "inflation_mad", "the same with the MAD", "separation",
+        lines += _table(sep, "inflation_mad", "the same with the MAD",
                         ("jointpix gain (MAD)", "jointpix_gain_mad"))
-        lines += _table(flux, "inflation", "error inflation against the neighbour's flux ratio", "flux ratio",
+        lines += _table(flux, "inflation", "error inflation against the neighbour's flux ratio",
                         ("jointpix gain", "jointpix_gain"))
-        lines += _table(coarse, "m", "m against separation (LSST PSF FWHM)", "separation")
-        lines += _table(coarse, "m_ref", "m of the same galaxies isolated", "separation")
+        lines += _table(coarse, "m", "m against separation (LSST PSF FWHM)")
+        lines += _table(coarse, "m_ref", "m of the same galaxies isolated")
         excluded = {m: int(whole["n_excluded"].sel({"method": m}).sum()) for m in METHODS}
         lines += [f"flagged fits (excluded above): {excluded} of {ds.sizes['galaxy']:,}", ""]
         if "detection_joint" in ds:
@@ -113,15 +100,15 @@ def main(argv=None):
             record[name]["detection"] = {k: float(det[k]) for k in det.data_vars}
             lines += ["**detection** (fractions of every galaxy of the truth)", "", "| catalogue | unrecognised blends | undetected |", "|---|---|---|"]
             for cat in ("lsst", "euclid", "joint"):
-                lines.append(f"| {cat} | {_pm(float(det[f'fraction_blended_{cat}']), float(det[f'fraction_blended_{cat}_err']))} "
-                             f"| {_pm(float(det[f'fraction_undetected_{cat}']), float(det[f'fraction_undetected_{cat}_err']))} |")
+                lines.append(f"| {cat} | {plus_minus(float(det[f'fraction_blended_{cat}']), float(det[f'fraction_blended_{cat}_err']))} "
+                             f"| {plus_minus(float(det[f'fraction_undetected_{cat}']), float(det[f'fraction_undetected_{cat}_err']))} |")
             lines.append("")
             rows = ["| separation | " + " | ".join(f"blended {c}" for c in ("lsst", "euclid", "joint")) + " |",
                     "|---|---|---|---|"]
             for i in range(sep.sizes["bin"]):
                 b = sep.isel(bin=i)
                 rows.append(f"| {float(b['bin_lo']):g}-{float(b['bin_hi']):g} | " + " | ".join(
-                    _pm(float(b[f"fraction_blended_{c}"]), float(b[f"fraction_blended_{c}_err"])) for c in
+                    plus_minus(float(b[f"fraction_blended_{c}"]), float(b[f"fraction_blended_{c}_err"])) for c in
                     ("lsst", "euclid", "joint")) + " |")
             lines += ["**unrecognised blends against separation (LSST PSF FWHM)**", ""] + rows + [""]
     for sep_name, forced_name in (("pairs-sep-multi", "pairs-multi"), ("field-sep-multi", "field-multi")):
@@ -130,7 +117,7 @@ def main(argv=None):
                            n_bootstrap=a.bootstrap, seed=0)
             record[f"{sep_name}/{forced_name}"] = _record(res)
             lines += [f"## detection against forced positions: {sep_name} / {forced_name}", ""]
-            lines += _table(res, "inflation", "delta_e(sep detection) / delta_e(forced), the same galaxies", "separation")
+            lines += _table(res, "inflation", "delta_e(sep detection) / delta_e(forced), the same galaxies")
     if skipped:
         lines += ["Not in these tables (yet): " + "; ".join(skipped), ""]
     stores = " ".join(str(a.study / f"{n}.zarr") for n in ("isolated", *cubes))

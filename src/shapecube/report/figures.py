@@ -11,7 +11,7 @@ import numpy as np
 
 from shapecube.sim.survey import LSST
 
-__all__ = ["FIGURES", "METHOD_LABELS", "compare_fig3", "compare_fig6", "figure"]
+__all__ = ["FIGURES", "METHOD_LABELS", "blend_figure", "compare_fig3", "compare_fig6", "figure"]
 
 METHOD_LABELS = {"lsst": "LSST-like", "euclid": "Euclid-like", "catcomb": "CatComb", "jointpix": "JointPix"}
 _STYLE = {"lsst": ("C0", "o"), "euclid": ("C1", "s"), "catcomb": ("C2", "^"), "jointpix": ("C3", "D")}
@@ -254,4 +254,48 @@ def compare_fig3(cals, labels, bins=30, figsize=None):
             ax.set_ylabel("cells")
     for ax, d in zip(axes[-1], ("lsst", "euclid", "catcomb")):
         ax.set_xlabel(rf"$\delta\epsilon^{{\rm {METHOD_LABELS[d]}}} / \delta\epsilon^{{\rm JointPix}}$")
+    return fig
+
+
+def blend_figure(res, figsize=None):
+    """What neighbours do, from a ``shapecube.analysis.blends.blending`` result: per method against
+    the binning variable, delta_e and delta_e_mad (with a reference: the inflations over the
+    isolated twin, 1 = no loss), and the joint-pixel gain over catcomb (blended, and isolated
+    where a reference was given). Empty bins are left out; error bars are the bootstrap's."""
+    ref = "inflation" in res
+    panels = [("inflation", "inflation_mad") if ref else ("delta_e", "delta_e_mad")]
+    gain = "jointpix_gain" in res
+    fig = _figure(figsize=figsize or (11 if gain else 6, 4))
+    axes = np.atleast_1d(fig.subplots(1, 2 if gain else 1))
+    x = res["bin"].values
+    lo, hi = res["bin_lo"].values, res["bin_hi"].values
+    x = np.where(hi > 10 * np.maximum(lo, 1e-9) + 1e2, lo * 1.25, x)  # an open last bin: plotted beside its lower edge
+    ax = axes[0]
+    for m in [str(v) for v in res["method"].values]:
+        colour, marker = _STYLE.get(m, ("k", "o"))
+        for name, style in zip(panels[0], ("-", ":")):
+            y, e = res[name].sel({"method": m}).values, res[f"{name}_err"].sel({"method": m}).values
+            ok = np.isfinite(y)
+            ax.errorbar(x[ok], y[ok], yerr=e[ok], color=colour, marker=marker, ls=style, ms=4, capsize=2,
+                        label=f"{METHOD_LABELS.get(m, m)}" + (" (MAD)" if name.endswith("_mad") else ""))
+    ax.set_xscale("log" if res.attrs.get("by") == "flux_ratio" else "linear")
+    ax.set_xlabel(f"{res.attrs.get('by', 'bin')} ({res.attrs.get('units', '')})")
+    ax.set_ylabel("delta_e / delta_e(isolated)" if ref else "delta_e")
+    if ref:
+        ax.axhline(1, color="k", lw=0.8)
+    ax.legend(fontsize=7, ncol=2)
+    if gain:
+        ax = axes[1]
+        for name, label, colour in (("jointpix_gain", "blended", "C3"), ("jointpix_gain_ref", "isolated", "k")):
+            if name not in res:
+                continue
+            y, e = res[name].values, res[f"{name}_err"].values
+            ok = np.isfinite(y)
+            ax.errorbar(x[ok], y[ok], yerr=e[ok], color=colour, marker="o", ms=4, capsize=2, label=label)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_xscale(axes[0].get_xscale())
+        ax.set_xlabel(axes[0].get_xlabel())
+        ax.set_ylabel("(delta_e^CatComb - delta_e^JointPix) / delta_e^JointPix")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
     return fig

@@ -21,8 +21,8 @@ from shapecube.errors import ConfigError, CubeError
 from shapecube.report import figures as plots
 from shapecube.schema import decoded_attrs
 
-__all__ = ["compare_table", "error_note", "fit_table", "store_labels", "summary_table", "table_markdown",
-           "write_compare", "write_report"]
+__all__ = ["blend_markdown", "blend_table", "compare_table", "error_note", "fit_table", "plus_minus", "store_labels",
+           "summary_table", "table_markdown", "write_compare", "write_report"]
 
 
 def summary_table(ds=None, cal=None, cal_acc=None, ne=None, gr=None, errors=None,
@@ -111,14 +111,16 @@ CAPTIONS = {1: "input size vs magnitude", 2: "delta_e over magnitude x size",
 
 
 def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=None, dpi: int = 120, errors=None,
-                 grids=None):
+                 grids=None, reference: xr.Dataset | None = None):
     """Write ``report.md`` (the fits per method, the summary table, the grids, the run
     configuration) and the figures its products allow, ``fig1.png`` .. ``fig6.png``, into
     ``outdir`` (created); returns the path of ``report.md``. errors: a
     ``shapecube.analysis.headline.bootstrap`` result, giving the table an ``error`` column.
     grids: the grid policy's choice (``shapecube.analysis.grids.grid_policy``, computed if not
     given); the products the cube is too small for are left out, and report.md says which and
-    how many galaxies they need (Figure 1 needs only the cube)."""
+    how many galaxies they need (Figure 1 needs only the cube). A blended cube (``sim.scene``
+    pairs or field) gets a section on blending (``shapecube.analysis.blends``) and its figure,
+    ``blending.png``; reference: the same galaxies fitted in isolation, for the inflations."""
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     if grids is None:
@@ -163,8 +165,18 @@ def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=Non
     ]
     if errors is not None:
         text += [f"Statistical {error_note(errors)}.", ""]
+    if "scene" in ds.variables:
+        from shapecube.analysis.blends import blending, detection_fractions
+
+        res = blending(ds, by="separation", reference=reference)
+        plots.blend_figure(res).savefig(outdir / "blending.png", dpi=dpi, bbox_inches="tight")
+        text += ["## Blending", "", *blend_markdown(res, detection_fractions(ds))]
     text += ["## Figures", ""]
     text += [f"- Figure {n}: {CAPTIONS[n]} — ![fig{n}](fig{n}.png)" for n in drawn]
+    if "scene" in ds.variables:
+        text += ["- Blending: precision against the separation from the nearest neighbour "
+                 "(the inflation over the isolated twin where given) and the joint-pixel gain — "
+                 "![blending](blending.png)"]
     if missing:
         text += [f"- Not drawn (too few galaxies for its calibration, see Grids): Figure "
                  f"{', '.join(map(str, missing))}"]
@@ -188,6 +200,57 @@ def write_report(ds: xr.Dataset, outdir, cal=None, cal_acc=None, ne=None, gr=Non
     path = outdir / "report.md"
     path.write_text("\n".join(text))
     return path
+
+
+def plus_minus(value, error, digits=3) -> str:
+    return "n/a" if not np.isfinite(value) else f"{value:.{digits}f} ± {error:.{digits}f}"
+
+
+def blend_table(res: xr.Dataset, value: str, extra: tuple | None = None) -> str:
+    """A Markdown table of one quantity of a ``shapecube.analysis.blends.blending`` result: a row
+    per bin (its range and usable galaxies), a column per method, ``value ± value_err``; extra:
+    (header, name) of a per-bin quantity (e.g. ``jointpix_gain``) as a last column."""
+    methods = [str(m) for m in res["method"].values]
+    head = [res.attrs.get("by", "bin"), "n", *methods, *([extra[0]] if extra else [])]
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for i in range(res.sizes["bin"]):
+        b = res.isel(bin=i)
+        lo, hi = float(b["bin_lo"]), float(b["bin_hi"])
+        label = f"{lo:g}-{hi:g}" if hi < 1e2 else ("all" if lo == 0 else f"> {lo:g}")
+        cells = [plus_minus(float(b[value].sel({"method": m})), float(b[f"{value}_err"].sel({"method": m}))) for m in methods]
+        if extra:
+            cells.append(plus_minus(float(b[extra[1]]), float(b[f"{extra[1]}_err"])))
+        rows.append(f"| {label} | {int(b['n_galaxies'].max()):,} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def blend_markdown(res: xr.Dataset, det: xr.Dataset | None = None) -> list[str]:
+    """The report's lines on a blended cube from a ``blending`` result: precision (rms and MAD)
+    per bin and method, the inflation over the isolated twin where one was given, m, the
+    joint-pixel gain and the excluded fits; det: ``detection_fractions`` of the whole cube."""
+    ref = "inflation" in res
+    gain = ("jointpix gain", "jointpix_gain") if "jointpix_gain" in res else None
+    units = res.attrs.get("units", "")
+    lines = [f"Per bin of {res.attrs.get('by')} ({units}); errors from {res.attrs.get('n_bootstrap')} bootstrap "
+             "resamplings of the galaxies" + (", paired with the isolated cube" if ref else "") + ".", ""]
+    if ref:
+        lines += ["Error inflation delta_e / delta_e(isolated):", "", blend_table(res, "inflation", gain), "",
+                  "The same with the MAD (outlier-proof):", "", blend_table(res, "inflation_mad"), ""]
+    lines += ["delta_e (rms residual per component):", "", blend_table(res, "delta_e", gain), "",
+              "delta_e_mad (1.4826 x median absolute deviation):", "", blend_table(res, "delta_e_mad"), "",
+              "m:", "", blend_table(res, "m"), ""]
+    excluded = {str(m): int(res["n_excluded"].sel({"method": m}).sum()) for m in res["method"].values}
+    lines += [f"Flagged or non-finite fits (left out above): {excluded}.", ""]
+    if det is not None and len(det.data_vars):
+        lines += ["Detection (every galaxy of the truth; binomial errors):", "",
+                  "| catalogue | unrecognised blends | undetected |", "|---|---|---|"]
+        for cat in ("lsst", "euclid", "joint"):
+            if f"fraction_blended_{cat}" in det:
+                lines.append(f"| {cat} | " + " | ".join(
+                    plus_minus(float(det[f"fraction_{k}_{cat}"]), float(det[f"fraction_{k}_{cat}_err"]))
+                    for k in ("blended", "undetected")) + " |")
+        lines.append("")
+    return lines
 
 
 def error_note(boot: pd.DataFrame) -> str:
