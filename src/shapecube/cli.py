@@ -1,4 +1,4 @@
-"""The ``shapecube`` command line: run, status, report, compare."""
+"""The ``shapecube`` command line: run, status, report, compare, catalogue."""
 
 from __future__ import annotations
 
@@ -159,6 +159,19 @@ def build_parser() -> argparse.ArgumentParser:
                          help="precision grid, the same for every store (default: as report chooses it for "
                          "the smallest store)")
     _bootstrap_args(compare)
+
+    catalogue = sub.add_parser("catalogue", help="a store's catalogue: everything but the pixels (a few %% of its size)",
+                               description="Write the catalogue of a store: every variable except the pixels "
+                               "(stamps, weights, PSF images) in a store of its own, which status, report, "
+                               "compare and open_cube read like the store. The source's finished chunks are "
+                               "verified first; pending galaxies stay pending; a run cannot resume into a "
+                               "catalogue (docs/store.md#catalogues).")
+    catalogue.add_argument("path", type=Path, help="the run's Zarr store")
+    catalogue.add_argument("--out", type=Path, required=True, metavar="PATH",
+                           help="the catalogue's path, a new Zarr store (required; never overwritten)")
+    catalogue.add_argument("--float32", action="store_true",
+                           help="round floating-point variables (not the bookkeeping) to float32, relative 6e-8: "
+                           "about half the bytes (default: the store's values, bit for bit)")
     return ap
 
 
@@ -406,13 +419,24 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_catalogue(args) -> int:
+    from shapecube.store.catalogue import write_catalogue
+
+    out = write_catalogue(args.path, args.out, float32=args.float32)
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    source = sum(f.stat().st_size for f in Path(args.path).rglob("*") if f.is_file())
+    print(f"wrote {out}: {size / 2**20:.2f} MiB ({100 * size / max(source, 1):.1f}% of the store's "
+          f"{source / 2**20:.1f} MiB)")
+    return 0
+
+
 def main(argv=None) -> int:
     from shapecube.errors import ShapecubeError
 
     args = build_parser().parse_args(argv)
     try:
         return {"run": cmd_run, "status": cmd_status, "report": cmd_report,
-                "compare": cmd_compare}[args.command](args)
+                "compare": cmd_compare, "catalogue": cmd_catalogue}[args.command](args)
     except ShapecubeError as err:
         print(f"shapecube {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -24,6 +24,10 @@ READABLE_FORMATS = (1, 2)
 #: build that computed the chunk, ``shapecube.simd.build_id``; absent from stores written before it)
 BOOKKEEPING = ("status", "compute_seconds", "done_at", "build")
 
+#: the root attribute of a catalogue (``shapecube.store.catalogue``): JSON {source, left_out,
+#: float32, written_at, shapecube}
+CATALOGUE_ATTR = "shapecube_catalogue"
+
 #: the root attribute holding the fingerprints of the builds of a store's chunks: JSON {hex id: fingerprint}
 BUILDS_ATTR = "builds"
 

@@ -6,6 +6,7 @@ so a run that cannot finish, or would mix builds silently, is refused before it 
 
 from __future__ import annotations
 
+import json
 import os
 import uuid
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ from shapecube.settings import attrs_diff
 from shapecube.simd import build_fingerprint, build_hex, build_id, describe_build
 from shapecube.store.create import store_attrs
 from shapecube.store.group import (
+    CATALOGUE_ATTR,
     STORE_FORMAT,
     STORE_MARKER,
     _read_status,
@@ -67,6 +69,10 @@ def check_store(ds: xr.Dataset, path) -> str:
                              f"but only {free / 2**30:,.1f} GiB are free there")
         return "new"
     _, stored, _ = check_shapecube_store(path, arrays=False)
+    if CATALOGUE_ATTR in stored:
+        source = json.loads(stored[CATALOGUE_ATTR])["source"]
+        raise StoreError(f"{path} is a catalogue of {source} (no stamps): a run cannot resume into it; run into "
+                         "the source store or another --store path")
     mine, theirs = _run_identity(attrs), _run_identity(stored)
     # configurations are compared setting by setting: the refusal names the dotted key
     diff = attrs_diff(mine, theirs, _RUN_KEYS) + (["chunk"] if stored.get("chunk") != attrs["chunk"] else [])

@@ -93,10 +93,12 @@ def verify_store(path, variables=None) -> list[Damage]:
         stop = min(start + chunk, n)
         if not status[start:stop].all():
             continue
-        k = start // chunk
         blocks = {}
         for name, arr in galaxy_arrays.items():
             if fmt >= 2 or name in ALWAYS_FINITE:  # format 1 skipped empty chunks
+                # the Zarr chunk that holds galaxy `start`: the run's chunk in a store, the one
+                # chunk of a catalogue's variable (shapecube.store.catalogue)
+                k = start // arr.chunks[0]
                 if not _chunk_exists(arr, (k,) + (0,) * (arr.ndim - 1)):
                     damage.append(Damage(name, start, stop, "chunk missing"))
                     continue
