@@ -1,9 +1,12 @@
 """A fixed small run's store is bit-identical to the one recorded before the package's layout
 changed (issue 19): one sha256 per variable (values, dtype, dims) and one over the store's attrs.
 
-The digests in ``tests/data/store_digests.json`` were recorded by running this file as a script
-(``python tests/test_store_digests.py --record``) on the flat layout's last commit; a change that
-moves numbers on purpose records them again and says why in its commit.
+The digests in ``tests/store/data/store_digests.json`` were recorded by running this file as a
+script (``python tests/store/test_store_digests.py --record``) on the flat layout's last commit; a
+change that moves numbers on purpose records them again and says why in its commit. The MCMC's
+moments differ between builds in their last bits (``BUILD_DEPENDENT``): ``--record-build`` adds
+this machine's build to the file, and a build not recorded must agree with the recorded values
+to ``BUILD_RTOL``.
 """
 
 import hashlib
@@ -80,19 +83,63 @@ def _run(path):
     assert main(["run", "--store", str(path), *RUN]) == 0
 
 
+#: the MCMC's posterior moments: their last bits depend on the build that computed them (CPU,
+#: vector width, numba/llvmlite: docs/decisions.md#reproducibility), everything else does not
+#: (the truth, the stamps, the LM point, the acceptance and the flags are bit-identical across
+#: the builds recorded). Recorded per build (``BUILD_KEY``: {build id: {variable: digest}}) with
+#: one build's values (``VALUES_KEY``): on a build not recorded they must agree to ``BUILD_RTOL``
+BUILD_DEPENDENT = {"e", "e_err", "T", "T_err", "F", "F_err"}
+BUILD_KEY, VALUES_KEY = "build_dependent_digests", "build_dependent_values"
+BUILD_RTOL = 1e-9
+
+
+def _build_of(path) -> str:
+    from shapecube.simd import build_hex
+
+    builds = set(np.asarray(xr.open_zarr(path, consolidated=False)["build"].values).tolist())
+    assert len(builds) == 1, builds
+    return build_hex(builds.pop())
+
+
+def _values(path) -> dict:
+    ds = xr.open_zarr(path, consolidated=False)
+    return {k: np.asarray(ds[k].values).tolist() for k in sorted(BUILD_DEPENDENT)}
+
+
 def test_fixed_run_is_bit_identical_to_the_recorded_store(tmp_path):
-    _run(tmp_path / "s.zarr")
-    expected = json.loads(DIGESTS.read_text())
-    got = store_digests(tmp_path / "s.zarr")
-    assert set(got) == set(expected)
-    changed = sorted(k for k in got if got[k] != expected[k])
+    path = tmp_path / "s.zarr"
+    _run(path)
+    recorded = json.loads(DIGESTS.read_text())
+    per_build, values = recorded.pop(BUILD_KEY), recorded.pop(VALUES_KEY)
+    got = store_digests(path)
+    assert set(got) == set(recorded)
+    changed = sorted(k for k in got if k not in BUILD_DEPENDENT and got[k] != recorded[k])
     assert not changed, f"variables whose bits changed: {changed}"
+    mine = {k: got[k] for k in BUILD_DEPENDENT}
+    builds = [{k: recorded[k] for k in BUILD_DEPENDENT}, *per_build.values()]  # the first recording's build, then the others
+    if mine in builds:
+        return
+    # a build not recorded: the same numbers but for the last bits
+    now = _values(path)
+    for k in sorted(BUILD_DEPENDENT):
+        np.testing.assert_allclose(np.array(now[k], dtype=float), np.array(values[k], dtype=float), rtol=BUILD_RTOL,
+                                   atol=0, equal_nan=True, err_msg=f"{k} on build {_build_of(path)} (not recorded)")
 
 
-if __name__ == "__main__" and "--record" in sys.argv:
+if __name__ == "__main__" and {"--record", "--record-build"} & set(sys.argv):
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        _run(Path(tmp) / "s.zarr")
-        DIGESTS.write_text(json.dumps(store_digests(Path(tmp) / "s.zarr"), indent=1, sort_keys=True) + "\n")
+        path = Path(tmp) / "s.zarr"
+        _run(path)
+        got = store_digests(path)
+        if "--record" in sys.argv:  # everything anew (a change that moves numbers on purpose)
+            out = {**got, BUILD_KEY: {_build_of(path): {k: got[k] for k in sorted(BUILD_DEPENDENT)}},
+                   VALUES_KEY: _values(path)}
+        else:  # this build's digests of the build-dependent variables added, nothing else touched
+            out = json.loads(DIGESTS.read_text())
+            assert all(got[k] == out[k] for k in got if k not in BUILD_DEPENDENT), "not a build difference"
+            out.setdefault(BUILD_KEY, {})[_build_of(path)] = {k: got[k] for k in sorted(BUILD_DEPENDENT)}
+            out.setdefault(VALUES_KEY, _values(path))
+        DIGESTS.write_text(json.dumps(out, indent=1, sort_keys=True) + "\n")
     print(f"recorded {DIGESTS}")
