@@ -72,8 +72,8 @@ def psf_fit_variables() -> dict:
 #: what a blended scene's fit records per galaxy (``shapecube.fit.blends``), with detection "sep"
 #: also ``detection_S`` for S in lsst, euclid, joint: {name: (dims, dtype, units, long_name)}
 BLEND_FIT_VARIABLES = {
-    "group_size": ((), np.int32, "1", "objects in the friends-of-friends group around the galaxy's stamp centre "
-                                      "(forced: true galaxies; sep: joint detections); 1 = alone"),
+    "group_size": ((), np.int32, "1", "objects fitted with the galaxy: every object on its stamps (forced: true "
+                                      "galaxies; sep: joint detections), itself included; 1 = alone"),
     "group_flags": ((), np.int32, "1", "0 = good; else shapecube.fit.detect GROUP_* bits"),
 }
 

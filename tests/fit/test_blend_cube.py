@@ -37,8 +37,8 @@ def test_group_fits_over_a_pairs_cube(pairs):
 
 def test_forced_groups_hold_both_members_of_close_pairs(pairs):
     out = fit_cube(pairs, FitConfig(deblend="multi", **TINY)).compute()
-    close = pairs["neighbour_distance"].values < 1.4  # the friends-of-friends linking length
-    assert np.all(out["group_size"].values[close] == 2)
+    # separations 0.5-1.5": every neighbour is on the 6.4" stamps, so every group holds both
+    assert np.all(pairs["neighbour_distance"].values < 1.6) and np.all(out["group_size"].values == 2)
     assert "detection_joint" not in out  # forced: no detection record
 
 

@@ -77,9 +77,25 @@ def test_forced_group_fit_recovers_both_and_beats_the_blind_fit():
     assert np.all(np.isfinite(multi["e"])) and np.all(np.isfinite(multi["e_err"]))
 
 
-def test_far_neighbour_is_not_grouped():
-    far = [PAIR[0], (2.6, 0.0, *PAIR[1][2:])]  # beyond the 1.4" linking length, still on the 6.4" stamps
-    out = run(pair_block(far), FitConfig(**CFG), single=True)
+def test_far_neighbour_on_the_stamps_is_fitted_with_the_galaxy():
+    """A neighbour 2.2" away (three LSST PSF FWHM: beyond a friends-of-friends link of 1.4", still
+    on the 6.4" stamps) puts its light on the galaxy's stamps: it is fitted with it. Ignored, its
+    light biases the LSST single-object fit (with a 1.4" friends-of-friends group a quarter of the
+    LSST fits of a pairs study wandered off-centre, docs/decisions.md#detection)."""
+    far = [PAIR[0], (2.2, 0.0, *PAIR[1][2:])]
+    block = pair_block(far, noise=False)
+    multi = run(block, FitConfig(deblend="multi", pixel_response=True, **CFG))
+    blind = run(block, FitConfig(pixel_response=True, **CFG), single=True)
+    assert list(multi["group_size"]) == [2, 2]
+    j = METHODS.index("lsst")
+    err_multi = np.abs(multi["e_lm"][:, j] - block[2]).max()
+    err_blind = np.abs(blind["e_lm"][:, j] - block[2]).max()
+    assert err_multi < 2e-3 and err_blind > 5 * err_multi, (err_multi, err_blind)
+
+
+def test_neighbour_off_the_stamps_is_not_grouped():
+    off = [PAIR[0], (3.6, 0.0, *PAIR[1][2:])]  # beyond the stamps' half side, 3.2"
+    out = run(pair_block(off), FitConfig(**CFG), single=True)
     assert list(out["group_size"]) == [1, 1]
 
 

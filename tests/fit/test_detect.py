@@ -190,7 +190,9 @@ def test_forced_positions_are_the_truths():
     assert m.truth_outcome.tolist() == [det.MATCHED] * 3 and m.truth_detection.tolist() == [0, 1, 2]
     assert np.all(m.truth_distance == 0)
     group = det.stamp_group(f, true_positions=t)
-    assert group.index.tolist() == [0, 1] and group.flags == 0  # 1.17" apart: friends; 3.2": not
+    assert group.index.tolist() == [0, 1, 2] and group.flags == 0  # every object on the stamp
+    fof = det.stamp_group(f, true_positions=t, linking_length=1.4)
+    assert fof.index.tolist() == [0, 1] and fof.flags == 0  # 1.17" apart: friends; 3.2": not
 
 
 def test_oversized_group_is_flagged_and_kept_whole():
@@ -198,9 +200,12 @@ def test_oversized_group_is_flagged_and_kept_whole():
     ok = det.stamp_group(det.forced(ring))
     assert len(ok.index) == det.K_MAX and not ok.flags & det.GROUP_TOO_LARGE
     big = det.stamp_group(det.forced([[0.0, 0.0]] + ring + [[3.0, 3.0]]))
-    assert len(big.index) == det.K_MAX + 1 and big.flags & det.GROUP_TOO_LARGE
-    assert big.index[0] == 0 and 5 not in big.index.tolist()
+    assert sorted(big.index.tolist()) == list(range(det.K_MAX + 2)) and big.flags & det.GROUP_TOO_LARGE
+    assert big.index[0] == 0 and big.index[-1] == det.K_MAX + 1  # nearest the centre first, (3, 3) last
     assert det.decode_group_flags(big.flags) == ["TOO_LARGE"]
+    fof = det.stamp_group(det.forced([[0.0, 0.0]] + ring + [[3.0, 3.0]]), linking_length=1.4)
+    assert len(fof.index) == det.K_MAX + 1 and fof.flags & det.GROUP_TOO_LARGE
+    assert fof.index[0] == 0 and det.K_MAX + 1 not in fof.index.tolist()  # (3, 3) is no friend
 
 
 def test_stamp_group_flags_an_empty_or_off_centre_stamp():

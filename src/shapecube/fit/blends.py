@@ -10,8 +10,11 @@ light is on them. Per galaxy row, in the sky frame with the galaxy's true positi
    ``"sep"`` sep's detections on each stamp and the joint catalogue (``shapecube.fit.detect``),
    each matched to the truth: the row records its galaxy's outcome in the LSST, Euclid and joint
    catalogues (matched, unrecognised blend, undetected).
-2. The group: the friends-of-friends group of those objects holding the one nearest the stamp
-   centre (``detect.stamp_group``), with its flags.
+2. The group: every one of those objects whose position is on both stamps (``on_stamps``; a
+   forced neighbour off them is left out, a detection is on them by construction), the galaxy's
+   own first (``detect.stamp_group``), with its flags: every object whose light the fit sees
+   near the centre is modelled with it (docs/decisions.md#detection says why not a
+   friends-of-friends group).
 3. ``FitConfig.deblend = "multi"``: the group fitted at once, K objects (``fit.multi.fit_group``:
    LSST, Euclid, joint-pixel, and catcomb per object); the row gets the object at the stamp
    centre. A galaxy that detection misses gets no fit (``FLAG_UNDETECTED``, NaN): it is still one
@@ -32,7 +35,7 @@ from shapecube.fit.batch import batch_results, psf_records, recorded_psfs
 from shapecube.fit.config import FLAG_UNDETECTED, FitConfig, wcs_jacobian
 from shapecube.fit.multi import fit_group, group_arrays
 
-__all__ = ["DETECTION_IMAGES", "scene_members", "fit_scene_galaxies"]
+__all__ = ["DETECTION_IMAGES", "on_stamps", "scene_members", "fit_scene_galaxies"]
 
 #: the catalogues each galaxy's detection outcome is recorded for (``detection_S`` variables)
 DETECTION_IMAGES = ("lsst", "euclid", "joint")
@@ -53,6 +56,18 @@ def scene_members(scene: np.ndarray, position: np.ndarray, g: int, side: float |
     if side is not None:
         rel = rel - side * np.round(rel / side)
     return rows, rel
+
+
+def on_stamps(rel: np.ndarray, offsets: dict, g: int, surveys: dict) -> np.ndarray:
+    """Which of the positions ``rel`` ([m, 2] arcsec, relative to galaxy ``g``, itself first)
+    lie on both of g's stamps: within half a stamp side of each stamp's centre, in x and in y
+    (g's true position sits at ``offsets[S][g]`` from stamp S's centre). g itself always."""
+    on = np.ones(len(rel), dtype=bool)
+    for s, survey in surveys.items():
+        half = 0.5 * survey.stamp_size * survey.pixel_scale
+        on &= np.all(np.abs(rel + offsets[s][g]) <= half, axis=1)
+    on[0] = True
+    return on
 
 
 def _results(n: int, with_detection: bool) -> dict:
@@ -95,19 +110,20 @@ def fit_scene_galaxies(images: dict, weights: dict, e_start: np.ndarray, galaxy_
             own = int(group.match.truth_detection[0]) if len(joint) else -1  # the detection holding this galaxy
             if own < 0:  # undetected: no group of its own
                 members = np.zeros(0, dtype=np.int64)
-            else:  # its friends-of-friends group, its own detection first (a merged one included)
-                labels = detect.fof_groups(joint.positions)
-                others = np.flatnonzero((labels == labels[own]) & (np.arange(len(joint)) != own))
+            else:  # every detection of the stamps, its own first (a merged one included), then by distance
+                others = np.flatnonzero(np.arange(len(joint)) != own)
                 members = np.concatenate([[own], others[np.argsort(np.hypot(joint.x[others] - joint.x[own],
-                                                                            joint.y[others] - joint.y[own]))]])
+                                                                            joint.y[others] - joint.y[own]),
+                                                                   kind="stable")]])
             starts = np.column_stack([joint.x[members], joint.y[members]]) - offsets["euclid"][g]  # Euclid's grid
             truth_of = group.match.detection_truth
             e0 = np.array([e_start[rows[truth_of[j]]] if truth_of[j] >= 0 else (0.0, 0.0)
                            for j in members]).reshape(-1, 2)
             undetected = own < 0
         else:
-            group = detect.stamp_group(detect.forced(rel))
-            members = group.index
+            on = np.flatnonzero(on_stamps(rel, offsets, g, surveys))
+            group = detect.stamp_group(detect.forced(rel[on]))
+            members = on[group.index]
             starts = np.column_stack([group.x, group.y])
             e0 = e_start[rows[members]].reshape(-1, 2)
             undetected = False

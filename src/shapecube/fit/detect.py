@@ -52,7 +52,9 @@ MINAREA = 5
 #: (docs/decisions.md#detection)
 KERNEL_FWHM = 0.3
 KERNEL_MIN_FWHM_PX = 2.0
-#: the friends-of-friends linking length (arcsec): twice the LSST PSF FWHM (docs/decisions.md#detection)
+#: a friends-of-friends linking length (arcsec) for :func:`fof_groups`: twice the LSST PSF FWHM.
+#: Not the stamp groups' default: a galaxy's light reaches further than its PSF's, and every
+#: object on a stamp is fitted with it (:func:`stamp_group`, docs/decisions.md#detection)
 LINKING_LENGTH = 2.0 * LSST.psf_fwhm
 #: the radius (arcsec) within which a detection and a true position not settled by the segments
 #: are matched, and within which the object nearest a stamp's centre is its own galaxy: half the
@@ -458,10 +460,14 @@ class StampGroup:
     match: Match | None = None
 
 
-def stamp_group(detections: Detections, *, linking_length=LINKING_LENGTH, centre_radius=MATCH_RADIUS,
+def stamp_group(detections: Detections, *, linking_length=None, centre_radius=MATCH_RADIUS,
                 true_positions=None, k_max=K_MAX) -> StampGroup:
-    """The friends-of-friends group (:func:`fof_groups`) holding the object nearest the stamp
-    centre, flagged GROUP_TOO_LARGE beyond ``k_max`` members (kept whole: never dropped),
+    """The group to fit around a stamp's centre: every object of ``detections`` (the objects on
+    the stamp: its detections, or the forced positions on it), the one nearest the centre first,
+    the others by distance from the centre. ``linking_length`` (arcsec): only the
+    friends-of-friends group (:func:`fof_groups`) holding the nearest object instead (an option;
+    a neighbour beyond it still puts its light on the stamp: docs/decisions.md#detection).
+    Flagged GROUP_TOO_LARGE beyond ``k_max`` members (kept whole: never dropped),
     GROUP_CENTRE_UNDETECTED when that object is farther than ``centre_radius`` (arcsec),
     GROUP_EMPTY when there is none, GROUP_TRUNCATED when a member touches the stamp edge and,
     with ``true_positions``, GROUP_CENTRE_BLENDED when the truth nearest the centre is an
@@ -477,8 +483,11 @@ def stamp_group(detections: Detections, *, linking_length=LINKING_LENGTH, centre
         return StampGroup(np.zeros(0, dtype=np.int64), empty, empty, empty,
                           flags | GROUP_EMPTY | GROUP_CENTRE_UNDETECTED, match)
     r = np.hypot(detections.x, detections.y)
-    labels = fof_groups(detections.positions, linking_length)
-    members = np.flatnonzero(labels == labels[np.argmin(r)])
+    if linking_length is None:
+        members = np.arange(len(detections))
+    else:
+        labels = fof_groups(detections.positions, linking_length)
+        members = np.flatnonzero(labels == labels[np.argmin(r)])
     members = members[np.argsort(r[members], kind="stable")]
     if r[members[0]] > centre_radius:
         flags |= GROUP_CENTRE_UNDETECTED
