@@ -1,19 +1,21 @@
 #!/usr/bin/env bash
 # The realistic-PSF study (docs/results/realistic-psf.md): every variant, in the order they were run.
-# Usage: docs/results/realistic-psf/run.sh STUDY_DIR   (stores go there, outside the repository)
-# Resumable: run it again after an interruption; a finished store is skipped by `shapecube run`
-# (it resumes the pending chunks, of which there are none).
+# Usage: docs/results/realistic-psf/run.sh STUDY_DIR [VARIANT...]   (stores go to STUDY_DIR, outside the
+# repository; each finished variant's catalogue to docs/results/realistic-psf/catalogues/, see ../study.sh)
+# Resumable across sessions: a variant with a catalogue is skipped, an unfinished store resumes.
 set -euo pipefail
-S=${1:?usage: run.sh STUDY_DIR}
-mkdir -p "$S"
+S=${1:?usage: run.sh STUDY_DIR [VARIANT...]}
+shift
+VARIANTS=("$@")
+C=$(cd "$(dirname "$0")" && pwd)/catalogues
+mkdir -p "$S" "$C"
+source "$(dirname "$0")/../study.sh"
 # the validated proxy chain of docs/results/sensitivity.md (stretch, 20 walkers x (100 + 100))
 R="--seed 7 --sampler stretch --walkers 20 --burn 100 --steps 100 --chunk 256 --workers 2 --no-progress"
 N="--galaxies 8192"
 E="--set lsst.psf_e1=0.05 --set euclid.psf_e1=0.05"          # PSF ellipticity 0.05 (for c)
 K="--set lsst.psf_profile=kolmogorov"                          # realistic LSST
 A="--set euclid.psf_profile=airy"                              # realistic Euclid
-run() { local name=$1; shift; echo "== $name $(date -u +%H:%M:%S)"; /usr/bin/time -f "$name wall %e s user %U s sys %S s" \
-        nice -n 19 shapecube run $R "$@" --store "$S/$name.zarr"; }
 run both-3g      $N $E $K $A --set fit.psf_ngauss=3
 run both-1g      $N $E $K $A --set fit.psf_ngauss=1
 run gauss-exact  $N $E
