@@ -76,6 +76,7 @@ UNITS = {
     "n_exposures": "exposures", "shear_sigma": "per shear component", "nwalkers": "walkers",
     "nburn": "steps", "nsteps": "steps", "thin": "steps", "lm_max_nfev": "function evaluations",
     "psf_ngauss": "Gaussians (0 = the exact Gaussian)", "psf_oversample": "PSF samples per stamp pixel",
+    "psf_s2n": "matched-filter S/N of the PSF star (0 = the noiseless PSF image)",
     "psf_beta": "Moffat index", "psf_lam_nm": "nm", "psf_diam_m": "m",
     "psf_obscuration": "linear fraction of the aperture",
     "psf_nstruts": "struts", "psf_jitter_fwhm": "arcsec", "psf_e1": "reduced shear g", "psf_e2": "reduced shear g",

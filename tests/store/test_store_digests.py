@@ -33,9 +33,10 @@ NEW_VARIABLES = {"psf_fwhm_lsst", "psf_fwhm_euclid", "psf_e_lsst", "psf_e_euclid
 #: out of the recorded simulation_config, so the attrs digest stays the recorded one
 NEW_SURVEY_FIELDS = {"psf_profile", "psf_beta", "psf_lam_nm", "psf_diam_m", "psf_obscuration", "psf_nstruts",
                      "psf_jitter_fwhm", "psf_e1", "psf_e2", "psf_fwhm_scatter"}
-#: FitConfig fields added since (issue 21: the PSF model and the start; issue 22: the blend fits), at
-#: their defaults (the exact Gaussian PSF, the true start, no deblending) in this run: left out of the recorded fit_config likewise
-NEW_FIT_FIELDS = {"psf_ngauss", "psf_oversample", "psf_images", "start", "deblend", "detection"}
+#: FitConfig fields added since (issue 21: the PSF model, its star's S/N and the start; issue 22: the blend
+#: fits), at their defaults (the exact Gaussian PSF, no star, the true start, no deblending) in this run: left
+#: out of the recorded fit_config likewise
+NEW_FIT_FIELDS = {"psf_ngauss", "psf_oversample", "psf_images", "psf_s2n", "start", "deblend", "detection"}
 #: SimConfig fields added since (issue 21: the registration; issue 22: the scenes), at their defaults
 #: (aligned frames, no error, isolated galaxies) in this run: left out of the recorded
 #: simulation_config likewise; an aligned run of isolated galaxies records no registration or scene

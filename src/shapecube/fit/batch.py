@@ -70,11 +70,11 @@ from shapecube.fit.config import (
 )
 from shapecube.fit.lm import _lm_on_stampset, _project, start_point
 from shapecube.fit.mcmc import run_mcmc
-from shapecube.fit.psf import PSF_PARAMS, fitter_psf, packed_mixture
+from shapecube.fit.psf import PSF_PARAMS, fitter_psf, packed_mixture, star_image
 from shapecube.schema import METHODS
 from shapecube.sim.seeds import galaxy_rng
 
-__all__ = ["fit_galaxies", "fit_one", "galaxy_psfs", "moments_start", "psf_outputs"]
+__all__ = ["fit_galaxies", "fit_one", "galaxy_psfs", "moments_start", "psf_outputs", "star_stream"]
 
 log = logging.getLogger(__name__)
 
@@ -187,16 +187,37 @@ def _psf_image(survey, fwhm, oversample: int):
     return psf_image(survey, fwhm, oversample=oversample).astype(np.float32)
 
 
+def star_stream(survey: str) -> str:
+    """Name of the random stream of a galaxy's PSF star in ``survey`` (``FitConfig.psf_s2n``)."""
+    return f"psf_star:{survey}"
+
+
+def _star(name, survey, fwhm, galaxy_index, seed, config):
+    """The noisy star of galaxy ``galaxy_index`` in survey ``name`` (float64): the true PSF image
+    plus noise from the galaxy's own stream, so any chunking draws the same star."""
+    from shapecube.sim.psf import psf_image
+
+    rng = galaxy_rng(seed, galaxy_index, star_stream(name))
+    return star_image(psf_image(survey, fwhm, oversample=config.psf_oversample), config.psf_s2n, rng)
+
+
 def galaxy_psfs(surveys: dict, psf_fwhm: dict | None, g: int, galaxy_index: int, seed: int,
                 config: FitConfig) -> dict:
     """{survey: (PsfMixture, quality)} of galaxy ``g`` of a batch (``shapecube.fit.psf.fitter_psf``):
-    its PSF of FWHM ``psf_fwhm[survey][g]`` (None: the survey's nominal), fitted once per distinct
-    PSF in a process (cached). ``galaxy_index`` and ``seed`` name the galaxy's streams, for PSF
-    models that will draw noise (none does yet)."""
+    its PSF of FWHM ``psf_fwhm[survey][g]`` (None: the survey's nominal). Noiseless
+    (``config.psf_s2n`` = 0): fitted once per distinct PSF in a process (cached). From a noisy
+    star (psf_s2n > 0): fitted per galaxy and survey, the star's noise drawn from
+    ``galaxy_rng(seed, galaxy_index, star_stream(survey))`` (independent of ``config.repeat``:
+    the star is data, like the stamps' noise)."""
     out = {}
     for name in ("lsst", "euclid"):
         fwhm = None if psf_fwhm is None or psf_fwhm.get(name) is None else float(psf_fwhm[name][g])
-        out[name] = _noiseless_psf(surveys[name], fwhm, config.psf_ngauss, config.psf_oversample)
+        if config.psf_s2n > 0:
+            rng = galaxy_rng(seed, galaxy_index, star_stream(name))
+            out[name] = fitter_psf(surveys[name], fwhm, config.psf_ngauss, config.psf_oversample,
+                                   s2n=config.psf_s2n, rng=rng)
+        else:
+            out[name] = _noiseless_psf(surveys[name], fwhm, config.psf_ngauss, config.psf_oversample)
     return out
 
 
@@ -247,7 +268,10 @@ def recorded_psfs(res: dict, g: int, surveys: dict, psf_fwhm: dict | None, galax
             res[f"psf_e_err_{s}"][g] = e_err
             if config.psf_images:
                 fwhm = None if psf_fwhm is None else float(psf_fwhm[s][g])
-                res[f"psf_image_{s}"][g] = _psf_image(surveys[s], fwhm, config.psf_oversample)
+                if config.psf_s2n > 0:  # the star the mixture was fitted to (redrawn from its stream)
+                    res[f"psf_image_{s}"][g] = _star(s, surveys[s], fwhm, galaxy_index, seed, config)
+                else:
+                    res[f"psf_image_{s}"][g] = _psf_image(surveys[s], fwhm, config.psf_oversample)
     return {s: m[0] for s, m in models.items()}
 
 

@@ -124,10 +124,12 @@ class FitConfig:
     The PSF the fits convolve with (docs/decisions.md#psf-model): psf_ngauss = 0 (default, the
     paper's): the true PSF, known exactly as one Gaussian (only for ``psf_profile = "gaussian"``
     surveys; ``shapecube.fit.psf.fitter_psf`` refuses any other); 1 ... 5: a mixture of that
-    many Gaussians fitted by EM to the PSF's noiseless image (pixel-convolved, sampled every
-    pixel_scale / psf_oversample arcsec; docs/decisions.md#psf-model says why noisy star images
-    are not offered yet); psf_images: also store each of those PSF images in the cube
-    (``psf_image_S``, float32; ~150 KiB per galaxy for Euclid oversampled by 4).
+    many Gaussians fitted by EM to the PSF's image (pixel-convolved, sampled every
+    pixel_scale / psf_oversample arcsec): psf_s2n = 0 (default) the noiseless image, > 0 a
+    noisy star of that matched-filter S/N per galaxy and survey (the mixture plus a flat
+    background, ``shapecube.fit.psf.fit_star_mixture``; needs psf_ngauss >= 1); psf_images: also
+    store each of those PSF images in the cube (``psf_image_S``, float32; ~150 KiB per galaxy
+    for Euclid oversampled by 4).
     start: "truth" (the paper's) or "moments" (adaptive moments of the stamps, STARTS).
     deblend, detection: blended scenes only (``shapecube.fit.blends``, DEBLENDS, DETECTIONS):
     "none" (each stamp one object, neighbours ignored) or "multi" (the group around the galaxy
@@ -150,6 +152,7 @@ class FitConfig:
     psf_ngauss: int = 0
     psf_oversample: int = 1
     psf_images: bool = False
+    psf_s2n: float = 0.0
     start: str = "truth"
     deblend: str = "none"
     detection: str = "forced"
@@ -202,6 +205,10 @@ class FitConfig:
         if self.psf_images and self.psf_ngauss == 0:
             raise ConfigError("FitConfig.psf_images stores the PSF images the mixtures are fitted to: "
                               "it needs psf_ngauss >= 1")
+        _pos("psf_s2n", allow_zero=True)
+        if self.psf_s2n > 0 and self.psf_ngauss == 0:
+            raise ConfigError(f"FitConfig.psf_s2n = {self.psf_s2n:g} fits the PSF model to a noisy star: "
+                              "it needs psf_ngauss >= 1 (the exact Gaussian of psf_ngauss = 0 is not fitted)")
         if self.start not in STARTS:
             raise ConfigError(f"FitConfig.start must be one of {STARTS}, got {self.start!r}")
         if self.deblend not in DEBLENDS:

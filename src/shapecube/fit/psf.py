@@ -64,10 +64,12 @@ __all__ = [
     "PSF_FLAG_NOT_CONVERGED",
     "PSF_FLAG_NO_FLUX",
     "fit_psf_mixture",
+    "fit_star_mixture",
     "image_moments",
     "exact_gaussian_psf",
     "fitter_psf",
     "packed_mixture",
+    "star_image",
 ]
 
 #: ``PsfMixture.flags`` bits of a failed fit (module docstring)
@@ -82,6 +84,17 @@ _S_LO, _S_HI = 0.3, 1.6
 #: fraction of (T/2)^2, is degenerate
 _W_MIN = 1e-10
 _DET_MIN = 1e-14
+#: ``fit_star_mixture``: the default pedestal's margin above -min(I), in robust noise sigmas, and
+#: the flat component's least start weight
+_PEDESTAL_SIGMAS = 3.0
+_WF_START = 0.01
+
+
+def _robust_sigma(values) -> float:
+    """The noise sigma of pixels that are mostly sky: 1.4826 x the median absolute deviation
+    from the median (the normal distribution's MAD is 0.6745 sigma)."""
+    v = np.asarray(values, dtype=np.float64)
+    return float(1.4826 * np.median(np.abs(v - np.median(v))))
 
 
 def image_moments(image, pixel_scale: float, weight=None):
@@ -192,6 +205,114 @@ def _em(X, Y, V, w, mu, cov, tol, maxiter, det_min, w_min):
     return _EM_MAXITER, maxiter
 
 
+@njit(cache=True, nogil=True)
+def _em_flat(X, Y, V, w, mu, cov, wf, inv_area, tol, maxiter, det_min, w_min):
+    """ECM iterations of concentric Gaussians plus a flat component (``fit_star_mixture``): as
+    ``_em``, with the uniform density inv_area (1 / the area of the used pixels, arcsec^-2) of
+    weight wf[0] as one more component (its responsibility in the E step, its weight the only
+    parameter of its M step; a flat weight that reaches 0 stays 0, a pure mixture), and one
+    centre shared by the Gaussians, so the M step is two conditional maximisations (the centre
+    given the covariances, then the covariances about it: ECM, Meng & Rubin 1993, Biometrika
+    80, 267; L still never decreases). w, mu (every row the centre), cov, wf are updated in
+    place; the Gaussians' and the flat's weights sum to 1. Returns (status, iterations) as
+    ``_em``."""
+    n = w.size
+    npix = X.size
+    tot = 0.0
+    for p in range(npix):
+        tot += V[p]
+    A = np.empty(n)
+    B = np.empty(n)
+    C = np.empty(n)
+    lnorm = np.empty(n)
+    lp = np.empty(n)
+    acc = np.empty((n, 6))
+    L_old = -np.inf
+    for it in range(1, maxiter + 1):
+        for j in range(n):
+            det = cov[j, 0] * cov[j, 2] - cov[j, 1] * cov[j, 1]
+            if not (det > det_min and w[j] > w_min):
+                return _EM_DEGENERATE, it
+            A[j] = cov[j, 2] / det
+            B[j] = -cov[j, 1] / det
+            C[j] = cov[j, 0] / det
+            lnorm[j] = math.log(w[j]) - math.log(2.0 * math.pi * math.sqrt(det))
+        lflat = math.log(wf[0] * inv_area) if wf[0] > 0.0 else -np.inf
+        acc[:, :] = 0.0
+        accf = 0.0
+        L = 0.0
+        for p in range(npix):
+            if V[p] == 0.0:
+                continue
+            x = X[p]
+            y = Y[p]
+            mx = lflat
+            for j in range(n):
+                u = x - mu[j, 0]
+                v = y - mu[j, 1]
+                lp[j] = lnorm[j] - 0.5 * (A[j] * u * u + 2.0 * B[j] * u * v + C[j] * v * v)
+                mx = max(mx, lp[j])
+            rf = math.exp(lflat - mx)
+            sr = rf
+            for j in range(n):
+                lp[j] = math.exp(lp[j] - mx)
+                sr += lp[j]
+            L += V[p] * (mx + math.log(sr))
+            f = V[p] / sr
+            accf += rf * f
+            for j in range(n):
+                r = lp[j] * f
+                acc[j, 0] += r
+                acc[j, 1] += r * x
+                acc[j, 2] += r * y
+                acc[j, 3] += r * x * x
+                acc[j, 4] += r * x * y
+                acc[j, 5] += r * y * y
+        L /= tot
+        if not math.isfinite(L):
+            return _EM_DEGENERATE, it
+        if L - L_old < tol:
+            return _EM_CONVERGED, it
+        L_old = L
+        wf[0] = accf / tot
+        # CM step 1, the common centre given the covariances of this E step: the maximum of
+        # sum_j sum_p V_p r_pj ln N(x_p; c, Psi_j) over c solves
+        # (sum_j n_j Psi_j^-1) c = sum_j n_j Psi_j^-1 xbar_j (xbar_j: component j's weighted mean)
+        pxx = 0.0
+        pxy = 0.0
+        pyy = 0.0
+        qx = 0.0
+        qy = 0.0
+        for j in range(n):
+            nj = acc[j, 0]
+            if not (nj > 0.0):
+                return _EM_DEGENERATE, it
+            xb = acc[j, 1] / nj
+            yb = acc[j, 2] / nj
+            pxx += nj * A[j]
+            pxy += nj * B[j]
+            pyy += nj * C[j]
+            qx += nj * (A[j] * xb + B[j] * yb)
+            qy += nj * (B[j] * xb + C[j] * yb)
+        dp = pxx * pyy - pxy * pxy
+        if not (dp > 0.0):
+            return _EM_DEGENERATE, it
+        cx = (pyy * qx - pxy * qy) / dp
+        cy = (pxx * qy - pxy * qx) / dp
+        # CM step 2: weights, and each covariance about that centre
+        for j in range(n):
+            nj = acc[j, 0]
+            w[j] = nj / tot
+            xb = acc[j, 1] / nj
+            yb = acc[j, 2] / nj
+            mu[j, 0] = cx
+            mu[j, 1] = cy
+            cov[j, 0] = acc[j, 3] / nj - 2.0 * cx * xb + cx * cx
+            cov[j, 1] = acc[j, 4] / nj - cx * yb - cy * xb + cx * cy
+            cov[j, 2] = acc[j, 5] / nj - 2.0 * cy * yb + cy * cy
+    return _EM_MAXITER, maxiter
+
+
 def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, maxiter: int = 5000,
                     weight=None) -> PsfMixture:
     """Fit ``ngauss`` (1 ... NPSF_MAX) Gaussians to a PSF image by EM (module docstring).
@@ -259,6 +380,97 @@ def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, m
     return PsfMixture(w, mu, cov, resid, niter, converged, flags)
 
 
+def fit_star_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, maxiter: int = 5000,
+                     weight=None, pedestal: float | None = None) -> tuple[PsfMixture, float, float]:
+    """Fit ``ngauss`` Gaussians plus a flat background to a noisy star image by EM (the module
+    docstring's "Noisy stars"). Returns (mixture, flux, sky): the ``PsfMixture`` of the star
+    (weights normalised to 1 over the Gaussians; ``residual`` = sqrt(sum (I - s - F m)^2 / sum
+    (I - s)^2) over the used pixels, the noise included), the star's fitted flux F (image units
+    x arcsec^2, as ``image_moments``'s) and the fitted sky level s (image units per pixel). Flags
+    as :func:`fit_psf_mixture` (never raises for bad data: NaN flux and sky then), with
+    ``PSF_FLAG_NO_FLUX`` also for an image whose sum is not positive.
+
+    pedestal: the constant B added to the image so that every point weight is >= 0 (default
+    ``_PEDESTAL_SIGMAS`` robust noise sigmas above -min(I), at least -min(I); ValueError for a B
+    < -min(I)); the flat component's fitted weight absorbs it with the sky and the noise's mean,
+    and the result does not depend on B in expectation. tol: the rise of L per iteration in nats
+    per unit of the star's flux (L per unit of the pedestalled image's total, rescaled by
+    total / flux, so that the stopping point does not move with B)."""
+    ngauss = int(ngauss)
+    if not 1 <= ngauss <= NPSF_MAX:
+        raise ValueError(f"fit_star_mixture: ngauss must be in 1 ... {NPSF_MAX}, got {ngauss}")
+    h = float(pixel_scale)
+    if not (h > 0 and math.isfinite(h)):
+        raise ValueError(f"fit_star_mixture: pixel_scale must be > 0, got {pixel_scale!r}")
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2 or img.size == 0 or not np.all(np.isfinite(img)):
+        return _failed(ngauss, PSF_FLAG_BAD_IMAGE), math.nan, math.nan
+    use = np.ones(img.shape, bool)
+    if weight is not None:
+        wmap = np.asarray(weight, dtype=np.float64)
+        if wmap.shape != img.shape or not np.all(np.isfinite(wmap)):
+            return _failed(ngauss, PSF_FLAG_BAD_IMAGE), math.nan, math.nan
+        use = wmap > 0
+    if not use.any():
+        return _failed(ngauss, PSF_FLAG_NO_FLUX), math.nan, math.nan
+    ny, nx = img.shape
+    X = np.ascontiguousarray(np.broadcast_to(pixel_coords(nx, h)[None, :], img.shape)[use])
+    Y = np.ascontiguousarray(np.broadcast_to(pixel_coords(ny, h)[:, None], img.shape)[use])
+    I = img[use]
+    npix = I.size
+    floor = max(0.0, -float(I.min()))
+    if pedestal is None:
+        B = floor + _PEDESTAL_SIGMAS * _robust_sigma(I)
+    else:
+        B = float(pedestal)
+        if not (B >= floor and math.isfinite(B)):
+            raise ValueError(f"fit_star_mixture: pedestal must be >= -min(image) = {floor!r}, got {pedestal!r}")
+    V = I + B
+    tot = float(V.sum())
+    flux_pix = float(I.sum())
+    Vc = np.clip(I, 0.0, None)
+    totc = float(Vc.sum())
+    if not (flux_pix > 0 and totc > 0 and tot > 0):
+        return _failed(ngauss, PSF_FLAG_NO_FLUX), math.nan, math.nan
+    # the start: the Gaussians from the clipped image's moments (as fit_psf_mixture's start), the
+    # flat with the pedestal's share of the total (at least _WF_START: a sky the image shows
+    # without negative pixels, B = 0, must be reachable; a weight of 0 stays 0)
+    cx = (Vc @ X) / totc
+    cy = (Vc @ Y) / totc
+    u, v = X - cx, Y - cy
+    ixx, ixy, iyy = (Vc @ (u * u)) / totc, (Vc @ (u * v)) / totc, (Vc @ (v * v)) / totc
+    T0 = ixx + iyy
+    if not (T0 > 0 and ixx * iyy - ixy * ixy > _DET_MIN * (0.5 * T0) ** 2):
+        return _failed(ngauss, PSF_FLAG_DEGENERATE), math.nan, math.nan
+    scales = np.ones(1) if ngauss == 1 else np.geomspace(_S_LO, _S_HI, ngauss)
+    wf = np.array([min(max(B * npix / tot, _WF_START), 1.0 - _WF_START)])
+    w = np.full(ngauss, (1.0 - wf[0]) / ngauss)
+    mu = np.tile([cx, cy], (ngauss, 1))
+    cov = np.outer(scales, [ixx, ixy, iyy])
+    inv_area = 1.0 / (npix * h * h)
+    status, niter = _em_flat(X, Y, V, w, mu, cov, wf, inv_area, float(tol) * flux_pix / tot, int(maxiter),
+                             _DET_MIN * (0.5 * T0) ** 2, _W_MIN)
+    converged = status == _EM_CONVERGED
+    flags = PSF_FLAG_DEGENERATE if status == _EM_DEGENERATE else 0
+    det = cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2
+    if not (np.all(np.isfinite(cov)) and np.all(np.isfinite(mu)) and np.all(np.isfinite(w)) and math.isfinite(wf[0])):
+        flags |= PSF_FLAG_DEGENERATE
+    elif not np.all((det > _DET_MIN * (0.5 * T0) ** 2) & (cov[:, 0] > 0) & (w > _W_MIN)):
+        flags |= PSF_FLAG_DEGENERATE
+    if not converged:
+        flags |= PSF_FLAG_NOT_CONVERGED
+    if flags & PSF_FLAG_DEGENERATE:
+        return _failed(ngauss, flags, niter), math.nan, math.nan
+    wsum = float(w.sum())
+    flux = tot * wsum * h * h
+    sky = wf[0] * tot / npix - B
+    psf = PsfMixture(w / wsum, mu, cov, math.nan, niter, converged, flags)
+    star = I - sky
+    model = flux * psf.image(img.shape, h)[use]
+    resid = float(np.sqrt(np.sum((star - model) ** 2) / np.sum(star * star)))
+    return PsfMixture(w / wsum, mu, cov, resid, niter, converged, flags), flux, sky
+
+
 # --- the PSF each fit convolves with (FitConfig.psf_ngauss, psf_oversample, psf_s2n) -----------
 
 #: per-galaxy PSF record of a fit with a fitted mixture: (flags, residual, T error, e1 error, e2 error)
@@ -301,16 +513,30 @@ def exact_gaussian_psf(survey, fwhm: float | None = None) -> PsfMixture:
     return PsfMixture(np.ones(1), np.zeros((1, 2)), np.array([[ixx, ixy, iyy]]))
 
 
-def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int = 1) -> tuple[PsfMixture, tuple]:
+def star_image(truth, s2n: float, rng) -> np.ndarray:
+    """A noisy star: the PSF image ``truth`` plus Gaussian pixel noise of the sigma that makes
+    its matched-filter S/N sqrt(sum truth^2) / sigma equal ``s2n`` (the galaxies' s2n at the
+    truth, ``StampSet.s2n``), drawn from ``rng`` (a numpy Generator) as one standard normal
+    per pixel, row by row."""
+    truth = np.asarray(truth, dtype=np.float64)
+    sigma = math.sqrt(float(np.sum(truth * truth))) / float(s2n)
+    return truth + sigma * rng.standard_normal(truth.shape)
+
+
+def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int = 1, s2n: float = 0.0,
+               rng=None) -> tuple[PsfMixture, tuple]:
     """The PSF model one fit of a ``survey`` stamp convolves with, and its quality.
 
     ngauss = 0: :func:`exact_gaussian_psf` (quality NaN, flags 0). ngauss >= 1: the true PSF of
     total FWHM ``fwhm`` (``shapecube.sim.psf.psf_image``: pixel-convolved, sampled every
-    pixel_scale / oversample arcsec on a stamp_size * oversample image), noiseless, fitted by
-    :func:`fit_psf_mixture`; fitted on a finer grid than the
+    pixel_scale / oversample arcsec on a stamp_size * oversample image), fitted by
+    :func:`fit_psf_mixture` as it is (``s2n`` = 0) or, ``s2n`` > 0, as a noisy star
+    (:func:`star_image` with the numpy Generator ``rng``) by :func:`fit_star_mixture`; fitted on a finer grid than the
     stamps' the mixture describes the pixel-convolved PSF, the one the stamps' model evaluates
     at pixel centres. Quality (``PSF_QUALITY``): flags (0 or ``PSF_FLAG_*``; a flagged PSF is
-    returned as it is, never replaced), the relative pixel residual, and the mixture's size
+    returned as it is, never replaced), the relative pixel residual against the true PSF's
+    image I (unit sum), sqrt(sum (I - h^2 m)^2 / sum I^2) with m the unit-flux mixture's
+    image (for ``s2n`` = 0 the fit's own residual), and the mixture's size
     and ellipticity errors against the true PSF's image, both from adaptive moments (GalSim
     HSM) on the same grid: T_err = (sigma_model / sigma_true)^2 - 1, e_err = g_model - g_true."""
     from shapecube.sim.psf import psf_image
@@ -319,12 +545,19 @@ def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int = 1) -> 
         return exact_gaussian_psf(survey, fwhm), (0, math.nan, math.nan, (math.nan, math.nan))
     h = survey.pixel_scale / int(oversample)
     truth = psf_image(survey, fwhm, oversample=int(oversample))
-    psf = fit_psf_mixture(truth, h, int(ngauss))
+    if s2n > 0:
+        psf = fit_star_mixture(star_image(truth, s2n, rng), h, int(ngauss))[0]
+    else:
+        psf = fit_psf_mixture(truth, h, int(ngauss))
     if psf.flags:
         return psf, (int(psf.flags), psf.residual, math.nan, (math.nan, math.nan))
+    model = psf.image(truth.shape, h)
+    resid = psf.residual
+    if s2n > 0:
+        resid = float(np.sqrt(np.sum((truth - h * h * model) ** 2) / np.sum(truth * truth)))
     st, g1t, g2t = _adaptive(truth, h)
-    sm, g1m, g2m = _adaptive(psf.image(truth.shape, h), h)
-    return psf, (0, psf.residual, (sm / st) ** 2 - 1.0, (g1m - g1t, g2m - g2t))
+    sm, g1m, g2m = _adaptive(model, h)
+    return psf, (0, resid, (sm / st) ** 2 - 1.0, (g1m - g1t, g2m - g2t))
 
 
 def packed_mixture(psf: PsfMixture, ngauss: int) -> np.ndarray:

@@ -1,0 +1,98 @@
+"""PSF mixtures fitted to noisy stars (``FitConfig.psf_s2n``; docs/decisions.md#psf-model): the size
+and ellipticity errors of the mixture against the true PSF over many noise realisations, for the
+mixture-plus-flat EM (``fit_star_mixture``, what the fits use) and, for contrast, the plain EM with
+negative pixels clipped (``fit_psf_mixture`` on the noisy star); and the cost per fit. Not a test.
+
+    NUMBA_NUM_THREADS=1 python benchmarks/psf_stars.py [--n 100] [--s2n 1000 300 100]
+        [--cases lsst-kolmogorov euclid-airy lsst-gaussian] [--pedestal-sigmas 3] [--tol 1e-8]
+
+Errors as ``fitter_psf`` records them (adaptive moments, GalSim HSM, of the unit-flux mixture's
+image and of the true PSF image on the same grid): T_err = (sigma_model / sigma_true)^2 - 1,
+e_err = g_model - g_true. Stars: ``star_image`` (matched-filter S/N), realisation k of a case
+drawn from ``galaxy_rng(1, k, "psf_star:<survey>")`` as the fits draw galaxy k's star. The
+noiseless fit's errors (the mixture's own misfit, the floor the noisy fits scatter about) are
+printed with each case.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+from shapecube.fit import psf as P
+from shapecube.sim.psf import psf_image
+from shapecube.sim.seeds import galaxy_rng
+from shapecube.sim.survey import EUCLID, LSST
+
+CASES = {
+    "lsst-kolmogorov": (LSST.replace(psf_profile="kolmogorov"), 3),
+    "euclid-airy": (EUCLID.replace(psf_profile="airy"), 3),
+    "lsst-gaussian": (LSST, 1),
+}
+
+
+def _errors(mix, truth, h, ref):
+    if mix.flags:
+        return math.nan, math.nan, math.nan
+    s, g1, g2 = P._adaptive(mix.image(truth.shape, h), h)
+    return (s / ref[0]) ** 2 - 1.0, g1 - ref[1], g2 - ref[2]
+
+
+def _summary(label, rows, t):
+    a = np.asarray(rows, dtype=float)
+    ok = np.all(np.isfinite(a), axis=1)
+    a = a[ok]
+    n = len(a)
+    m, s = a.mean(axis=0), a.std(axis=0, ddof=1)
+    print(f"    {label:10s} T_err {m[0]:+.5f} +- {s[0] / math.sqrt(n):.5f} (sd {s[0]:.5f})   "
+          f"e1_err {m[1]:+.5f} +- {s[1] / math.sqrt(n):.5f} (sd {s[1]:.5f})   "
+          f"e2_err {m[2]:+.5f} +- {s[2] / math.sqrt(n):.5f} (sd {s[2]:.5f})   "
+          f"flagged {int((~ok).sum())}/{len(ok)}   {1e3 * np.median(t):.0f} ms/fit (median)")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=100)
+    ap.add_argument("--s2n", type=float, nargs="+", default=[1000.0, 300.0, 100.0])
+    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--pedestal-sigmas", type=float, default=None, help="the pedestal's margin (default: the module's)")
+    ap.add_argument("--tol", type=float, default=1e-8)
+    ap.add_argument("--no-clipped", action="store_true")
+    args = ap.parse_args(argv)
+    if args.pedestal_sigmas is not None:
+        P._PEDESTAL_SIGMAS = args.pedestal_sigmas
+    print(f"pedestal: -min(I) + {P._PEDESTAL_SIGMAS} robust sigmas; tol {args.tol:g}; {args.n} stars per row")
+    for case in args.cases:
+        survey, ng = CASES[case]
+        h = survey.pixel_scale
+        truth = psf_image(survey, None)
+        ref = P._adaptive(truth, h)
+        P.fit_star_mixture(truth, h, ng)  # compile
+        floor = _errors(P.fit_psf_mixture(truth, h, ng), truth, h, ref)
+        print(f"{case} ({ng} Gaussians), noiseless fit: T_err {floor[0]:+.5f}, e_err ({floor[1]:+.1e}, {floor[2]:+.1e})")
+        for s2n in args.s2n:
+            print(f"  S/N {s2n:g}")
+            bg, cl, tb, tc, its = [], [], [], [], []
+            for k in range(args.n):
+                star = P.star_image(truth, s2n, galaxy_rng(1, k, f"psf_star:{survey.name}"))
+                t0 = time.perf_counter()
+                mix = P.fit_star_mixture(star, h, ng, tol=args.tol)[0]
+                tb.append(time.perf_counter() - t0)
+                its.append(mix.niter)
+                bg.append(_errors(mix, truth, h, ref))
+                if not args.no_clipped:
+                    t0 = time.perf_counter()
+                    mc = P.fit_psf_mixture(star, h, ng, tol=args.tol)
+                    tc.append(time.perf_counter() - t0)
+                    cl.append(_errors(mc, truth, h, ref))
+            _summary("flat EM", bg, tb)
+            print(f"    {'':10s} EM iterations median {int(np.median(its))}, max {max(its)}")
+            if not args.no_clipped:
+                _summary("clipped EM", cl, tc)
+
+
+if __name__ == "__main__":
+    main()
