@@ -37,10 +37,34 @@ What the mixture describes: the image as sampled, so a PSF drawn with the pixel 
 used with ``pixel_response=False``; one drawn with ``method="no_pixel"`` gives the PSF itself.
 The moments are those of the image's finite stamp (a Moffat's wings beyond it are not seen).
 
-Noise: negative pixels (a noisy star) are clipped to 0 before the fit (EM needs non-negative
-weights) and pixels of zero ``weight`` (if a weight map is given) are left out; clipping biases
-the fitted size up slightly where the noise is comparable to the wings (the residual reports
-the mismatch). A PSF that cannot be fitted is flagged (``PSF_FLAG_*`` in ``PsfMixture.flags``),
+Noise: ``fit_psf_mixture`` clips negative pixels to 0 before the fit (EM needs non-negative
+weights) and leaves out pixels of zero ``weight`` (if a weight map is given); on a noisy star
+the clipped noise is a positive floor the Gaussians must cover, which biases the size up
+(benchmarks/RESULTS.md: +35% for Euclid's Airy at S/N 300, 7x for one Gaussian on LSST's
+Gaussian PSF). Noisy stars are fitted by ``fit_star_mixture`` instead.
+
+Noisy stars (``fit_star_mixture``, ``FitConfig.psf_s2n``). The star I_p = F m(x_p) + s + n_p
+(flux F, unit-flux mixture m, sky s per pixel, noise n_p of mean 0) plus a constant pedestal B
+>= -min(I) is a non-negative point weight V_p = I_p + B, and the density fitted to it is the
+mixture plus a flat component, sum_j w_j N(x; c, Psi_j) + w_f / A (A the area of the used
+pixels): the uniform "noise" component of model-based clustering (Banfield & Raftery 1993,
+Biometrics 49, 803; Fraley & Raftery 2002, JASA 97, 611), whose weight here takes
+the sky, the pedestal and the noise's mean, so that the Gaussians see the star alone: F = (sum_p
+V_p) (sum_j w_j) h^2 and s = w_f sum_p V_p / N_pix - B. The fitted equations sum_p V_p d ln f(x_p)
+/ d theta = 0 hold in expectation at the truth whatever B, for a star that is such a mixture
+(E V_p is the model's value up to the normalisation), so B moves the result only by noise (it sets the weighting: a larger B is
+nearer least squares, and slower to converge); the default is -min(I) plus 3 robust sigmas.
+The Gaussians share one centre (a star's PSF is one object; it also removes the freedom of a
+Gaussian to wander onto a noise peak): the M step is then two conditional maximisations, the
+centre given the covariances and the covariances about it (ECM, Meng & Rubin 1993, Biometrika
+80, 267), L never decreasing. Each covariance's eigenvalues are held at or above the variance of
+a pixel, h^2 / 12 (a star is pixel-convolved; the constrained M step clips the eigenvalues,
+Ingrassia 2004, Stat. Methods Appl. 13, 151): unconstrained, a Gaussian collapsing onto one
+bright noise pixel raises L without bound (Hathaway 1985, Ann. Stat. 13, 795). A fit whose star
+has a matched-filter S/N sum(m I) / (sigma |m|) below 10 against the residual's robust noise is
+flagged ``PSF_FLAG_NO_FLUX`` (pure noise fits to S/N ~ 4).
+
+A PSF that cannot be fitted is flagged (``PSF_FLAG_*`` in ``PsfMixture.flags``),
 never replaced: a non-finite or non-2-D image (``PSF_FLAG_BAD_IMAGE``), no positive flux
 (``PSF_FLAG_NO_FLUX``), EM not converged within ``maxiter`` (``PSF_FLAG_NOT_CONVERGED``), a
 Gaussian whose weight vanished or whose covariance is not positive definite
@@ -88,6 +112,14 @@ _DET_MIN = 1e-14
 #: the flat component's least start weight
 _PEDESTAL_SIGMAS = 3.0
 _WF_START = 0.01
+#: ``fit_star_mixture``: a fitted star of matched-filter S/N below this (against the robust noise
+#: of the residual) is flagged ``PSF_FLAG_NO_FLUX``: pure noise fits to S/N ~ 4
+_STAR_S2N_MIN = 10.0
+#: ``fit_star_mixture``: the least eigenvalue of a Gaussian's covariance, in pixels^2 of the image
+#: fitted: a pixel's own variance 1/12 (a star is pixel-convolved: each Gaussian of a mixture of
+#: the PSF, convolved with the pixel, is at least that wide; noiseless fits of Kolmogorov and Airy
+#: x jitter PSFs have no Gaussian below 0.56 pixel in sigma, 0.31 pixel^2)
+_VAR_MIN_PIXELS = 1.0 / 12.0
 
 
 def _robust_sigma(values) -> float:
@@ -206,16 +238,20 @@ def _em(X, Y, V, w, mu, cov, tol, maxiter, det_min, w_min):
 
 
 @njit(cache=True, nogil=True)
-def _em_flat(X, Y, V, w, mu, cov, wf, inv_area, tol, maxiter, det_min, w_min):
+def _em_flat(X, Y, V, w, mu, cov, wf, fix_wf, inv_area, var_min, tol, maxiter, det_min, w_min):
     """ECM iterations of concentric Gaussians plus a flat component (``fit_star_mixture``): as
     ``_em``, with the uniform density inv_area (1 / the area of the used pixels, arcsec^-2) of
     weight wf[0] as one more component (its responsibility in the E step, its weight the only
     parameter of its M step; a flat weight that reaches 0 stays 0, a pure mixture), and one
     centre shared by the Gaussians, so the M step is two conditional maximisations (the centre
     given the covariances, then the covariances about it: ECM, Meng & Rubin 1993, Biometrika
-    80, 267; L still never decreases). w, mu (every row the centre), cov, wf are updated in
-    place; the Gaussians' and the flat's weights sum to 1. Returns (status, iterations) as
-    ``_em``."""
+    80, 267; L still never decreases). fix_wf: the flat's weight is held at wf[0] (a known sky)
+    and the Gaussians' weights share 1 - wf[0] in proportion to their n_j. Each covariance's eigenvalues are held >= var_min
+    (arcsec^2): the M step's maximum over that constrained set clips the scatter matrix's
+    eigenvalues (Ingrassia 2004, Stat. Methods Appl. 13, 151), which bounds L (a Gaussian
+    collapsing onto one noise pixel makes the unconstrained L unbounded, Hathaway 1985, Ann.
+    Stat. 13, 795). w, mu (every row the centre), cov, wf are updated in place; the Gaussians'
+    and the flat's weights sum to 1. Returns (status, iterations) as ``_em``."""
     n = w.size
     npix = X.size
     tot = 0.0
@@ -274,7 +310,11 @@ def _em_flat(X, Y, V, w, mu, cov, wf, inv_area, tol, maxiter, det_min, w_min):
         if L - L_old < tol:
             return _EM_CONVERGED, it
         L_old = L
-        wf[0] = accf / tot
+        if not fix_wf:
+            wf[0] = accf / tot
+        ntot = 0.0
+        for j in range(n):
+            ntot += acc[j, 0]
         # CM step 1, the common centre given the covariances of this E step: the maximum of
         # sum_j sum_p V_p r_pj ln N(x_p; c, Psi_j) over c solves
         # (sum_j n_j Psi_j^-1) c = sum_j n_j Psi_j^-1 xbar_j (xbar_j: component j's weighted mean)
@@ -302,14 +342,32 @@ def _em_flat(X, Y, V, w, mu, cov, wf, inv_area, tol, maxiter, det_min, w_min):
         # CM step 2: weights, and each covariance about that centre
         for j in range(n):
             nj = acc[j, 0]
-            w[j] = nj / tot
+            w[j] = nj / ntot * (1.0 - wf[0]) if fix_wf else nj / tot
             xb = acc[j, 1] / nj
             yb = acc[j, 2] / nj
             mu[j, 0] = cx
             mu[j, 1] = cy
-            cov[j, 0] = acc[j, 3] / nj - 2.0 * cx * xb + cx * cx
-            cov[j, 1] = acc[j, 4] / nj - cx * yb - cy * xb + cx * cy
-            cov[j, 2] = acc[j, 5] / nj - 2.0 * cy * yb + cy * cy
+            sxx = acc[j, 3] / nj - 2.0 * cx * xb + cx * cx
+            sxy = acc[j, 4] / nj - cx * yb - cy * xb + cx * cy
+            syy = acc[j, 5] / nj - 2.0 * cy * yb + cy * cy
+            # eigenvalues m +- r; below var_min: S' = var_min 1 + (max(l1, var_min) - var_min) P1,
+            # P1 = (S - l2 1) / (2 r) the projector on the larger eigenvalue's direction
+            m = 0.5 * (sxx + syy)
+            r = math.sqrt(0.25 * (sxx - syy) ** 2 + sxy * sxy)
+            if m - r < var_min:
+                l1 = m + r
+                if r > 0.0 and l1 > var_min:
+                    k = (l1 - var_min) / (2.0 * r)
+                    sxx = var_min + k * (sxx - (m - r))
+                    syy = var_min + k * (syy - (m - r))
+                    sxy = k * sxy
+                else:
+                    sxx = var_min
+                    syy = var_min
+                    sxy = 0.0
+            cov[j, 0] = sxx
+            cov[j, 1] = sxy
+            cov[j, 2] = syy
     return _EM_MAXITER, maxiter
 
 
@@ -380,22 +438,29 @@ def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, m
     return PsfMixture(w, mu, cov, resid, niter, converged, flags)
 
 
-def fit_star_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, maxiter: int = 5000,
-                     weight=None, pedestal: float | None = None) -> tuple[PsfMixture, float, float]:
+def fit_star_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, maxiter: int = 20000,
+                     weight=None, pedestal: float | None = None,
+                     sky: float | None = None) -> tuple[PsfMixture, float, float]:
     """Fit ``ngauss`` Gaussians plus a flat background to a noisy star image by EM (the module
     docstring's "Noisy stars"). Returns (mixture, flux, sky): the ``PsfMixture`` of the star
     (weights normalised to 1 over the Gaussians; ``residual`` = sqrt(sum (I - s - F m)^2 / sum
     (I - s)^2) over the used pixels, the noise included), the star's fitted flux F (image units
     x arcsec^2, as ``image_moments``'s) and the fitted sky level s (image units per pixel). Flags
     as :func:`fit_psf_mixture` (never raises for bad data: NaN flux and sky then), with
-    ``PSF_FLAG_NO_FLUX`` also for an image whose sum is not positive.
+    ``PSF_FLAG_NO_FLUX`` also for an image whose sum is not positive and for a fitted star of
+    matched-filter S/N below ``_STAR_S2N_MIN`` (pure noise). maxiter: ECM converges more slowly
+    than the noiseless EM (the flat takes most of the pedestalled image: ~1000-2000 iterations
+    at S/N 100, a few cases 5000-10000), hence the larger default.
 
     pedestal: the constant B added to the image so that every point weight is >= 0 (default
-    ``_PEDESTAL_SIGMAS`` robust noise sigmas above -min(I), at least -min(I); ValueError for a B
-    < -min(I)); the flat component's fitted weight absorbs it with the sky and the noise's mean,
+    ``_PEDESTAL_SIGMAS`` robust noise sigmas above -min(I); ValueError for a B < max(0,
+    -min(I))); the flat component's fitted weight absorbs it with the sky and the noise's mean,
     and the result does not depend on B in expectation. tol: the rise of L per iteration in nats
     per unit of the star's flux (L per unit of the pedestalled image's total, rescaled by
-    total / flux, so that the stopping point does not move with B)."""
+    total / flux, so that the criterion does not scale with B; ECM still converges more slowly
+    for a larger B, the flat's share of the image). sky: None (default) fitted; a number, the
+    sky known (image units per pixel): the flat's weight held at (B + sky) N_pix / sum V (B at
+    least -sky), the Gaussians' flux sum(I - sky) h^2; returned as given."""
     ngauss = int(ngauss)
     if not 1 <= ngauss <= NPSF_MAX:
         raise ValueError(f"fit_star_mixture: ngauss must be in 1 ... {NPSF_MAX}, got {ngauss}")
@@ -419,12 +484,18 @@ def fit_star_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, 
     I = img[use]
     npix = I.size
     floor = max(0.0, -float(I.min()))
+    if sky is not None:
+        sky = float(sky)
+        if not math.isfinite(sky):
+            raise ValueError(f"fit_star_mixture: a known sky must be finite, got {sky!r}")
+        floor = max(floor, -sky)
     if pedestal is None:
         B = floor + _PEDESTAL_SIGMAS * _robust_sigma(I)
     else:
         B = float(pedestal)
         if not (B >= floor and math.isfinite(B)):
-            raise ValueError(f"fit_star_mixture: pedestal must be >= -min(image) = {floor!r}, got {pedestal!r}")
+            raise ValueError(f"fit_star_mixture: pedestal must be >= max(0, -min(image), -sky) = {floor!r}, "
+                             f"got {pedestal!r}")
     V = I + B
     tot = float(V.sum())
     flux_pix = float(I.sum())
@@ -443,13 +514,18 @@ def fit_star_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, 
     if not (T0 > 0 and ixx * iyy - ixy * ixy > _DET_MIN * (0.5 * T0) ** 2):
         return _failed(ngauss, PSF_FLAG_DEGENERATE), math.nan, math.nan
     scales = np.ones(1) if ngauss == 1 else np.geomspace(_S_LO, _S_HI, ngauss)
-    wf = np.array([min(max(B * npix / tot, _WF_START), 1.0 - _WF_START)])
+    if sky is None:
+        wf = np.array([min(max(B * npix / tot, _WF_START), 1.0 - _WF_START)])
+    else:
+        wf = np.array([(B + sky) * npix / tot])
+        if not 0.0 <= wf[0] < 1.0:  # no flux above the known sky
+            return _failed(ngauss, PSF_FLAG_NO_FLUX), math.nan, math.nan
     w = np.full(ngauss, (1.0 - wf[0]) / ngauss)
     mu = np.tile([cx, cy], (ngauss, 1))
     cov = np.outer(scales, [ixx, ixy, iyy])
     inv_area = 1.0 / (npix * h * h)
-    status, niter = _em_flat(X, Y, V, w, mu, cov, wf, inv_area, float(tol) * flux_pix / tot, int(maxiter),
-                             _DET_MIN * (0.5 * T0) ** 2, _W_MIN)
+    status, niter = _em_flat(X, Y, V, w, mu, cov, wf, sky is not None, inv_area, _VAR_MIN_PIXELS * h * h,
+                             float(tol) * flux_pix / tot, int(maxiter), _DET_MIN * (0.5 * T0) ** 2, _W_MIN)
     converged = status == _EM_CONVERGED
     flags = PSF_FLAG_DEGENERATE if status == _EM_DEGENERATE else 0
     det = cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2
@@ -463,10 +539,18 @@ def fit_star_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, 
         return _failed(ngauss, flags, niter), math.nan, math.nan
     wsum = float(w.sum())
     flux = tot * wsum * h * h
-    sky = wf[0] * tot / npix - B
+    if sky is None:
+        sky = wf[0] * tot / npix - B
     psf = PsfMixture(w / wsum, mu, cov, math.nan, niter, converged, flags)
     star = I - sky
     model = flux * psf.image(img.shape, h)[use]
+    # a star not there: flagged, never passed on as a PSF. Its S/N is the data's along the fitted
+    # model (matched filter, sum(m I) / (sigma |m|)), not |m| / sigma, which a Gaussian collapsed
+    # onto one bright noise pixel makes arbitrarily large; pure noise fits to S/N ~ 4
+    noise = _robust_sigma(star - model)
+    s2n = float(model @ star) / (noise * math.sqrt(float(model @ model))) if noise > 0 else math.inf
+    if not s2n >= _STAR_S2N_MIN:
+        return _failed(ngauss, flags | PSF_FLAG_NO_FLUX, niter), math.nan, math.nan
     resid = float(np.sqrt(np.sum((star - model) ** 2) / np.sum(star * star)))
     return PsfMixture(w / wsum, mu, cov, resid, niter, converged, flags), flux, sky
 
@@ -546,6 +630,8 @@ def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int = 1, s2n
     h = survey.pixel_scale / int(oversample)
     truth = psf_image(survey, fwhm, oversample=int(oversample))
     if s2n > 0:
+        if rng is None:
+            raise ValueError("fitter_psf: a star (s2n > 0) needs the numpy Generator rng of its noise")
         psf = fit_star_mixture(star_image(truth, s2n, rng), h, int(ngauss))[0]
     else:
         psf = fit_psf_mixture(truth, h, int(ngauss))
