@@ -6,6 +6,7 @@ simulated star's is) and, for contrast, the plain EM with negative pixels clippe
 
     NUMBA_NUM_THREADS=1 python benchmarks/psf_stars.py [--n 100] [--s2n 1000 300 100]
         [--cases lsst-kolmogorov euclid-airy lsst-gaussian] [--variants ...] [--pedestal-sigmas 3] [--tol 1e-8]
+        [--clock wall|cpu]
 
 Errors as ``fitter_psf`` records them (adaptive moments, GalSim HSM, of the unit-flux mixture's
 image and of the true PSF image on the same grid): T_err = (sigma_model / sigma_true)^2 - 1,
@@ -67,11 +68,14 @@ def main(argv=None):
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--pedestal-sigmas", type=float, default=None, help="the pedestal's margin (default: the module's)")
     ap.add_argument("--tol", type=float, default=1e-8)
+    ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                    help="ms/fit as wall time (perf_counter) or CPU time (process_time: a shared machine)")
     args = ap.parse_args(argv)
+    clock = time.perf_counter if args.clock == "wall" else time.process_time
     if args.pedestal_sigmas is not None:
         P._PEDESTAL_SIGMAS = args.pedestal_sigmas
     print(f"pedestal: -min(I) + {P._PEDESTAL_SIGMAS} robust sigmas; tol {args.tol:g}; {args.n} stars per row; "
-          "oversample 1 (FitConfig.psf_oversample's default)")
+          f"oversample 1 (FitConfig.psf_oversample's default); ms/fit: {args.clock} time")
     print("\n| PSF | S/N | fit | T_err mean +- se | T_err sd | e1_err mean +- se | e1_err sd | e2_err mean +- se "
           "| e2_err sd | flagged | ms/fit | iterations (median, max) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -88,9 +92,9 @@ def main(argv=None):
             for name in args.variants:
                 rows, t, its = [], [], []
                 for star in stars:
-                    t0 = time.perf_counter()
+                    t0 = clock()
                     mix = VARIANTS[name](star, h, ng, args.tol)
-                    t.append(time.perf_counter() - t0)
+                    t.append(clock() - t0)
                     its.append(mix.niter)
                     rows.append(_errors(mix, truth, h, ref))
                 m, se, sd, nflag = _summary(rows)

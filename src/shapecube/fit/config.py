@@ -126,8 +126,10 @@ class FitConfig:
     surveys; ``shapecube.fit.psf.fitter_psf`` refuses any other); 1 ... 5: a mixture of that
     many Gaussians fitted by EM to the PSF's image (pixel-convolved, sampled every
     pixel_scale / psf_oversample arcsec): psf_s2n = 0 (default) the noiseless image, > 0 a
-    noisy star of that matched-filter S/N per galaxy and survey (the mixture plus a flat
-    background, ``shapecube.fit.psf.fit_star_mixture``; needs psf_ngauss >= 1); psf_images: also
+    noisy star of that matched-filter S/N per galaxy and survey (its noise from the galaxy's
+    stream ``psf_star:S``, so any chunking draws the same star; fitted as the mixture plus a flat
+    background, ``shapecube.fit.psf.fit_star_mixture``; needs psf_ngauss >= 1; the PSF errors
+    it brings are measured in docs/decisions.md#psf-model); psf_images: also
     store each of those PSF images in the cube (``psf_image_S``, float32; ~150 KiB per galaxy
     for Euclid oversampled by 4).
     start: "truth" (the paper's) or "moments" (adaptive moments of the stamps, STARTS).

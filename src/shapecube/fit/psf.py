@@ -40,8 +40,8 @@ The moments are those of the image's finite stamp (a Moffat's wings beyond it ar
 Noise: ``fit_psf_mixture`` clips negative pixels to 0 before the fit (EM needs non-negative
 weights) and leaves out pixels of zero ``weight`` (if a weight map is given); on a noisy star
 the clipped noise is a positive floor the Gaussians must cover, which biases the size up
-(benchmarks/RESULTS.md: +35% for Euclid's Airy at S/N 300, 7x for one Gaussian on LSST's
-Gaussian PSF). Noisy stars are fitted by ``fit_star_mixture`` instead.
+(benchmarks/RESULTS.md: +35% for Euclid's Airy at S/N 300, 8.4 times the truth for one
+Gaussian on LSST's Gaussian PSF). Noisy stars are fitted by ``fit_star_mixture`` instead.
 
 Noisy stars (``fit_star_mixture``, ``FitConfig.psf_s2n``). The star I_p = F m(x_p) + s + n_p
 (flux F, unit-flux mixture m, sky s per pixel, noise n_p of mean 0) plus a constant pedestal B
@@ -481,25 +481,25 @@ def fit_star_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, 
     ny, nx = img.shape
     X = np.ascontiguousarray(np.broadcast_to(pixel_coords(nx, h)[None, :], img.shape)[use])
     Y = np.ascontiguousarray(np.broadcast_to(pixel_coords(ny, h)[:, None], img.shape)[use])
-    I = img[use]
-    npix = I.size
-    floor = max(0.0, -float(I.min()))
+    data = img[use]
+    npix = data.size
+    floor = max(0.0, -float(data.min()))
     if sky is not None:
         sky = float(sky)
         if not math.isfinite(sky):
             raise ValueError(f"fit_star_mixture: a known sky must be finite, got {sky!r}")
         floor = max(floor, -sky)
     if pedestal is None:
-        B = floor + _PEDESTAL_SIGMAS * _robust_sigma(I)
+        B = floor + _PEDESTAL_SIGMAS * _robust_sigma(data)
     else:
         B = float(pedestal)
         if not (B >= floor and math.isfinite(B)):
             raise ValueError(f"fit_star_mixture: pedestal must be >= max(0, -min(image), -sky) = {floor!r}, "
                              f"got {pedestal!r}")
-    V = I + B
+    V = data + B
     tot = float(V.sum())
-    flux_pix = float(I.sum())
-    Vc = np.clip(I, 0.0, None)
+    flux_pix = float(data.sum())
+    Vc = np.clip(data, 0.0, None)
     totc = float(Vc.sum())
     if not (flux_pix > 0 and totc > 0 and tot > 0):
         return _failed(ngauss, PSF_FLAG_NO_FLUX), math.nan, math.nan
@@ -542,7 +542,7 @@ def fit_star_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, 
     if sky is None:
         sky = wf[0] * tot / npix - B
     psf = PsfMixture(w / wsum, mu, cov, math.nan, niter, converged, flags)
-    star = I - sky
+    star = data - sky
     model = flux * psf.image(img.shape, h)[use]
     # a star not there: flagged, never passed on as a PSF. Its S/N is the data's along the fitted
     # model (matched filter, sum(m I) / (sigma |m|)), not |m| / sigma, which a Gaussian collapsed
