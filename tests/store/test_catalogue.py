@@ -160,3 +160,17 @@ def test_cli_catalogue(source, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "MiB" in r.stdout and "% of the store" in r.stdout
     xr.testing.assert_allclose(open_cube(tmp_path / "c.zarr")["e"].astype(float), open_cube(source)["e"], rtol=1e-7)
+
+
+def test_the_studies_kept_catalogues_are_whole():
+    """The catalogues the studies keep in the repository (docs/results/*/catalogues, written by
+    their run.sh) open and verify: a corrupted or half-committed one fails here."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2] / "docs" / "results"
+    for path in sorted(root.glob("*/catalogues/*.zarr")):
+        ds = open_cube(path)
+        assert CATALOGUE_ATTR in ds.attrs and not pixel_variables(ds), path
+        assert verify_store(path) == [], path
+        st = store_status(path)
+        assert st["galaxies_done"] == st["galaxies_total"], f"{path}: a kept catalogue of an unfinished run"
