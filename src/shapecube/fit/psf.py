@@ -157,6 +157,58 @@ _EM_CONVERGED, _EM_MAXITER, _EM_DEGENERATE = 0, 1, 2
 
 
 @njit(cache=True, nogil=True)
+def _e_step(X, Y, V, w, mu, cov, lflat, det_min, w_min, A, B, C, lnorm, lp, acc):
+    """One E step of ``_em`` and ``_em_flat``: each Gaussian's precision (A, B, C) and log
+    normalisation (lnorm, its weight included) into the given arrays, then one pass over the
+    pixels: the responsibilities (log densities shifted by their maximum, the flat component's
+    log density ``lflat`` among them; -inf: none) and into ``acc`` (n, 6) the weighted sums of 1,
+    x, y, x^2, xy, y^2 per Gaussian. Returns (ok, L, accf): ok False for a determinant <= det_min
+    or a weight <= w_min (nothing else computed), L = sum_p V_p ln(sum of densities) (not yet
+    divided by the total), accf the flat component's responsibility sum."""
+    n = w.size
+    for j in range(n):
+        det = cov[j, 0] * cov[j, 2] - cov[j, 1] * cov[j, 1]
+        if not (det > det_min and w[j] > w_min):
+            return False, 0.0, 0.0
+        A[j] = cov[j, 2] / det
+        B[j] = -cov[j, 1] / det
+        C[j] = cov[j, 0] / det
+        lnorm[j] = math.log(w[j]) - math.log(2.0 * math.pi * math.sqrt(det))
+    flat = lflat > -np.inf
+    acc[:, :] = 0.0
+    accf = 0.0
+    L = 0.0
+    for p in range(X.size):
+        if V[p] == 0.0:
+            continue
+        x = X[p]
+        y = Y[p]
+        mx = lflat
+        for j in range(n):
+            u = x - mu[j, 0]
+            v = y - mu[j, 1]
+            lp[j] = lnorm[j] - 0.5 * (A[j] * u * u + 2.0 * B[j] * u * v + C[j] * v * v)
+            mx = max(mx, lp[j])
+        rf = math.exp(lflat - mx) if flat else 0.0
+        sr = rf
+        for j in range(n):
+            lp[j] = math.exp(lp[j] - mx)
+            sr += lp[j]
+        L += V[p] * (mx + math.log(sr))
+        f = V[p] / sr
+        accf += rf * f
+        for j in range(n):
+            r = lp[j] * f
+            acc[j, 0] += r
+            acc[j, 1] += r * x
+            acc[j, 2] += r * y
+            acc[j, 3] += r * x * x
+            acc[j, 4] += r * x * y
+            acc[j, 5] += r * y * y
+    return True, L, accf
+
+
+@njit(cache=True, nogil=True)
 def _em(X, Y, V, w, mu, cov, tol, maxiter, det_min, w_min):
     """EM iterations (module docstring) on the points (X, Y) (arcsec) of weights V >= 0 (the
     clipped image values I_p), from and into w (n,), mu (n, 2), cov (n, 3) (Ixx, Ixy, Iyy), in
@@ -169,9 +221,8 @@ def _em(X, Y, V, w, mu, cov, tol, maxiter, det_min, w_min):
     iterations): _EM_CONVERGED, _EM_MAXITER, or _EM_DEGENERATE (a determinant <= det_min, a
     weight <= w_min, a non-finite L)."""
     n = w.size
-    npix = X.size
     tot = 0.0
-    for p in range(npix):
+    for p in range(X.size):
         tot += V[p]
     A = np.empty(n)
     B = np.empty(n)
@@ -181,41 +232,9 @@ def _em(X, Y, V, w, mu, cov, tol, maxiter, det_min, w_min):
     acc = np.empty((n, 6))
     L_old = -np.inf
     for it in range(1, maxiter + 1):
-        for j in range(n):
-            det = cov[j, 0] * cov[j, 2] - cov[j, 1] * cov[j, 1]
-            if not (det > det_min and w[j] > w_min):
-                return _EM_DEGENERATE, it
-            A[j] = cov[j, 2] / det
-            B[j] = -cov[j, 1] / det
-            C[j] = cov[j, 0] / det
-            lnorm[j] = math.log(w[j]) - math.log(2.0 * math.pi * math.sqrt(det))
-        acc[:, :] = 0.0
-        L = 0.0
-        for p in range(npix):
-            if V[p] == 0.0:
-                continue
-            x = X[p]
-            y = Y[p]
-            mx = -np.inf
-            for j in range(n):
-                u = x - mu[j, 0]
-                v = y - mu[j, 1]
-                lp[j] = lnorm[j] - 0.5 * (A[j] * u * u + 2.0 * B[j] * u * v + C[j] * v * v)
-                mx = max(mx, lp[j])
-            sr = 0.0
-            for j in range(n):
-                lp[j] = math.exp(lp[j] - mx)
-                sr += lp[j]
-            L += V[p] * (mx + math.log(sr))
-            f = V[p] / sr
-            for j in range(n):
-                r = lp[j] * f
-                acc[j, 0] += r
-                acc[j, 1] += r * x
-                acc[j, 2] += r * y
-                acc[j, 3] += r * x * x
-                acc[j, 4] += r * x * y
-                acc[j, 5] += r * y * y
+        ok, L, _ = _e_step(X, Y, V, w, mu, cov, -np.inf, det_min, w_min, A, B, C, lnorm, lp, acc)
+        if not ok:
+            return _EM_DEGENERATE, it
         L /= tot
         if not math.isfinite(L):
             return _EM_DEGENERATE, it
@@ -253,9 +272,8 @@ def _em_flat(X, Y, V, w, mu, cov, wf, fix_wf, inv_area, var_min, tol, maxiter, d
     Stat. 13, 795). w, mu (every row the centre), cov, wf are updated in place; the Gaussians'
     and the flat's weights sum to 1. Returns (status, iterations) as ``_em``."""
     n = w.size
-    npix = X.size
     tot = 0.0
-    for p in range(npix):
+    for p in range(X.size):
         tot += V[p]
     A = np.empty(n)
     B = np.empty(n)
@@ -265,45 +283,10 @@ def _em_flat(X, Y, V, w, mu, cov, wf, fix_wf, inv_area, var_min, tol, maxiter, d
     acc = np.empty((n, 6))
     L_old = -np.inf
     for it in range(1, maxiter + 1):
-        for j in range(n):
-            det = cov[j, 0] * cov[j, 2] - cov[j, 1] * cov[j, 1]
-            if not (det > det_min and w[j] > w_min):
-                return _EM_DEGENERATE, it
-            A[j] = cov[j, 2] / det
-            B[j] = -cov[j, 1] / det
-            C[j] = cov[j, 0] / det
-            lnorm[j] = math.log(w[j]) - math.log(2.0 * math.pi * math.sqrt(det))
         lflat = math.log(wf[0] * inv_area) if wf[0] > 0.0 else -np.inf
-        acc[:, :] = 0.0
-        accf = 0.0
-        L = 0.0
-        for p in range(npix):
-            if V[p] == 0.0:
-                continue
-            x = X[p]
-            y = Y[p]
-            mx = lflat
-            for j in range(n):
-                u = x - mu[j, 0]
-                v = y - mu[j, 1]
-                lp[j] = lnorm[j] - 0.5 * (A[j] * u * u + 2.0 * B[j] * u * v + C[j] * v * v)
-                mx = max(mx, lp[j])
-            rf = math.exp(lflat - mx)
-            sr = rf
-            for j in range(n):
-                lp[j] = math.exp(lp[j] - mx)
-                sr += lp[j]
-            L += V[p] * (mx + math.log(sr))
-            f = V[p] / sr
-            accf += rf * f
-            for j in range(n):
-                r = lp[j] * f
-                acc[j, 0] += r
-                acc[j, 1] += r * x
-                acc[j, 2] += r * y
-                acc[j, 3] += r * x * x
-                acc[j, 4] += r * x * y
-                acc[j, 5] += r * y * y
+        ok, L, accf = _e_step(X, Y, V, w, mu, cov, lflat, det_min, w_min, A, B, C, lnorm, lp, acc)
+        if not ok:
+            return _EM_DEGENERATE, it
         L /= tot
         if not math.isfinite(L):
             return _EM_DEGENERATE, it
