@@ -9,7 +9,14 @@
 #     missing chunks only); on a new machine it starts again;
 #   - VARIANTS (optional, the run.sh arguments after STUDY_DIR) restricts the run to those names.
 # The analysis reads the catalogues (python analyse.py / bias.py CATALOGUE_DIR ...).
-# Needs: S (the study dir), C (the catalogue dir), R (the arguments of every variant), VARIANTS.
+# Sourced with the run.sh arguments (STUDY_DIR [VARIANT...]): sets S (the study dir), C (the
+# run.sh's catalogues/ folder) and VARIANTS; `run` then needs R (the arguments of every variant).
+S=${1:?usage: run.sh STUDY_DIR [VARIANT...]}
+shift
+VARIANTS=("$@")
+C=$(cd "$(dirname "${BASH_SOURCE[1]}")" && pwd)/catalogues
+mkdir -p "$S" "$C"
+
 run() {
   local name=$1; shift
   if [ ${#VARIANTS[@]} -gt 0 ] && [[ ! " ${VARIANTS[*]} " == *" $name "* ]]; then return 0; fi

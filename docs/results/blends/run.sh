@@ -4,12 +4,7 @@
 # repository; each finished variant's catalogue to docs/results/blends/catalogues/, see ../study.sh)
 # Resumable across sessions: a variant with a catalogue is skipped, an unfinished store resumes.
 set -euo pipefail
-S=${1:?usage: run.sh STUDY_DIR [VARIANT...]}
-shift
-VARIANTS=("$@")
-C=$(cd "$(dirname "$0")" && pwd)/catalogues
-mkdir -p "$S" "$C"
-source "$(dirname "$0")/../study.sh"
+source "$(dirname "$0")/../study.sh" "$@"   # S (the study dir), C (catalogues), VARIANTS, run
 # the validated proxy chain of docs/results/sensitivity.md (stretch, 20 walkers x (100 + 100));
 # shear rms 0.05 (the paper's 0.02 x 2.5: m's error per separation bin 2.5x smaller)
 R="--seed 7 --sampler stretch --walkers 20 --burn 100 --steps 100 --chunk 256 --workers 2 --no-progress"
