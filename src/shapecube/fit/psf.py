@@ -157,6 +157,15 @@ _EM_CONVERGED, _EM_MAXITER, _EM_DEGENERATE = 0, 1, 2
 
 
 @njit(cache=True, nogil=True)
+def _em_buffers(V, n):
+    """The total sum(V) and the E step's work arrays for n Gaussians (``_e_step``)."""
+    tot = 0.0
+    for p in range(V.size):
+        tot += V[p]
+    return tot, np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty((n, 6))
+
+
+@njit(cache=True, nogil=True)
 def _e_step(X, Y, V, w, mu, cov, lflat, det_min, w_min, A, B, C, lnorm, lp, acc):
     """One E step of ``_em`` and ``_em_flat``: each Gaussian's precision (A, B, C) and log
     normalisation (lnorm, its weight included) into the given arrays, then one pass over the
@@ -221,15 +230,7 @@ def _em(X, Y, V, w, mu, cov, tol, maxiter, det_min, w_min):
     iterations): _EM_CONVERGED, _EM_MAXITER, or _EM_DEGENERATE (a determinant <= det_min, a
     weight <= w_min, a non-finite L)."""
     n = w.size
-    tot = 0.0
-    for p in range(X.size):
-        tot += V[p]
-    A = np.empty(n)
-    B = np.empty(n)
-    C = np.empty(n)
-    lnorm = np.empty(n)
-    lp = np.empty(n)
-    acc = np.empty((n, 6))
+    tot, A, B, C, lnorm, lp, acc = _em_buffers(V, n)
     L_old = -np.inf
     for it in range(1, maxiter + 1):
         ok, L, _ = _e_step(X, Y, V, w, mu, cov, -np.inf, det_min, w_min, A, B, C, lnorm, lp, acc)
@@ -272,15 +273,7 @@ def _em_flat(X, Y, V, w, mu, cov, wf, fix_wf, inv_area, var_min, tol, maxiter, d
     Stat. 13, 795). w, mu (every row the centre), cov, wf are updated in place; the Gaussians'
     and the flat's weights sum to 1. Returns (status, iterations) as ``_em``."""
     n = w.size
-    tot = 0.0
-    for p in range(X.size):
-        tot += V[p]
-    A = np.empty(n)
-    B = np.empty(n)
-    C = np.empty(n)
-    lnorm = np.empty(n)
-    lp = np.empty(n)
-    acc = np.empty((n, 6))
+    tot, A, B, C, lnorm, lp, acc = _em_buffers(V, n)
     L_old = -np.inf
     for it in range(1, maxiter + 1):
         lflat = math.log(wf[0] * inv_area) if wf[0] > 0.0 else -np.inf
