@@ -17,6 +17,7 @@ from shapecube.fit.gmix.likelihood import _col_workspace, _cuts, _stamp_cols
 from shapecube.fit.gmix.mixture import (
     CHI2_CUT,
     G_JAC,
+    G_NPSF,
     G_SUM_W,
     G_SUM_WABSD,
     G_SUM_WD2,
@@ -64,8 +65,10 @@ def _pars(rng, nw):
 
 def _chi2_both(ss, par, tol):
     """Per stamp: chi^2 (sum w d^2 + the kernel's sum w m (m - 2d)) from the fused and the
-    per-component column kernel (NaN: not applicable), and the stamp's boxes' sharing: the
-    largest number of components with one box (the fused path's groups)."""
+    per-component column kernel (NaN: not applicable) at the cuts of ``tol`` and from the
+    per-component kernel at CHI2_CUT (the exact model), and the stamp's boxes' sharing: the
+    largest number of components with one box (the fused path's groups; boxes as the
+    per-component kernel has them, before ``_share_boxes``)."""
     geoms = ss.geoms
     nc_max = ss.pk.size * int(geoms[:, 6].max())
     cm = _comps(nc_max)
@@ -80,8 +83,9 @@ def _chi2_both(ss, par, tol):
         if tol > 0:
             _cuts(tol, geoms[s, G_SUM_WABSD], geoms[s, G_SUM_W], nc, cm.norm, cut)
         g = _grid(geoms, s)
-        a = _stamp_cols(ss.data, ss.wts, g, cm, nc, cw, cut, geoms[s, G_WCONST], True)
-        b = _stamp_cols(ss.data, ss.wts, g, cm, nc, cw, cut, geoms[s, G_WCONST], False)
+        a = _stamp_cols(ss.data, ss.wts, g, cm, nc, cw, cut, geoms[s, G_WCONST], int(geoms[s, G_NPSF]))
+        b = _stamp_cols(ss.data, ss.wts, g, cm, nc, cw, cut, geoms[s, G_WCONST], 1)
+        exact = _stamp_cols(ss.data, ss.wts, g, cm, nc, cw, np.full(nc_max, CHI2_CUT), geoms[s, G_WCONST], 1)
         assert not cw.mbuf.any()  # both leave the model buffer zeroed
         boxes = []
         for k in range(nc):  # the column kernel's boxes (clipped to the stamp), by their definition
@@ -95,7 +99,7 @@ def _chi2_both(ss, par, tol):
                 boxes.append(box)
         share = max((boxes.count(x) for x in boxes), default=0)
         narrow = bool(np.any(cm.A[:nc] * g.h**2 > 39.0))
-        out.append((geoms[s, G_SUM_WD2] + a, geoms[s, G_SUM_WD2] + b, share, narrow))
+        out.append((geoms[s, G_SUM_WD2] + a, geoms[s, G_SUM_WD2] + b, geoms[s, G_SUM_WD2] + exact, share, narrow))
     return out
 
 
@@ -110,28 +114,39 @@ CASES = {
 @pytest.mark.parametrize("tol", [0.0, 1e-3], ids=["exact", "truncated"])
 @pytest.mark.parametrize("case", list(CASES))
 def test_fused_column_kernel_agrees_with_per_component(case, tol):
-    """The fused path's chi^2 equals the per-component kernel's to 1e-12 relative (the same
-    pixels, other roundings), or both are not applicable; the cases cover shared boxes (the
-    wing's components on the whole stamp), narrow components (the two-chain first row) and
-    components the column kernel refuses."""
+    """Exact cuts: the fused path's chi^2 equals the per-component kernel's to 1e-12 relative
+    (the same pixels, other roundings), or both are not applicable. Truncated: the fused path
+    evaluates a superset of the per-component kernel's pixels (``_share_boxes`` gives some
+    components their PSF neighbour's box), so both are within the truncation bound of the
+    exact chi^2 (|d chi^2| <= 2 tol per stamp; not closer to it than the per-component
+    kernel's: the dropped terms w m (m - 2d) have either sign). The cases cover shared boxes (the wing's components on the whole
+    stamp), narrow components (the two-chain first row) and components the column kernel
+    refuses."""
     rng = np.random.default_rng(21)
     truth = np.array([0.02, -0.01, 0.2, -0.1, 0.2, 5.0])
     stamps = _stamps(rng, CASES[case], truth)
     ss = StampSet([s[0] for s in stamps], [s[1] for s in stamps], [s[2] for s in stamps],
                   psfs=[s[3] for s in stamps])
-    nshared = nnarrow = nrefused = 0
+    nshared = nnarrow = nrefused = nwider = 0
     for par in _pars(rng, 40):
         if not np.isfinite(ss.log_prior(par[None])[0]):
             continue
-        for a, b, share, narrow in _chi2_both(ss, par, tol / len(stamps)):
+        for a, b, exact, share, narrow in _chi2_both(ss, par, tol / len(stamps)):
             if np.isnan(b):
                 assert np.isnan(a)
                 nrefused += 1
                 continue
-            assert abs(a - b) <= 1e-12 * abs(b), (par, a, b)
+            if tol == 0:
+                assert abs(a - b) <= 1e-12 * abs(b), (par, a, b)
+            else:
+                bound = 2 * tol / len(stamps)
+                assert abs(a - exact) <= bound and abs(b - exact) <= bound, (par, a, b, exact)
+                nwider += abs(a - b) > 1e-12 * abs(b)
             nshared += share >= 2
             nnarrow += narrow
     assert nshared >= 20 and nrefused >= 1
+    if tol > 0 and case != "narrow-core":
+        assert nwider >= 1  # the box sharing happens
     if case == "narrow-core":
         assert nnarrow >= 3
 

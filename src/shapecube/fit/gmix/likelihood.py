@@ -20,8 +20,16 @@ Speed (see benchmarks/RESULTS.md):
   fits) are swept together, up to NFUSE = 3 per sweep, in the split form value = u_j P_i
   (u_j *= S_j per row, the row factor P_i = prod T: one multiply and one fused multiply-add per
   pixel and component instead of two multiplies and an add), four rows per sweep; the first rows
-  as four chains. Results agree with the per-component kernel to ~1e-13 relative (tested,
-  tests/fit/test_psf_fused.py); one-Gaussian stamps keep the per-component kernel bit for bit.
+  as four chains. With the exact model's cuts results agree with the per-component kernel to
+  ~1e-13 relative (tested, tests/fit/test_psf_fused.py); one-Gaussian stamps keep the
+  per-component kernel bit for bit. Truncated, ``_share_boxes`` also gives a component the
+  box of its PSF neighbour (galaxy component k through PSF Gaussian j + 1 or j) where that
+  contains its own, is at most SHARE_MAX times its area and lies inside its box at CHI2_CUT,
+  so that the two are swept together (~1.3% more pixel work, ~22% of it moved from
+  single-component sweeps to fused ones; measured 1.01-1.04x per evaluation): a superset of
+  the pixels, so the truncation bound holds as it is and log-posteriors move by ~1e-8 within
+  it (tested against the exact log-posterior, tests/fit/test_psf_engine.py,
+  tests/fit/test_psf_fused.py).
   Range of the split form (cut <= CHI2_CUT, |rho| <= RHO_MAX): in the box |ln P_i| <=
   cut / (2 (1 - rho^2)) < 133 and u_j = value / P_i, so u in [norm e^-624, norm e^133]: no
   overflow for norm <= SPLIT_NORM_MAX (stamps with a larger norm take the per-component path),
@@ -47,6 +55,8 @@ is a sum over dropped components of values < tau each, so 0 <= delta_p < K tau, 
   |L(t) - L(m)| <= K tau (sum w |d| + M sum w) + 1/2 K^2 tau^2 sum w
                <= tol_s / 2 + tol_s / 2.
 (Pixels dropped only by the CHI2_CUT cap belong to the exact model's own 1e-16 truncation.)
+The proof needs only that every pixel where component k is >= tau is evaluated: a kernel may
+evaluate k over any larger set (the column kernel's boxes, ``_share_boxes``'s shared boxes).
 The proof uses only that every convolved component is >= 0 (so 0 <= delta_p and t_p <= m_p)
 and <= its peak norm_k: it holds for a mixture PSF as for the round Gaussian, with K and M
 counted over the ncomp_gal x n_psf convolved components, provided that every PSF weight w_j
@@ -139,6 +149,9 @@ NEX_COL = 6
 NFUSE = 3
 #: ``_cols_fused`` (the split form) for stamps whose components all have norm <= SPLIT_NORM_MAX
 SPLIT_NORM_MAX = 1e200
+#: ``_share_boxes``: a component takes its PSF neighbour's box where that is at most this many
+#: times its own area
+SHARE_MAX = 1.3
 
 
 @njit(**_JIT)
@@ -520,8 +533,73 @@ def _fsweep3(mbuf, ua, Sa, ub, Sb, uc, Sc, nb, nx, jlo, ilo, ihi, Ta, qa, Tb, qb
         i += 1
 
 
+@njit(**_JIT, inline="always")
+def _box_start(ex, t, Ak, Bk, Ck, dx, dy, h):
+    """The column kernel's exponents of component k's box (t = NEX_COL k; dx, dy: the box's first
+    pixel minus the centre): the value at the first pixel, its ratio to the next along the row,
+    the column factor S at the first column and its ratio, the row factor T at the first row and
+    its ratio (``_stamp_cols``)."""
+    h2 = h * h
+    ex[t] = -0.5 * (Ak * dx * dx + 2.0 * Bk * dx * dy + Ck * dy * dy)
+    ex[t + 1] = -0.5 * (Ak * (2.0 * dx * h + h2) + 2.0 * Bk * h * dy)
+    ex[t + 2] = -Bk * h * dx
+    ex[t + 3] = -Bk * h2
+    ex[t + 4] = -0.5 * Ck * (2.0 * dy * h + h2)
+    ex[t + 5] = -Ck * h2
+
+
+@njit(**_JIT, inline="always")
+def _inside(box, a, b):
+    """Box a (``ColWork.box`` index) inside box b."""
+    return (box[4 * b] <= box[4 * a] and box[4 * a + 1] <= box[4 * b + 1]
+            and box[4 * b + 2] <= box[4 * a + 2] and box[4 * a + 3] <= box[4 * b + 3])
+
+
+@njit(**_JIT, inline="always")
+def _area(box, a):
+    return (box[4 * a + 1] - box[4 * a] + 1) * (box[4 * a + 3] - box[4 * a + 2] + 1)
+
+
 @njit(**_JIT_NORC)
-def _stamp_cols(data, wts, g, cm, ncomp, cw, cut, wconst, fuse=False):
+def _share_boxes(g, cm, ncomp, npsf, cut, box, ex):
+    """Mixture-PSF stamps (``_cols_fused``): galaxy component k through PSF Gaussians j and j + 1
+    (components t, t + 1) usually have boxes of nearly one size; where one box lies inside the
+    other, the other is no more than SHARE_MAX times its area and still inside the smaller
+    one's box at chi^2 = CHI2_CUT, the smaller one takes the larger box (its exponents ``ex``
+    recomputed), so that the two are swept together. Allowed by the proofs (module docstring):
+    a component evaluated over any box between its own box (chi^2 < cut) and its box at
+    CHI2_CUT drops only values < its tau (the truncation bound holds) and meets the range
+    conditions of ``_stamp_cols`` and of the split form as at cut = CHI2_CUT."""
+    off, ny, nx, x0, y0, h = g
+    A, B, C, Syy, norm, q, cx, cy = cm
+    for t in range(ncomp - 1):
+        if t % npsf == npsf - 1 or not (cut[t] > 0.0 and cut[t + 1] > 0.0):
+            continue
+        if box[4 * t] > box[4 * t + 1] or box[4 * t + 1 + 4] < box[4 * t + 4] or _same_box(box, t, t + 1):
+            continue
+        if _inside(box, t, t + 1):
+            o, n = t, t + 1
+        elif _inside(box, t + 1, t):
+            o, n = t + 1, t
+        else:
+            continue
+        if _area(box, n) > SHARE_MAX * _area(box, o):
+            continue
+        Ak = A[o]
+        Bk = B[o]
+        Ck = C[o]
+        hx = math.sqrt(CHI2_CUT * Ck / (Ak * Ck - Bk * Bk))
+        hy = math.sqrt(CHI2_CUT * Syy[o])
+        if not (box[4 * n + 2] >= np.ceil((cx[o] - hx - x0) / h) and box[4 * n + 3] <= np.floor((cx[o] + hx - x0) / h)
+                and box[4 * n] >= np.ceil((cy[o] - hy - y0) / h) and box[4 * n + 1] <= np.floor((cy[o] + hy - y0) / h)):
+            continue
+        for e in range(4):
+            box[4 * o + e] = box[4 * n + e]
+        _box_start(ex, NEX_COL * o, Ak, Bk, Ck, x0 + box[4 * o + 2] * h - cx[o], y0 + box[4 * o] * h - cy[o], h)
+
+
+@njit(**_JIT_NORC)
+def _stamp_cols(data, wts, g, cm, ncomp, cw, cut, wconst, npsf=1):
     """Same quantity as ``_stamp_cross`` (sum over the stamp of w m (m - 2 d), components
     k < ``ncomp`` of ``cm``), computed with
     SIMD-friendly column recurrences (scratch ``cw``: ``ColWork``; ``wconst``: the stamp's one
@@ -591,22 +669,17 @@ def _stamp_cols(data, wts, g, cm, ncomp, cw, cut, wconst, fuse=False):
         uihi = max(uihi, ihi)
         ujlo = min(ujlo, jlo)
         ujhi = max(ujhi, jhi)
-        dy = y0 + film * h - c2  # the box's first row: one sweep down from it
-        dx = x0 + fjlo * h - c1
-        t = NEX_COL * k
-        ex[t] = -0.5 * (Ak * dx * dx + 2.0 * Bk * dx * dy + Ck * dy * dy)
-        ex[t + 1] = -0.5 * (Ak * (2.0 * dx * h + h2) + 2.0 * Bk * h * dy)
-        ex[t + 2] = -Bk * h * dx
-        ex[t + 3] = -Bk * h2
-        ex[t + 4] = -0.5 * Ck * (2.0 * dy * h + h2)
-        ex[t + 5] = -Ck * h2
+        _box_start(ex, NEX_COL * k, Ak, Bk, Ck, x0 + fjlo * h - c1, y0 + film * h - c2, h)
     if uihi < 0:
         return 0.0
-    vexp_fma(ex, bits, NEX_COL * ncomp)
+    fuse = npsf > 1
     if fuse:  # (boxes are sorted by 15-bit edges: stamps of < 32768 pixels a side)
         fuse = nx < 32768 and ny < 32768
         for k in range(ncomp):
             fuse = fuse and norm[k] <= SPLIT_NORM_MAX
+    if fuse:
+        _share_boxes(g, cm, ncomp, npsf, cut, box, ex)
+    vexp_fma(ex, bits, NEX_COL * ncomp)
     if fuse:
         _cols_fused(mbuf, v, S, ex, box, order, norm, q, ncomp, nx)
     for k in range(0 if fuse else ncomp):
@@ -755,7 +828,7 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
                 _to_pixel_frame(geoms, s, cm, nc)
             if tol_s > 0.0:
                 _cuts(tol_s, geoms[s, G_SUM_WABSD], geoms[s, G_SUM_W], nc, cm.norm, cut)
-            cr = _stamp_cols(data, wts, g, cm, nc, cw, cut, geoms[s, G_WCONST], geoms[s, G_NPSF] > 1.0)
+            cr = _stamp_cols(data, wts, g, cm, nc, cw, cut, geoms[s, G_WCONST], int(geoms[s, G_NPSF]))
             if cr != cr:  # column kernel not applicable (very elongated / narrow component)
                 cr = _stamp_cross(data, wts, g, cm, nc, rw, cut)
             chi2 += geoms[s, G_SUM_WD2] + cr
