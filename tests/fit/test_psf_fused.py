@@ -118,10 +118,10 @@ def test_fused_column_kernel_agrees_with_per_component(case, tol):
     (the same pixels, other roundings), or both are not applicable. Truncated: the fused path
     evaluates a superset of the per-component kernel's pixels (``_share_boxes`` gives some
     components their PSF neighbour's box), so both are within the truncation bound of the
-    exact chi^2 (|d chi^2| <= 2 tol per stamp; not closer to it than the per-component
-    kernel's: the dropped terms w m (m - 2d) have either sign). The cases cover shared boxes (the wing's components on the whole
-    stamp), narrow components (the two-chain first row) and components the column kernel
-    refuses."""
+    exact chi^2 (|d chi^2| <= 2 tol per stamp; the fused one not necessarily the closer: the
+    dropped terms w m (m - 2d) have either sign), and the sharing happens. The cases cover
+    shared boxes (the wing's components on the whole stamp), narrow components (the two-chain
+    first row) and components the column kernel refuses."""
     rng = np.random.default_rng(21)
     truth = np.array([0.02, -0.01, 0.2, -0.1, 0.2, 5.0])
     stamps = _stamps(rng, CASES[case], truth)
