@@ -37,25 +37,22 @@ def main(argv=None):
     a = p.parse_args(argv)
     ref = open_cube(a.catalogues / "reg-0.zarr").load()
     lines, record = [], {}
+    cols = [("delta_e", "catcomb"), ("delta_e", "jointpix"), ("inflation", "lsst"), ("inflation", "euclid"),
+            ("inflation", "catcomb"), ("inflation", "jointpix"), ("m", "jointpix")]
     for edges, title in ((ALL, "all magnitudes"), (MAG, "per magnitude bin")):
-        lines += [f"**{title}** (delta_e: rms about the bias line; inflation: paired ratio to registration error 0)", ""]
-        lines += ["| error (\") | mag | n | " + " | ".join(f"{m} delta_e" for m in METHODS)
-                  + " | " + " | ".join(f"{m} inflation" for m in METHODS) + " | jointpix gain over catcomb | "
-                  + " | ".join(f"{m} m" for m in METHODS) + " |"]
-        lines += ["| --- " * (3 + 3 * len(METHODS) + 1) + "|"]
+        lines += [f"**{title}** (delta_e: rms about the bias line; inflation: paired ratio to registration error 0; "
+                  "gain: (delta_e^catcomb - delta_e^jointpix) / delta_e^jointpix)", ""]
+        lines += ["| error (\") | mag | n | " + " | ".join(f"{q} {m}" for q, m in cols) + " | jointpix gain |"]
+        lines += ["| --- " * (3 + len(cols) + 1) + "|"]
         for err in ERRORS:
             ds = open_cube(a.catalogues / f"reg-{err}.zarr").load()
             res = blending(ds, by="mag", edges=edges, reference=ref, n_bootstrap=a.bootstrap, seed=0)
             record.setdefault(err, {})[title] = {k: res[k].values.tolist() for k in res.data_vars}
             for i in range(len(edges) - 1):
                 r = res.isel(bin=i)
-                cells = [plus_minus(float(r["delta_e"].sel({"method": m})), float(r["delta_e_err"].sel({"method": m})))
-                         for m in METHODS]
-                cells += [plus_minus(float(r["inflation"].sel({"method": m})),
-                                     float(r["inflation_err"].sel({"method": m}))) for m in METHODS]
-                cells += [plus_minus(float(r["jointpix_gain"]), float(r["jointpix_gain_err"]))]
-                cells += [plus_minus(float(r["m"].sel({"method": m})), float(r["m_err"].sel({"method": m})))
-                          for m in METHODS]
+                cells = [plus_minus(float(r[q].sel({"method": m})), float(r[f"{q}_err"].sel({"method": m})))
+                         for q, m in cols]
+                cells.append(plus_minus(float(r["jointpix_gain"]), float(r["jointpix_gain_err"])))
                 n = int(np.min(r["n_galaxies"].values))
                 lines.append(f"| {err} | {edges[i]:g}-{edges[i + 1]:g} | {n:,} | " + " | ".join(cells) + " |")
         lines.append("")
