@@ -75,7 +75,7 @@ UNITS = {
     "zeta": "e-/(m^2 s) for an AB m0 source", "m0": "AB mag", "sky_brightness": "AB mag/arcsec^2",
     "n_exposures": "exposures", "shear_sigma": "per shear component", "nwalkers": "walkers",
     "nburn": "steps", "nsteps": "steps", "thin": "steps", "lm_max_nfev": "function evaluations",
-    "psf_ngauss": "Gaussians (0 = the exact Gaussian)", "psf_oversample": "PSF samples per stamp pixel",
+    "psf_ngauss": "Gaussians (0 = the exact Gaussian)", "psf_oversample": "PSF samples per stamp pixel per axis (auto: per survey, resolving its PSF)",
     "psf_s2n": "matched-filter S/N of the PSF star (0 = the noiseless PSF image)",
     "psf_beta": "Moffat index", "psf_lam_nm": "nm", "psf_diam_m": "m",
     "psf_obscuration": "linear fraction of the aperture",
@@ -136,10 +136,16 @@ def _split(key: str) -> tuple[str, str, type]:
     return section, name, types_[name]
 
 
+#: the base of a setting that is a number or a word (``fit.psf_oversample``: 2, or "auto")
+_INT_OR_WORD = "integer or word"
+
+
 def _allows_none(typ) -> tuple[bool, object]:
     if isinstance(typ, types.UnionType) or typing.get_origin(typ) is typing.Union:
-        args = [a for a in typing.get_args(typ) if a is not type(None)]
-        return True, args[0] if len(args) == 1 else str
+        args = typing.get_args(typ)
+        rest = [a for a in args if a is not type(None)]
+        base = rest[0] if len(rest) == 1 else _INT_OR_WORD if set(rest) == {int, str} else str
+        return type(None) in args, base
     return False, typ
 
 
@@ -155,6 +161,15 @@ def _coerce(key: str, value, typ, from_text: bool):
         raise ConfigError(f"{key}: a value is required (got none)")
     text = str(value).strip() if from_text else None
     bad = ConfigError(f"{key}: expected {getattr(base, '__name__', base)}, got {value!r}")
+    if base is _INT_OR_WORD:
+        if from_text:
+            try:
+                return int(text)
+            except ValueError:
+                return text[1:-1] if len(text) >= 2 and text[0] == text[-1] and text[0] in "'\"" else text
+        if isinstance(value, (int, str)) and not isinstance(value, bool):
+            return value
+        raise bad
     if base is bool:
         if from_text:
             if text.lower() in _TRUE:

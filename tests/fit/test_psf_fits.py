@@ -162,3 +162,101 @@ def test_psf_images_only_on_request_and_equal_to_the_drawn_psf():
         np.testing.assert_array_equal(im.values[0], expected.astype(np.float32))
     with pytest.raises(ConfigError, match="psf_ngauss"):
         FitConfig(psf_images=True)
+
+
+# --- the PSF fit's sampling (the paper's 0.06" Euclid PSF is 0.25 pixel in sigma) ----------------
+
+def _sampled_variance(sigma, h, phase=0.5, n=4001):
+    """Brute force: the variance per axis of a Gaussian of sigma ``sigma`` read at points spaced
+    ``h`` apart, ``phase`` * h off its centre (0.5: between two samples, as on an even stamp)."""
+    x = (np.arange(n) - n // 2 + phase) * h
+    w = np.exp(-0.5 * (x / sigma) ** 2)
+    c = (w @ x) / w.sum()
+    return float(w @ (x - c) ** 2 / w.sum())
+
+
+def test_one_sample_per_sigma_reads_a_gaussians_variance_and_a_quarter_does_not():
+    """``PSF_SAMPLES_PER_SIGMA``'s reason, against brute-force sums: a Gaussian read at 1 sample
+    per sigma keeps its variance to 1e-6; at 0.5 it is off by > 1%; at the paper's Euclid 0.25, x2.5."""
+    from shapecube.fit.psf import PSF_SAMPLES_PER_SIGMA
+
+    assert PSF_SAMPLES_PER_SIGMA == 1.0
+    assert abs(_sampled_variance(1.0, 1.0) - 1.0) < 1e-6
+    assert abs(_sampled_variance(0.75, 1.0) / 0.75**2 - 1.0) < 1e-3
+    assert abs(_sampled_variance(0.5, 1.0) / 0.25 - 1.0) > 1e-2
+    assert _sampled_variance(0.25, 1.0) / 0.25**2 > 2.5
+
+
+def test_auto_sampling_resolves_each_surveys_psf():
+    from shapecube.fit.psf import psf_resolved, psf_sampling
+
+    airy = EUCLID.replace(psf_profile="airy")
+    assert FitConfig().psf_oversample == "auto"
+    assert psf_sampling(LSST) == 1  # 0.7" on 0.2": 1.49 samples per sigma
+    assert psf_sampling(EUCLID) == 4  # 0.06" on 0.1": 0.255 per pixel, 1.02 at 4
+    assert psf_sampling(airy) == 2  # 0.151": 0.64 per pixel
+    assert psf_sampling(EUCLID, 3) == 3
+    for survey in (LSST, EUCLID, airy, REALISTIC.lsst):
+        over = psf_sampling(survey)
+        assert psf_resolved(survey, None, over) and (over == 1 or not psf_resolved(survey, None, over - 1))
+    # seeing scatter: the sampling resolves the 4-sigma-best seeing
+    sharp = LSST.replace(psf_fwhm=0.4, psf_fwhm_scatter=0.2)
+    over = psf_sampling(sharp)
+    assert psf_resolved(sharp, 0.4 * np.exp(-0.8), over) and not psf_resolved(sharp, 0.4 * np.exp(-0.8), over - 1)
+
+
+def test_the_papers_euclid_psf_is_fitted_with_its_pixel_convolved_variance():
+    """The wrong answer of session 11: at the native 0.1" sampling one Gaussian fitted to the
+    paper's 0.06" Euclid PSF had 1.7x the variance of PSF (x) pixel (sigma^2 + h^2 / 12, analytic),
+    unflagged, its quality NaN. By default (oversample "auto") it has that variance and measured errors."""
+    expected = EUCLID.psf_sigma**2 + EUCLID.pixel_scale**2 / 12
+    for ngauss in (1, 3):
+        mix, (flags, resid, t_err, e_err) = fitter_psf(EUCLID, None, ngauss)
+        assert flags == 0 and mix.flags == 0
+        assert mix.T / 2 == pytest.approx(expected, rel=1e-3)
+        assert np.isfinite(t_err) and np.all(np.abs(e_err) < 1e-6)
+
+
+def test_a_psf_fitted_on_a_grid_that_does_not_resolve_it_is_flagged_never_used():
+    from shapecube.fit.psf import PSF_FLAG_UNDERSAMPLED, PSF_FLAG_UNMEASURED
+
+    mix, (flags, _, t_err, _) = fitter_psf(EUCLID, None, 1, 1)
+    assert flags == PSF_FLAG_UNDERSAMPLED | PSF_FLAG_UNMEASURED == mix.flags  # and its quality NaN
+    assert np.isnan(t_err)
+    assert fitter_psf(EUCLID, None, 1, 2)[1][0] == PSF_FLAG_UNDERSAMPLED  # 0.51 samples per sigma
+    # the galaxy fits through it: refused in the methods that use Euclid, LSST's untouched
+    cube, images, weights = _one_galaxy()
+    res = fit_galaxies(images, weights, cube.e_lensed.values, np.array([0]), 1,
+                       config=CHEAP.replace(psf_ngauss=1, psf_oversample=2))
+    flags = dict(zip(METHODS, res["fit_flags"][0]))
+    assert all(flags[m] & FLAG_PSF_FAILED for m in ("euclid", "catcomb", "jointpix")), flags
+    assert flags["lsst"] & FLAG_PSF_FAILED == 0
+    assert res["psf_flags_euclid"][0] == PSF_FLAG_UNDERSAMPLED and res["psf_flags_lsst"][0] == 0
+    # and a run asked for it is refused before any work, naming the setting and what would do
+    with pytest.raises(ConfigError, match=r"fit\.psf_oversample = 2 samples the euclid PSF.*auto.*take 4"):
+        sc.simulate(2, seed=1, chunk=2).shapecube.fit(config=CHEAP.replace(psf_ngauss=1, psf_oversample=2))
+
+
+def test_an_oversampled_psf_image_does_not_ring():
+    """GalSim's default k range rings around the 0.06" PSF's pixel edges (-1.6e-5 of the peak
+    everywhere), which EM, clipping to 0, read as +9.5% variance at oversample 3-4."""
+    from shapecube.sim.psf import psf_image
+
+    for over in (3, 4):
+        im = psf_image(EUCLID, None, oversample=over)
+        assert im.min() > -1e-7 * im.max()
+        mix = fitter_psf(EUCLID, None, 1, over)[0]
+        assert mix.T / 2 == pytest.approx(EUCLID.psf_sigma**2 + EUCLID.pixel_scale**2 / 12, rel=1e-3)
+
+
+def test_psf_oversample_is_auto_or_a_whole_number():
+    from shapecube import settings
+
+    assert settings.resolve(settings.parse_set(["fit.psf_oversample=3"]))[1].psf_oversample == 3
+    assert settings.resolve(settings.parse_set(["fit.psf_oversample=auto"]))[1].psf_oversample == "auto"
+    for bad in ("fine", "0", "2.5"):
+        with pytest.raises(ConfigError, match="psf_oversample"):
+            settings.resolve(settings.parse_set([f"fit.psf_oversample={bad}"]))
+    for bad in (True, 0, 2.5, "Auto"):
+        with pytest.raises(ConfigError, match="psf_oversample"):
+            FitConfig(psf_oversample=bad)

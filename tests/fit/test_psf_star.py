@@ -150,15 +150,18 @@ def test_a_galaxys_star_is_its_own_whatever_the_chunking_and_the_store_records_i
         stars = ds[f"psf_image_{s}"].values
         for g in range(4):
             # the stored star is the true PSF plus the noise of the galaxy's own stream
-            expected = star_image(psf_image(survey, None), 300.0, galaxy_rng(6, g, batch.star_stream(s)))
+            # (on the grid that resolves the survey's PSF: LSST's own, Euclid's 0.06" oversampled 4x)
+            over = {"lsst": 1, "euclid": 4}[s]
+            expected = star_image(psf_image(survey, None, oversample=over), 300.0,
+                                  galaxy_rng(6, g, batch.star_stream(s)))
             np.testing.assert_array_equal(stars[g], expected.astype(np.float32))
-            mix = fit_star_mixture(expected, survey.pixel_scale, 1)[0]
+            mix = fit_star_mixture(expected, survey.pixel_scale / over, 1)[0]
             np.testing.assert_array_equal(ds[f"psf_model_{s}"].values[g, 0, 3:], mix.covariances[0])
         # each galaxy its own star: the models differ
         assert np.ptp(ds[f"psf_model_{s}"].values[:, 0, 3]) > 0
-    # LSST's errors scatter about 0 at this S/N (Euclid's Gaussian PSF is too undersampled for
-    # adaptive moments: NaN there, as for the noiseless model)
+    # LSST's errors scatter about 0 at this S/N; Euclid's are measured (its 0.06" PSF resolved)
     assert np.all(np.abs(runs[0]["psf_T_err_lsst"].values) < 0.05)
+    assert np.all(np.isfinite(runs[0]["psf_T_err_euclid"].values))
     # the run's settings record the star's S/N (and the store says it: settings from its attrs)
     fit = settings.from_attrs(runs[0].attrs)[1]
     assert fit.psf_s2n == 300.0

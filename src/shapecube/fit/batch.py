@@ -70,7 +70,7 @@ from shapecube.fit.config import (
 )
 from shapecube.fit.lm import _lm_on_stampset, _project, start_point
 from shapecube.fit.mcmc import run_mcmc
-from shapecube.fit.psf import PSF_PARAMS, fitter_psf, packed_mixture, star_image
+from shapecube.fit.psf import PSF_PARAMS, fitter_psf, packed_mixture, psf_sampling, star_image
 from shapecube.schema import METHODS
 from shapecube.sim.seeds import galaxy_rng
 
@@ -198,7 +198,8 @@ def _star(name, survey, fwhm, galaxy_index, seed, config):
     from shapecube.sim.psf import psf_image
 
     rng = galaxy_rng(seed, galaxy_index, star_stream(name))
-    return star_image(psf_image(survey, fwhm, oversample=config.psf_oversample), config.psf_s2n, rng)
+    return star_image(psf_image(survey, fwhm, oversample=psf_sampling(survey, config.psf_oversample)),
+                      config.psf_s2n, rng)
 
 
 def galaxy_psfs(surveys: dict, psf_fwhm: dict | None, g: int, galaxy_index: int, seed: int,
@@ -249,7 +250,7 @@ def psf_records(n: int, config: FitConfig, surveys: dict) -> dict:
     out = psf_outputs(n, config.psf_ngauss) if config.psf_ngauss else {}
     if config.psf_images:
         for s in ("lsst", "euclid"):
-            side = surveys[s].stamp_size * config.psf_oversample
+            side = surveys[s].stamp_size * psf_sampling(surveys[s], config.psf_oversample)
             out[f"psf_image_{s}"] = np.full((n, side, side), np.nan, dtype=np.float32)
     return out
 
@@ -271,7 +272,7 @@ def recorded_psfs(res: dict, g: int, surveys: dict, psf_fwhm: dict | None, galax
                 if config.psf_s2n > 0:  # the star the mixture was fitted to (redrawn from its stream)
                     res[f"psf_image_{s}"][g] = _star(s, surveys[s], fwhm, galaxy_index, seed, config)
                 else:
-                    res[f"psf_image_{s}"][g] = _psf_image(surveys[s], fwhm, config.psf_oversample)
+                    res[f"psf_image_{s}"][g] = _psf_image(surveys[s], fwhm, psf_sampling(surveys[s], config.psf_oversample))
     return {s: m[0] for s, m in models.items()}
 
 

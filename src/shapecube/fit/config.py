@@ -125,7 +125,9 @@ class FitConfig:
     paper's): the true PSF, known exactly as one Gaussian (only for ``psf_profile = "gaussian"``
     surveys; ``shapecube.fit.psf.fitter_psf`` refuses any other); 1 ... 5: a mixture of that
     many Gaussians fitted by EM to the PSF's image (pixel-convolved, sampled every
-    pixel_scale / psf_oversample arcsec): psf_s2n = 0 (default) the noiseless image, > 0 a
+    pixel_scale / psf_oversample arcsec; psf_oversample "auto" (default): per survey, the least
+    sampling that resolves its PSF, ``shapecube.fit.psf.psf_sampling``, an integer: that for
+    both, a PSF it does not resolve flagged): psf_s2n = 0 (default) the noiseless image, > 0 a
     noisy star of that matched-filter S/N per galaxy and survey (its noise from the galaxy's
     stream ``psf_star:S``, so any chunking draws the same star; fitted as the mixture plus a flat
     background, ``shapecube.fit.psf.fit_star_mixture``; needs psf_ngauss >= 1; the PSF errors
@@ -152,7 +154,7 @@ class FitConfig:
     stretch_a: float = 2.0
     sampler: str = "emcee"
     psf_ngauss: int = 0
-    psf_oversample: int = 1
+    psf_oversample: int | str = "auto"
     psf_images: bool = False
     psf_s2n: float = 0.0
     start: str = "truth"
@@ -200,7 +202,11 @@ class FitConfig:
         _int("psf_ngauss", 0)
         if self.psf_ngauss > PSF_NGAUSS_MAX:
             raise ConfigError(f"FitConfig.psf_ngauss must be 0 ... {PSF_NGAUSS_MAX}, got {self.psf_ngauss}")
-        _int("psf_oversample", 1)
+        if self.psf_oversample != "auto":
+            if isinstance(self.psf_oversample, str) or isinstance(self.psf_oversample, bool):
+                raise ConfigError(f"FitConfig.psf_oversample must be 'auto' or an integer >= 1, "
+                                  f"got {self.psf_oversample!r}")
+            _int("psf_oversample", 1)
         if not isinstance(self.psf_images, (bool, np.bool_)):
             raise ConfigError(f"FitConfig.psf_images must be a bool, got {self.psf_images!r}")
         object.__setattr__(self, "psf_images", bool(self.psf_images))

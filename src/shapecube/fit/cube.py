@@ -57,7 +57,7 @@ def _variables(config, sim=None) -> dict:
 
 
 def _out_coords(block, config, sim=None) -> dict:
-    from shapecube.fit.psf import PSF_PARAMS
+    from shapecube.fit.psf import PSF_PARAMS, psf_sampling
 
     coords = {"galaxy": block["galaxy"], "method": _METHOD_COORD, "component": block["component"]}
     if config.psf_ngauss:
@@ -66,8 +66,8 @@ def _out_coords(block, config, sim=None) -> dict:
     if config.psf_images:
         for s in ("lsst", "euclid"):
             survey = sim.survey(s)
-            n = survey.stamp_size * config.psf_oversample
-            centres = pixel_centres(n, survey.pixel_scale / config.psf_oversample)
+            over = psf_sampling(survey, config.psf_oversample)
+            centres = pixel_centres(survey.stamp_size * over, survey.pixel_scale / over)
             for ax in ("y", "x"):
                 coords[f"psf_{s}_{ax}"] = (f"psf_{s}_{ax}", centres,
                                            {"units": "arcsec", "long_name": f"{s.upper()} PSF image pixel-centre {ax}"})
@@ -137,12 +137,25 @@ def _fit_template(ds: xr.Dataset, config, sim) -> xr.Dataset:
 
 def check_psf_models(sim, config) -> None:
     """Refuse, before any work, fits whose PSF model cannot describe the stamps' PSF: the exact
-    Gaussian (``fit.psf_ngauss = 0``) of a survey whose PSF is not Gaussian."""
-    from shapecube.fit.psf import exact_gaussian_psf
+    Gaussian (``fit.psf_ngauss = 0``) of a survey whose PSF is not Gaussian, and a mixture
+    fitted to an image that does not resolve a survey's nominal PSF (an integer
+    ``fit.psf_oversample`` too small, ``shapecube.fit.psf.psf_resolved``: every galaxy's PSF
+    would be flagged ``PSF_FLAG_UNDERSAMPLED``)."""
+    from shapecube.fit.psf import PSF_SAMPLES_PER_SIGMA, exact_gaussian_psf, psf_resolved, psf_sampling
 
     if config.psf_ngauss == 0:
         for survey in (sim.lsst, sim.euclid):
             exact_gaussian_psf(survey)  # the ConfigError that names both keys
+        return
+    for survey in (sim.lsst, sim.euclid):
+        over = psf_sampling(survey, config.psf_oversample)
+        if not psf_resolved(survey, None, over):
+            raise ConfigError(
+                f"fit.psf_oversample = {over} samples the {survey.name} PSF too coarsely for its mixture fit: "
+                f"its core (sigma = FWHM / 2.3548) spans fewer than {PSF_SAMPLES_PER_SIGMA:g} of the "
+                f"{survey.pixel_scale / over:g}\" samples, so the image is aliased and its moments wrong; "
+                f"set fit.psf_oversample = auto (it would take {psf_sampling(survey, 'auto')} for {survey.name}) "
+                f"or larger")
 
 
 def fit_cube(ds: xr.Dataset, config=None) -> xr.Dataset:

@@ -68,7 +68,10 @@ A PSF that cannot be fitted is flagged (``PSF_FLAG_*`` in ``PsfMixture.flags``),
 never replaced: a non-finite or non-2-D image (``PSF_FLAG_BAD_IMAGE``), no positive flux
 (``PSF_FLAG_NO_FLUX``), EM not converged within ``maxiter`` (``PSF_FLAG_NOT_CONVERGED``), a
 Gaussian whose weight vanished or whose covariance is not positive definite
-(``PSF_FLAG_DEGENERATE``). ``StampSet`` refuses a flagged mixture.
+(``PSF_FLAG_DEGENERATE``). ``StampSet`` refuses a flagged mixture. ``fitter_psf``, the PSF
+model of a fit, also flags a mixture fitted on a grid that does not resolve the PSF
+(``PSF_FLAG_UNDERSAMPLED``, ``psf_resolved``; ``psf_sampling("auto")`` chooses a grid that does)
+and one whose quality could not be measured (``PSF_FLAG_UNMEASURED``).
 """
 
 from __future__ import annotations
@@ -87,12 +90,18 @@ __all__ = [
     "PSF_FLAG_DEGENERATE",
     "PSF_FLAG_NOT_CONVERGED",
     "PSF_FLAG_NO_FLUX",
+    "PSF_FLAG_UNDERSAMPLED",
+    "PSF_FLAG_UNMEASURED",
+    "PSF_OVERSAMPLE_MAX",
+    "PSF_SAMPLES_PER_SIGMA",
     "fit_psf_mixture",
     "fit_star_mixture",
     "image_moments",
     "exact_gaussian_psf",
     "fitter_psf",
     "packed_mixture",
+    "psf_resolved",
+    "psf_sampling",
     "star_image",
 ]
 
@@ -101,6 +110,27 @@ PSF_FLAG_BAD_IMAGE = 1
 PSF_FLAG_NO_FLUX = 2
 PSF_FLAG_NOT_CONVERGED = 4
 PSF_FLAG_DEGENERATE = 8
+#: ``fitter_psf`` only (the PSF model of a fit, the mixture itself may be good): the image fitted
+#: was sampled too coarsely to resolve the PSF (fewer than ``PSF_SAMPLES_PER_SIGMA`` samples per
+#: sigma of its core, :func:`psf_resolved`), or the model's quality against the true PSF could
+#: not be measured (adaptive moments failed on either image)
+PSF_FLAG_UNDERSAMPLED = 16
+PSF_FLAG_UNMEASURED = 32
+
+#: the PSF image a mixture is fitted to resolves the PSF when the sigma of its core before the
+#: pixel, FWHM / (2 sqrt(2 ln 2)), spans at least this many of its samples. Below, EM (and any
+#: moment) reads an aliased image: the sampled variance of a Gaussian of sigma s at spacing h is
+#: off by ~4 pi^2 (s/h)^2 exp(-2 pi^2 (s/h)^2) of itself (the first alias of its Fourier
+#: transform; the pixel's top-hat, convolved into the image, has a slowly falling sinc and does
+#: not help): ~1e-7 at 1 sample per sigma, 3e-4 at 0.75, 7% at 0.5. The paper's 0.06" Euclid PSF on
+#: 0.1" pixels has 0.25: one Gaussian fitted there has 1.7 times the pixel-convolved PSF's variance
+#: (docs/decisions.md#psf-model)
+PSF_SAMPLES_PER_SIGMA = 1.0
+#: the finest sampling ``psf_sampling("auto")`` chooses (a 64-pixel stamp: 1,024^2 samples)
+PSF_OVERSAMPLE_MAX = 16
+#: ``psf_sampling("auto")`` samples the smallest PSF of a survey with seeing scatter: its nominal
+#: FWHM times exp(-_SCATTER_SIGMAS psf_fwhm_scatter)
+_SCATTER_SIGMAS = 4.0
 
 #: the start's covariance scales for n Gaussians span [_S_LO, _S_HI] geometrically
 _S_LO, _S_HI = 0.3, 1.6
@@ -583,13 +613,45 @@ def star_image(truth, s2n: float, rng) -> np.ndarray:
     return truth + sigma * rng.standard_normal(truth.shape)
 
 
-def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int = 1, s2n: float = 0.0,
+def _core_sigma(survey, fwhm: float | None) -> float:
+    from shapecube.sim.psf import nominal_psf_fwhm
+    from shapecube.sim.survey import FWHM_TO_SIGMA
+
+    return (nominal_psf_fwhm(survey) if fwhm is None else float(fwhm)) * FWHM_TO_SIGMA
+
+
+def psf_sampling(survey, oversample: int | str = "auto") -> int:
+    """The oversampling of the PSF image a ``survey``'s mixture is fitted to (samples per stamp
+    pixel per axis, ``FitConfig.psf_oversample``): an integer as given, or for "auto" the least
+    one at which the survey's smallest PSF is resolved (:func:`psf_resolved`: its core's sigma
+    spans ``PSF_SAMPLES_PER_SIGMA`` samples; the nominal FWHM, times exp(-4 psf_fwhm_scatter)
+    with seeing scatter), at most ``PSF_OVERSAMPLE_MAX``. The paper's surveys: LSST 1 (0.7",
+    0.2" pixels: 1.5 samples per sigma), Euclid 4 (0.06", 0.1" pixels: 0.25 per pixel, 1.02 at 4);
+    the Airy x jitter Euclid PSF (0.151") 2."""
+    if oversample != "auto":
+        if isinstance(oversample, bool) or not isinstance(oversample, (int, np.integer)) or oversample < 1:
+            raise ValueError(f"psf_sampling: oversample must be 'auto' or an integer >= 1, got {oversample!r}")
+        return int(oversample)
+    sigma = _core_sigma(survey, None) * math.exp(-_SCATTER_SIGMAS * float(survey.psf_fwhm_scatter))
+    need = math.ceil(PSF_SAMPLES_PER_SIGMA * survey.pixel_scale / sigma - 1e-9)
+    return int(min(max(need, 1), PSF_OVERSAMPLE_MAX))
+
+
+def psf_resolved(survey, fwhm: float | None, oversample: int) -> bool:
+    """Whether the PSF of total FWHM ``fwhm`` (None: the nominal), sampled every pixel_scale /
+    ``oversample`` arcsec, is resolved: its core's sigma (FWHM / 2.3548) spans at least
+    ``PSF_SAMPLES_PER_SIGMA`` samples."""
+    return _core_sigma(survey, fwhm) * int(oversample) / survey.pixel_scale >= PSF_SAMPLES_PER_SIGMA * (1 - 1e-9)
+
+
+def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int | str = "auto", s2n: float = 0.0,
                rng=None) -> tuple[PsfMixture, tuple]:
     """The PSF model one fit of a ``survey`` stamp convolves with, and its quality.
 
     ngauss = 0: :func:`exact_gaussian_psf` (quality NaN, flags 0). ngauss >= 1: the true PSF of
     total FWHM ``fwhm`` (``shapecube.sim.psf.psf_image``: pixel-convolved, sampled every
-    pixel_scale / oversample arcsec on a stamp_size * oversample image), fitted by
+    pixel_scale / oversample arcsec on a stamp_size * oversample image; ``oversample`` "auto":
+    :func:`psf_sampling`'s), fitted by
     :func:`fit_psf_mixture` as it is (``s2n`` = 0) or, ``s2n`` > 0, as a noisy star
     (:func:`star_image` with the numpy Generator ``rng``) by :func:`fit_star_mixture`; fitted on a finer grid than the
     stamps' the mixture describes the pixel-convolved PSF, the one the stamps' model evaluates
@@ -598,13 +660,20 @@ def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int = 1, s2n
     image I (unit sum), sqrt(sum (I - h^2 m)^2 / sum I^2) with m the unit-flux mixture's
     image (for ``s2n`` = 0 the fit's own residual), and the mixture's size
     and ellipticity errors against the true PSF's image, both from adaptive moments (GalSim
-    HSM) on the same grid: T_err = (sigma_model / sigma_true)^2 - 1, e_err = g_model - g_true."""
+    HSM) on the same grid: T_err = (sigma_model / sigma_true)^2 - 1, e_err = g_model - g_true.
+    A good mixture is flagged as a PSF model (the mixture and its record kept, the fits through it
+    refused) where the grid does not resolve the PSF (``PSF_FLAG_UNDERSAMPLED``,
+    :func:`psf_resolved`: an aliased image, whose moments are wrong) or where its size and
+    ellipticity errors could not be measured (``PSF_FLAG_UNMEASURED``)."""
+    from dataclasses import replace
+
     from shapecube.sim.psf import psf_image
 
     if int(ngauss) == 0:
         return exact_gaussian_psf(survey, fwhm), (0, math.nan, math.nan, (math.nan, math.nan))
-    h = survey.pixel_scale / int(oversample)
-    truth = psf_image(survey, fwhm, oversample=int(oversample))
+    oversample = psf_sampling(survey, oversample)
+    h = survey.pixel_scale / oversample
+    truth = psf_image(survey, fwhm, oversample=oversample)
     if s2n > 0:
         if rng is None:
             raise ValueError("fitter_psf: a star (s2n > 0) needs the numpy Generator rng of its noise")
@@ -619,7 +688,13 @@ def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int = 1, s2n
         resid = float(np.sqrt(np.sum((truth - h * h * model) ** 2) / np.sum(truth * truth)))
     st, g1t, g2t = _adaptive(truth, h)
     sm, g1m, g2m = _adaptive(model, h)
-    return psf, (0, resid, (sm / st) ** 2 - 1.0, (g1m - g1t, g2m - g2t))
+    t_err, e_err = (sm / st) ** 2 - 1.0, (g1m - g1t, g2m - g2t)
+    flags = 0 if psf_resolved(survey, fwhm, oversample) else PSF_FLAG_UNDERSAMPLED
+    if not all(math.isfinite(v) for v in (t_err, *e_err)):
+        flags |= PSF_FLAG_UNMEASURED
+    if flags:
+        psf = replace(psf, flags=flags)
+    return psf, (flags, resid, t_err, e_err)
 
 
 def packed_mixture(psf: PsfMixture, ngauss: int) -> np.ndarray:

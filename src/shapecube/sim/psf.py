@@ -202,6 +202,10 @@ def psf_fwhm_draws(survey: Survey, seed: int, index) -> np.ndarray:
     return out
 
 
+#: the oversampled PSF image's rendering (``psf_image``)
+_OVERSAMPLED_GSPARAMS = galsim.GSParams(maxk_threshold=1e-5)
+
+
 def psf_image(survey: Survey, fwhm: float | None = None, oversample: int = 1, size: int | None = None) -> np.ndarray:
     """The PSF as the fitter sees it (float64 [size, size], unit sum): the true PSF convolved
     with the survey's pixel (``pixel_scale`` arcsec), sampled every ``pixel_scale / oversample``
@@ -216,6 +220,10 @@ def psf_image(survey: Survey, fwhm: float | None = None, oversample: int = 1, si
     if oversample == 1:
         im = psf.drawImage(nx=size, ny=size, scale=scale, method="auto", dtype=np.float64)
     else:
-        im = galsim.Convolve(psf, galsim.Pixel(survey.pixel_scale)).drawImage(nx=size, ny=size, scale=scale,
-                                                                              method="no_pixel", dtype=np.float64)
+        # the FFT's k range to where the profile falls to 1e-5 of its peak (GalSim's default 1e-3
+        # rings around a narrow PSF's pixel-sharp edges: negative pixels of -1.6e-5 of the peak
+        # over the whole image for the paper's 0.06" Euclid PSF, which EM clips to 0, +9.5% in its
+        # fitted variance); no change for Airy or Kolmogorov PSFs, no cost
+        im = galsim.Convolve(psf, galsim.Pixel(survey.pixel_scale), gsparams=_OVERSAMPLED_GSPARAMS).drawImage(
+            nx=size, ny=size, scale=scale, method="no_pixel", dtype=np.float64)
     return im.array / im.array.sum()
