@@ -21,8 +21,8 @@ model (a 6-Gaussian approximation of the exponential) is fitted by the Levenberg
 maximum-posterior fit alone (``fit.lm._lm_on_stampset``, no MCMC: noiseless stamps make this a
 test of the model and the PSF model, not of the sampler), started from the true lensed
 ellipticity, through the PSF mixture ``fit.psf.fitter_psf(survey, None, ngauss)``: EM fitted to
-the pixel-convolved PSF image on the stamps' grid (so ``pixel_response = False``), once per
-survey. Methods: "lsst", "euclid" and "jointpix" (both stamps in one StampSet, lsst first).
+the pixel-convolved PSF image at the automatic sampling (``psf_sampling``: LSST's own grid, the
+Airy Euclid PSF oversampled 2x), so ``pixel_response = False``, once per survey. Methods: "lsst", "euclid" and "jointpix" (both stamps in one StampSet, lsst first).
 
 Shear and intrinsic shape. The intrinsic ellipticity e_int (|e| uniform in [0.2, 0.3], angle
 uniform; numpy seed fixed) is applied first and the shear second:
@@ -49,9 +49,9 @@ Additive leakage: both PSFs are given psf_e1 = 0.05, no shear is applied, and
 c = < e1_fit - e1_true > over the rings, alpha = c / psf_e1.
 
 Measured (this file, 4 rings = 16 galaxies; benchmarks/RESULTS.md): with 3 Gaussians
-m = +2.4e-4 +- 0.4e-5 (lsst), +1.4e-4 +- 0.9e-4 (euclid), +4.8e-4 +- 1.0e-5 (jointpix) along
-g1, and +3.5e-4, +1.9e-4, +5.9e-4 along g2 (the slow variant, 8 rings); alpha = 3.7e-3 (lsst),
-8.5e-3 (euclid), 3.7e-3 (jointpix), each +- 7e-5. With ONE Gaussian the LSST Kolmogorov PSF
+m = +2.4e-4 +- 0.4e-5 (lsst), +3.7e-4 +- 0.9e-4 (euclid), +5.1e-4 +- 1.0e-5 (jointpix) along
+g1, and +3.5e-4, +4.1e-4, +6.2e-4 along g2 (the slow variant, 8 rings); alpha = 3.7e-3 (lsst),
+9.0e-3 (euclid), 3.7e-3 (jointpix), each +- 8e-5. With ONE Gaussian the LSST Kolmogorov PSF
 gives m = +0.22 (and ~+1.0 at HLR = 0.5"): the EM one-Gaussian fit has the image's unweighted
 second moments, which the Kolmogorov and Airy wings inflate (its adaptive T is ~2x the PSF's),
 so the galaxy is deconvolved too much. The Euclid 3-Gaussian bias grows for smaller galaxies
@@ -80,7 +80,7 @@ N_RINGS = 4  # rings of 4 rotations: 16 galaxies, 32 stamps per survey and shear
 PSF_E1 = 0.05
 SEED = 20240611
 #: bounds asserted (module docstring): |m| < max(M_TOL, 3 sigma_m); |alpha| < ALPHA_TOL, about
-#: 2x the largest measured |alpha| (Euclid's 8.5e-3, error 7e-5; at HLR 0.5" it is 1.3e-2)
+#: 2x the largest measured |alpha| (Euclid's 9.0e-3, error 8e-5; at HLR 0.5" it is 1.3e-2)
 M_TOL = 3e-3
 ALPHA_TOL = 0.02
 
