@@ -20,6 +20,8 @@ run lsst-1g      $N $E $K    --set fit.psf_ngauss=1
 run euclid-1g    $N $E    $A --set fit.psf_ngauss=1
 run gauss-1g     $N $E       --set fit.psf_ngauss=1
 run gauss-3g     $N $E       --set fit.psf_ngauss=3
+# the start point (issue 21 item 2): adaptive moments of the stamps instead of the true lensed e
+run gauss-moments $N $E      --set fit.start=moments
 # registration scan: random frames, the paper's round Gaussian PSFs, 4,096 galaxies (paired: the
 # same galaxies, noise and frames; the error's deviates scale with registration_error)
 for err in 0 0.01 0.03 0.05; do
