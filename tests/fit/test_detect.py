@@ -52,6 +52,25 @@ def test_isolated_bright_galaxy_position_and_flux(name):
     assert m.truth_outcome.tolist() == [det.MATCHED] and m.counts()["spurious"] == 0
 
 
+
+@pytest.mark.parametrize("name", ["lsst", "euclid"])
+def test_a_galaxy_above_the_threshold_on_every_pixel_is_detected(name):
+    """A bright, large galaxy fills its whole stamp above the threshold: sep's pixel stack of one
+    slot per stamp pixel was full for it (``internal pixel buffer full``), and the exception
+    stopped a 16,384-galaxy run; it must be one detection at the centre, and sep's setting left
+    as it was."""
+    import sep
+
+    S = SURVEYS[name]
+    gal = [(0.0, 0.0, mag_flux(15.0), 4.0, 0.05, 0.0)]
+    im, w = noisy_scene(S, gal, np.random.default_rng(3))
+    before = sep.get_extract_pixstack()
+    d = det.detect(im, w, S.pixel_scale)
+    assert sep.get_extract_pixstack() == before
+    assert len(d) == 1
+    assert np.all(d.segmentation == 1)  # every pixel of the stamp is the galaxy's: the case that failed
+    assert math.hypot(d.x[0], d.y[0]) < S.pixel_scale
+
 def test_flux_error_is_the_scatter_over_noise_fields():
     """flux_err against the scatter of the Kron flux over 30 noise realisations of one galaxy."""
     gal = [(0.0, 0.0, mag_flux(24.0), 0.3, 0.0, 0.0)]

@@ -229,15 +229,25 @@ def detect(image, weight, pixel_scale, *, threshold=THRESHOLD, minarea=MINAREA,
     mask = weight <= 0
     err = np.where(mask, 1.0, 1.0 / np.sqrt(np.where(mask, 1.0, weight)))
     data = np.where(mask, 0.0, image)
-    # sep's pixel stack (default 300 000) is allocated per call; a stamp's objects cannot hold more
-    # pixels than the stamp, and the smaller stack makes a 32 x 32 stamp ~4x faster
+    # sep's pixel stack (default 300 000) is allocated per call, and a stack of a stamp's size makes
+    # a 32 x 32 stamp ~4x faster than the default; but sep needs more than one slot per pixel (a
+    # galaxy above the threshold on every pixel of a 32 x 32 stamp fills a stack of 1,025 and fits
+    # in 1,100), so twice the stamp plus 1,024, and if even that is full, the default or 16x the
+    # stamp: a bright galaxy never stops a run (the 1,024-pixel stack did, in a 16,384-galaxy run)
     pixstack = sep.get_extract_pixstack()
-    sep.set_extract_pixstack(max(int(image.size), 1024))
+    stacks = (2 * int(image.size) + 1024, max(pixstack, 16 * int(image.size)))
     try:
-        objs, seg = sep.extract(data, float(threshold), err=err, mask=mask if mask.any() else None, minarea=int(minarea),
-                                filter_kernel=kernel, filter_type="matched",
-                                deblend_nthresh=int(deblend_nthresh), deblend_cont=float(deblend_cont),
-                                clean=bool(clean), segmentation_map=True)
+        for i, stack in enumerate(stacks):
+            sep.set_extract_pixstack(stack)
+            try:
+                objs, seg = sep.extract(data, float(threshold), err=err, mask=mask if mask.any() else None,
+                                        minarea=int(minarea), filter_kernel=kernel, filter_type="matched",
+                                        deblend_nthresh=int(deblend_nthresh), deblend_cont=float(deblend_cont),
+                                        clean=bool(clean), segmentation_map=True)
+                break
+            except Exception as exc:  # sep raises a bare Exception for a full pixel stack
+                if "pixel buffer full" not in str(exc) or i == len(stacks) - 1:
+                    raise
     finally:
         sep.set_extract_pixstack(pixstack)
     n = len(objs)
