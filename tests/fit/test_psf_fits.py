@@ -14,7 +14,13 @@ from shapecube.fit.batch import fit_galaxies, moments_start
 from shapecube.fit.config import FLAG_LM_AT_BOUND, FLAG_LM_FAILED, FLAG_PSF_FAILED, FitConfig
 from shapecube.fit.gmix.models import distortion_from_e
 from shapecube.fit.gmix.psfmix import PsfMixture
-from shapecube.fit.psf import PSF_FLAG_NOT_CONVERGED, exact_gaussian_psf, fitter_psf, image_moments
+from shapecube.fit.psf import (
+    PSF_FLAG_NOT_CONVERGED,
+    PSF_FLAG_WRONG_SIZE,
+    exact_gaussian_psf,
+    fitter_psf,
+    image_moments,
+)
 from shapecube.schema import METHODS
 from shapecube.sim.stamps import SimConfig
 from shapecube.sim.survey import EUCLID, LSST
@@ -59,7 +65,7 @@ def test_three_gaussians_follow_realistic_psfs_far_better_than_one():
     for survey in (REALISTIC.lsst, REALISTIC.euclid):
         one = fitter_psf(survey, None, 1)[1]
         three = fitter_psf(survey, None, 3)[1]
-        assert one[0] == three[0] == 0
+        assert three[0] == 0 and one[0] == PSF_FLAG_WRONG_SIZE  # one Gaussian is refused (size off > 50%)
         assert three[1] < 0.05 < one[1] and abs(three[2]) < 0.05 < abs(one[2]), (survey.name, one, three)
 
 
@@ -236,6 +242,37 @@ def test_a_psf_fitted_on_a_grid_that_does_not_resolve_it_is_flagged_never_used()
     with pytest.raises(ConfigError, match=r"fit\.psf_oversample = 2 samples the euclid PSF.*auto.*take 4"):
         sc.simulate(2, seed=1, chunk=2).shapecube.fit(config=CHEAP.replace(psf_ngauss=1, psf_oversample=2))
 
+
+
+def test_a_psf_model_of_the_wrong_size_is_flagged_never_used():
+    """One Gaussian fitted by EM to a PSF with wings is the image's unweighted variance: for
+    LSST's Kolmogorov 1.97x the adaptive size, for Euclid's Airy 12x; recorded unflagged, the
+    galaxies fitted through it had m ~ +1 (docs/results/realistic-psf.md, both-1g). Reference:
+    the PSF image's unweighted moments (numpy) against GalSim's adaptive moments of it."""
+    from shapecube.fit.psf import PSF_T_ERR_MAX, psf_sampling
+    from shapecube.sim.psf import psf_image
+
+    surveys = {"lsst": LSST.replace(psf_profile="kolmogorov"), "euclid": EUCLID.replace(psf_profile="airy")}
+    for name, survey in surveys.items():
+        h = survey.pixel_scale / psf_sampling(survey)
+        truth = psf_image(survey, None, oversample=psf_sampling(survey))
+        _, _, (ixx, _, iyy) = image_moments(truth, h)
+        sigma_true = galsim.Image(truth, scale=h).FindAdaptiveMom().moments_sigma * h
+        expected = 0.5 * (ixx + iyy) / sigma_true**2 - 1  # one Gaussian = the unweighted moments
+        mix, (flags, resid, t_err, e_err) = fitter_psf(survey, None, 1)
+        assert t_err == pytest.approx(expected, rel=0.02) and t_err > PSF_T_ERR_MAX, (name, t_err, expected)
+        assert flags == PSF_FLAG_WRONG_SIZE == mix.flags  # the model and its record kept, flagged
+        assert fitter_psf(survey, None, 3)[1][0] == 0  # three Gaussians follow it (|T_err| < 2%)
+    # the paper's Gaussian PSFs with one Gaussian stay usable (Euclid's pixel-dominated one: -12%)
+    assert fitter_psf(EUCLID, None, 1)[1][0] == 0 and fitter_psf(LSST, None, 1)[1][0] == 0
+    # the galaxy fits through a flagged model: refused in the methods that use it, never replaced
+    cube, images, weights = _one_galaxy()
+    res = fit_galaxies(images, weights, cube.e_lensed.values, np.array([0]), 1,
+                       config=CHEAP.replace(psf_ngauss=1), surveys={"lsst": LSST, "euclid": surveys["euclid"]})
+    flags = dict(zip(METHODS, res["fit_flags"][0]))
+    assert all(flags[m] & FLAG_PSF_FAILED for m in ("euclid", "catcomb", "jointpix")), flags
+    assert flags["lsst"] & FLAG_PSF_FAILED == 0
+    assert res["psf_flags_euclid"][0] == PSF_FLAG_WRONG_SIZE and res["psf_flags_lsst"][0] == 0
 
 def test_an_oversampled_psf_image_does_not_ring():
     """GalSim's default k range rings around the 0.06" PSF's pixel edges (-1.6e-5 of the peak

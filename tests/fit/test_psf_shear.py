@@ -68,7 +68,7 @@ import pytest
 
 from shapecube.fit.config import FIT_METHODS, FitConfig, make_stampset
 from shapecube.fit.lm import _lm_on_stampset, start_point
-from shapecube.fit.psf import fitter_psf
+from shapecube.fit.psf import PSF_FLAG_WRONG_SIZE, fitter_psf
 from shapecube.sim.drawing import draw_stamp
 from shapecube.sim.population import lens
 from shapecube.sim.survey import EUCLID, LSST
@@ -92,12 +92,16 @@ def _surveys(psf_e1=0.0):
             "euclid": EUCLID.replace(psf_profile="airy", psf_e1=psf_e1)}
 
 
-def _psfs(surveys, ngauss):
+def _psfs(surveys, ngauss, refused=0):
+    """The fitter's PSF models; ``refused``: the flags expected (and cleared here, so that a control
+    can fit through a model the package itself refuses)."""
+    from dataclasses import replace
+
     out = {}
     for name, survey in surveys.items():
         psf, quality = fitter_psf(survey, None, ngauss)
-        assert quality[0] == 0, (name, ngauss, quality)
-        out[name] = psf
+        assert quality[0] == refused, (name, ngauss, quality)
+        out[name] = replace(psf, flags=0) if refused else psf
     return out
 
 
@@ -207,8 +211,10 @@ def test_three_gaussian_psf_leakage():
 
 
 def test_one_gaussian_psf_is_caught(surveys, m3):
-    """Control: the same LSST Kolmogorov stamps through a 1-Gaussian mixture give a far larger |m|."""
-    m1, err1 = measure_m(surveys, _psfs(surveys, 1), ("lsst",))["lsst"]
+    """Control: the same LSST Kolmogorov stamps through a 1-Gaussian mixture give a far larger |m|
+    (the package flags that model, PSF_FLAG_WRONG_SIZE, and refuses to fit through it: the
+    control clears the flag)."""
+    m1, err1 = measure_m(surveys, _psfs(surveys, 1, refused=PSF_FLAG_WRONG_SIZE), ("lsst",))["lsst"]
     print(f"\nm (g1, LSST, 1 Gaussian): {m1:+.2e} +- {err1:.1e}")
     assert abs(m1) > max(10 * M_TOL, 3 * err1, 10 * abs(m3["lsst"][0])), (m1, err1, m3["lsst"])
 

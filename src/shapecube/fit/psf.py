@@ -70,8 +70,11 @@ never replaced: a non-finite or non-2-D image (``PSF_FLAG_BAD_IMAGE``), no posit
 Gaussian whose weight vanished or whose covariance is not positive definite
 (``PSF_FLAG_DEGENERATE``). ``StampSet`` refuses a flagged mixture. ``fitter_psf``, the PSF
 model of a fit, also flags a mixture fitted on a grid that does not resolve the PSF
-(``PSF_FLAG_UNDERSAMPLED``, ``psf_resolved``; ``psf_sampling("auto")`` chooses a grid that does)
-and one whose quality could not be measured (``PSF_FLAG_UNMEASURED``).
+(``PSF_FLAG_UNDERSAMPLED``, ``psf_resolved``; ``psf_sampling("auto")`` chooses a grid that does),
+one whose quality could not be measured (``PSF_FLAG_UNMEASURED``), and one whose size is off
+the true PSF's by more than ``PSF_T_ERR_MAX`` (``PSF_FLAG_WRONG_SIZE``: one Gaussian fitted by EM
+to a PSF with wings lands on the image's unweighted variance, 1.97x the adaptive size for LSST's
+Kolmogorov PSF and 12.2x for Euclid's Airy, and the galaxies fitted through it had m ~ +1).
 """
 
 from __future__ import annotations
@@ -92,8 +95,10 @@ __all__ = [
     "PSF_FLAG_NO_FLUX",
     "PSF_FLAG_UNDERSAMPLED",
     "PSF_FLAG_UNMEASURED",
+    "PSF_FLAG_WRONG_SIZE",
     "PSF_OVERSAMPLE_MAX",
     "PSF_SAMPLES_PER_SIGMA",
+    "PSF_T_ERR_MAX",
     "fit_psf_mixture",
     "fit_star_mixture",
     "image_moments",
@@ -116,6 +121,14 @@ PSF_FLAG_DEGENERATE = 8
 #: not be measured (adaptive moments failed on either image)
 PSF_FLAG_UNDERSAMPLED = 16
 PSF_FLAG_UNMEASURED = 32
+#: ``fitter_psf`` only: the model's adaptive size is off the true PSF's by more than
+#: ``PSF_T_ERR_MAX``, |(sigma_model / sigma_true)^2 - 1| > PSF_T_ERR_MAX
+PSF_FLAG_WRONG_SIZE = 64
+#: the largest PSF size error ``fitter_psf`` lets a fit through: 0.5 (a galaxy of the PSF's size
+#: gets a multiplicative bias of the order of it). The models measured: 3 Gaussians within 1.5%
+#: (Kolmogorov, Airy), one Gaussian on the paper's pixel-dominated 0.06" Euclid PSF -12.3%, one
+#: Gaussian on LSST's Kolmogorov +97% and Euclid's Airy +1117% (docs/results/realistic-psf.md)
+PSF_T_ERR_MAX = 0.5
 
 #: the PSF image a mixture is fitted to resolves the PSF when the sigma of its core before the
 #: pixel, FWHM / (2 sqrt(2 ln 2)), spans at least this many of its samples. Below, EM (and any
@@ -664,7 +677,8 @@ def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int | str = 
     A good mixture is flagged as a PSF model (the mixture and its record kept, the fits through it
     refused) where the grid does not resolve the PSF (``PSF_FLAG_UNDERSAMPLED``,
     :func:`psf_resolved`: an aliased image, whose moments are wrong) or where its size and
-    ellipticity errors could not be measured (``PSF_FLAG_UNMEASURED``)."""
+    ellipticity errors could not be measured (``PSF_FLAG_UNMEASURED``), or where its size is off
+    by more than ``PSF_T_ERR_MAX`` (``PSF_FLAG_WRONG_SIZE``)."""
     from dataclasses import replace
 
     from shapecube.sim.psf import psf_image
@@ -692,6 +706,8 @@ def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int | str = 
     flags = 0 if psf_resolved(survey, fwhm, oversample) else PSF_FLAG_UNDERSAMPLED
     if not all(math.isfinite(v) for v in (t_err, *e_err)):
         flags |= PSF_FLAG_UNMEASURED
+    elif abs(t_err) > PSF_T_ERR_MAX:
+        flags |= PSF_FLAG_WRONG_SIZE
     if flags:
         psf = replace(psf, flags=flags)
     return psf, (flags, resid, t_err, e_err)
