@@ -117,6 +117,29 @@ def test_undetected_galaxy_keeps_its_row_flagged():
     assert out["detection_joint"][1] == detect.MATCHED and not np.any(out["fit_flags"][1] & FLAG_UNDETECTED)
 
 
+
+def test_a_detection_that_raises_flags_its_row_and_the_chunk_goes_on(monkeypatch):
+    """sep raised for one galaxy of a 16,384-galaxy run (a full pixel stack) and the exception
+    stopped the chunk; any failure of a row's detection now flags that row only."""
+    from shapecube.fit.config import FLAG_GROUP_FAILED
+
+    real, calls = detect.detect_scene, []
+
+    def flaky(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise Exception("internal pixel buffer full")  # what sep raises: a bare Exception
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(detect, "detect_scene", flaky)
+    out = run(pair_block(PAIR), FitConfig(deblend="multi", detection="sep", **CFG))
+    assert out["group_flags"][0] == detect.GROUP_DETECTION_FAILED and out["group_size"][0] == 0
+    assert all(out[f"detection_{d}"][0] == -1 for d in ("lsst", "euclid", "joint"))
+    assert np.all(out["fit_flags"][0] & FLAG_GROUP_FAILED) and np.all(np.isnan(out["e"][0]))
+    # the other galaxy of the scene: detected and fitted as ever
+    assert out["detection_joint"][1] == detect.MATCHED and out["group_flags"][1] == 0
+    assert not np.any(out["fit_flags"][1] & FLAG_GROUP_FAILED) and np.all(np.isfinite(out["e"][1]))
+
 def test_scene_members_minimum_image_against_brute_force():
     rng = np.random.default_rng(0)
     side = 20.0

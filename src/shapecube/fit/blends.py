@@ -27,15 +27,19 @@ fit is that of its own stamps; the cost is K times a once-per-group fit.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from shapecube.errors import ConfigError, CubeError
 from shapecube.fit import detect
 from shapecube.fit.batch import batch_results, psf_records, recorded_psfs
-from shapecube.fit.config import FLAG_UNDETECTED, FitConfig, wcs_jacobian
+from shapecube.fit.config import FLAG_GROUP_FAILED, FLAG_UNDETECTED, FitConfig, wcs_jacobian
 from shapecube.fit.multi import fit_group, group_arrays
 
 __all__ = ["DETECTION_IMAGES", "on_stamps", "scene_members", "fit_scene_galaxies"]
+
+log = logging.getLogger(__name__)
 
 #: the catalogues each galaxy's detection outcome is recorded for (``detection_S`` variables)
 DETECTION_IMAGES = ("lsst", "euclid", "joint")
@@ -100,8 +104,15 @@ def fit_scene_galaxies(images: dict, weights: dict, e_start: np.ndarray, galaxy_
         rows, rel = scene_members(scene, position, g, side, per_scene)
         if sep:
             stamps = {s: rel + offsets[s][g] for s in ("lsst", "euclid")}  # truths in each stamp's frame
-            found = detect.detect_scene(images["lsst"][g], weights["lsst"][g], images["euclid"][g],
-                                        weights["euclid"][g], lsst=surveys["lsst"], euclid=surveys["euclid"])
+            try:
+                found = detect.detect_scene(images["lsst"][g], weights["lsst"][g], images["euclid"][g],
+                                            weights["euclid"][g], lsst=surveys["lsst"], euclid=surveys["euclid"])
+            except Exception as exc:  # noqa: BLE001 - a detection that fails flags its row, never stops the chunk
+                log.warning("detection of galaxy %s failed: %r", int(galaxy_index[g]), exc)
+                out["group_flags"][g] = detect.GROUP_DETECTION_FAILED  # detection_* stay -1: not measured
+                if single is None:
+                    res["fit_flags"][g] |= FLAG_GROUP_FAILED
+                continue
             for d in DETECTION_IMAGES:
                 m = detect.match_to_truth(found[d], stamps["lsst" if d == "lsst" else "euclid"])
                 out[f"detection_{d}"][g] = m.truth_outcome[0]

@@ -35,7 +35,7 @@ from shapecube.sim.survey import FWHM_TO_SIGMA, LSST
 __all__ = ["K_MAX", "THRESHOLD", "MINAREA", "KERNEL_FWHM", "KERNEL_MIN_FWHM_PX", "LINKING_LENGTH", "MATCH_RADIUS",
            "MATCHED", "BLENDED", "UNDETECTED", "DET_MATCHED", "DET_BLEND", "DET_SPURIOUS",
            "TRUTH_OUTCOMES", "DETECTION_OUTCOMES", "GROUP_TOO_LARGE", "GROUP_CENTRE_UNDETECTED",
-           "GROUP_EMPTY", "GROUP_TRUNCATED", "GROUP_CENTRE_BLENDED", "GROUP_FLAG_NAMES",
+           "GROUP_EMPTY", "GROUP_TRUNCATED", "GROUP_CENTRE_BLENDED", "GROUP_DETECTION_FAILED", "GROUP_FLAG_NAMES",
            "Detections", "Match", "StampGroup", "detect", "joint_detections", "forced",
            "match_to_truth", "fof_groups", "stamp_group", "detect_scene", "decode_group_flags", "gaussian_kernel"]
 
@@ -74,8 +74,10 @@ GROUP_CENTRE_UNDETECTED = 1 << 1  #: no object within MATCH_RADIUS of the stamp 
 GROUP_EMPTY = 1 << 2  #: no object at all in the stamp: the group is empty
 GROUP_TRUNCATED = 1 << 3  #: a member's segment touches the stamp's edge (sep's OBJ_TRUNC)
 GROUP_CENTRE_BLENDED = 1 << 4  #: the truth nearest the centre is an unrecognised blend (truth given)
+GROUP_DETECTION_FAILED = 1 << 5  #: the detection of the stamps raised (``fit.blends``): no group, the row flagged
 GROUP_FLAG_NAMES = {GROUP_TOO_LARGE: "TOO_LARGE", GROUP_CENTRE_UNDETECTED: "CENTRE_UNDETECTED",
-                    GROUP_EMPTY: "EMPTY", GROUP_TRUNCATED: "TRUNCATED", GROUP_CENTRE_BLENDED: "CENTRE_BLENDED"}
+                    GROUP_EMPTY: "EMPTY", GROUP_TRUNCATED: "TRUNCATED", GROUP_CENTRE_BLENDED: "CENTRE_BLENDED",
+                    GROUP_DETECTION_FAILED: "DETECTION_FAILED"}
 
 _SEP_OBJ_TRUNC = 2  # sep / SExtractor extraction flag: the object touches the image boundary
 _KRON_K, _KRON_MIN_RADIUS_PX = 2.5, 3.5  # SExtractor's PHOT_AUTOPARAMS defaults
