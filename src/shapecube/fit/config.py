@@ -203,7 +203,7 @@ class FitConfig:
         if self.psf_ngauss > PSF_NGAUSS_MAX:
             raise ConfigError(f"FitConfig.psf_ngauss must be 0 ... {PSF_NGAUSS_MAX}, got {self.psf_ngauss}")
         if self.psf_oversample != "auto":
-            if isinstance(self.psf_oversample, str) or isinstance(self.psf_oversample, bool):
+            if isinstance(self.psf_oversample, (str, bool)):
                 raise ConfigError(f"FitConfig.psf_oversample must be 'auto' or an integer >= 1, "
                                   f"got {self.psf_oversample!r}")
             _int("psf_oversample", 1)

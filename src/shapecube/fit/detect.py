@@ -231,25 +231,19 @@ def detect(image, weight, pixel_scale, *, threshold=THRESHOLD, minarea=MINAREA,
     mask = weight <= 0
     err = np.where(mask, 1.0, 1.0 / np.sqrt(np.where(mask, 1.0, weight)))
     data = np.where(mask, 0.0, image)
-    # sep's pixel stack (default 300 000) is allocated per call, and a stack of a stamp's size makes
-    # a 32 x 32 stamp ~4x faster than the default; but sep needs more than one slot per pixel (a
-    # galaxy above the threshold on every pixel of a 32 x 32 stamp fills a stack of 1,025 and fits
-    # in 1,100), so twice the stamp plus 1,024, and if even that is full, the default or 16x the
-    # stamp: a bright galaxy never stops a run (the 1,024-pixel stack did, in a 16,384-galaxy run)
+    # sep's pixel stack (default 300 000) is allocated per call: a stack of the stamp's scale makes a
+    # 32 x 32 stamp ~3.5x faster (0.50 against 1.78 ms). sep needs more than one slot per pixel: a
+    # galaxy above the threshold on every pixel of a 32 x 32 stamp overflows 1,025 slots (it
+    # stopped a 16,384-galaxy run) and fits in 1,100; 16 slots per pixel cost the same (0.50 ms;
+    # 64 x 64: 1.03 against 0.85 ms at 2 per pixel). A failure beyond that flags the row
+    # (``fit.blends``), never stops a run.
     pixstack = sep.get_extract_pixstack()
-    stacks = (2 * int(image.size) + 1024, max(pixstack, 16 * int(image.size)))
+    sep.set_extract_pixstack(16 * int(image.size))
     try:
-        for i, stack in enumerate(stacks):
-            sep.set_extract_pixstack(stack)
-            try:
-                objs, seg = sep.extract(data, float(threshold), err=err, mask=mask if mask.any() else None,
-                                        minarea=int(minarea), filter_kernel=kernel, filter_type="matched",
-                                        deblend_nthresh=int(deblend_nthresh), deblend_cont=float(deblend_cont),
-                                        clean=bool(clean), segmentation_map=True)
-                break
-            except Exception as exc:  # sep raises a bare Exception for a full pixel stack
-                if "pixel buffer full" not in str(exc) or i == len(stacks) - 1:
-                    raise
+        objs, seg = sep.extract(data, float(threshold), err=err, mask=mask if mask.any() else None, minarea=int(minarea),
+                                filter_kernel=kernel, filter_type="matched",
+                                deblend_nthresh=int(deblend_nthresh), deblend_cont=float(deblend_cont),
+                                clean=bool(clean), segmentation_map=True)
     finally:
         sep.set_extract_pixstack(pixstack)
     n = len(objs)
