@@ -18,8 +18,10 @@ from shapecube.fit.psf import (
     PSF_FLAG_NOT_CONVERGED,
     PSF_FLAG_WRONG_SIZE,
     exact_gaussian_psf,
+    fit_psf_mixture,
     fitter_psf,
     image_moments,
+    psf_sampling,
 )
 from shapecube.schema import METHODS
 from shapecube.sim.stamps import SimConfig
@@ -52,7 +54,8 @@ def test_a_non_gaussian_psf_needs_a_fitted_model_before_any_work():
 
 
 def test_one_fitted_gaussian_of_a_gaussian_psf_is_the_psf_convolved_with_the_pixel():
-    """EM on the pixel-convolved image: T = 2 sigma^2 + 2 h^2 / 12 (a top-hat pixel's variance)."""
+    """The pixel-convolved image: T = 2 sigma^2 + 2 h^2 / 12 (a top-hat pixel's variance; the
+    least-squares Gaussian of a Gaussian convolved with a pixel of 0.4-0.7 sigma has it to 2e-3)."""
     for survey, oversample in ((LSST, 4), (LSST.replace(psf_fwhm=0.5), 2)):
         mix, (flags, resid, t_err, e_err) = fitter_psf(survey, None, 1, oversample)
         assert flags == 0 and resid < 2e-3
@@ -62,11 +65,13 @@ def test_one_fitted_gaussian_of_a_gaussian_psf_is_the_psf_convolved_with_the_pix
 
 
 def test_three_gaussians_follow_realistic_psfs_far_better_than_one():
+    """One Gaussian is the least-squares one (the adaptive moments): its adaptive size is the
+    PSF's by construction, the wings it leaves out are in the pixel residual."""
     for survey in (REALISTIC.lsst, REALISTIC.euclid):
         one = fitter_psf(survey, None, 1)[1]
         three = fitter_psf(survey, None, 3)[1]
-        assert three[0] == 0 and one[0] == PSF_FLAG_WRONG_SIZE  # one Gaussian is refused (size off > 50%)
-        assert three[1] < 0.05 < one[1] and abs(three[2]) < 0.05 < abs(one[2]), (survey.name, one, three)
+        assert three[0] == 0 == one[0]
+        assert three[1] < 0.05 < 0.1 < one[1] and abs(three[2]) < 0.05 and abs(one[2]) < 1e-3, (survey.name, one, three)
 
 
 def test_cube_records_the_psf_model_and_seeing_scatter_reaches_it():
@@ -215,20 +220,30 @@ def test_the_papers_euclid_psf_is_fitted_with_its_pixel_convolved_variance():
     """The wrong answer of session 11: at the native 0.1" sampling one Gaussian fitted to the
     paper's 0.06" Euclid PSF had 1.7x the variance of PSF (x) pixel (sigma^2 + h^2 / 12, analytic),
     unflagged, its quality NaN. By default (oversample "auto") it has that variance and measured errors."""
+    from shapecube.sim.psf import psf_image
+
     expected = EUCLID.psf_sigma**2 + EUCLID.pixel_scale**2 / 12
-    for ngauss in (1, 3):
-        mix, (flags, resid, t_err, e_err) = fitter_psf(EUCLID, None, ngauss)
-        assert flags == 0 and mix.flags == 0
-        assert mix.T / 2 == pytest.approx(expected, rel=1e-3)
-        assert np.isfinite(t_err) and np.all(np.abs(e_err) < 1e-6)
+    over = psf_sampling(EUCLID)
+    assert fit_psf_mixture(psf_image(EUCLID, None, oversample=over), EUCLID.pixel_scale / over, 1).T / 2 == \
+        pytest.approx(expected, rel=1e-3)  # the image EM reads: EM's one Gaussian is its variance
+    mix, (flags, resid, t_err, e_err) = fitter_psf(EUCLID, None, 3)
+    assert flags == 0 and mix.flags == 0
+    assert mix.T / 2 == pytest.approx(expected, rel=1e-3)
+    assert np.isfinite(t_err) and np.all(np.abs(e_err) < 1e-6)
+    # one Gaussian is the least-squares one: the adaptive size (12% above that variance: the
+    # pixel's top-hat dominates), measured, unflagged
+    mix, (flags, resid, t_err, e_err) = fitter_psf(EUCLID, None, 1)
+    assert flags == 0 and abs(t_err) < 1e-3 and mix.T / 2 == pytest.approx(expected / 0.8766, rel=2e-3)
 
 
 def test_a_psf_fitted_on_a_grid_that_does_not_resolve_it_is_flagged_never_used():
     from shapecube.fit.psf import PSF_FLAG_UNDERSAMPLED, PSF_FLAG_UNMEASURED
 
-    mix, (flags, _, t_err, _) = fitter_psf(EUCLID, None, 1, 1)
+    mix, (flags, _, t_err, _) = fitter_psf(EUCLID, None, 3, 1)
     assert flags == PSF_FLAG_UNDERSAMPLED | PSF_FLAG_UNMEASURED == mix.flags  # and its quality NaN
     assert np.isnan(t_err)
+    mix, (flags, _, t_err, _) = fitter_psf(EUCLID, None, 1, 1)  # HSM fails there: the grid said too
+    assert flags == PSF_FLAG_UNDERSAMPLED | PSF_FLAG_NOT_CONVERGED == mix.flags and np.isnan(t_err)
     assert fitter_psf(EUCLID, None, 1, 2)[1][0] == PSF_FLAG_UNDERSAMPLED  # 0.51 samples per sigma
     # the galaxy fits through it: refused in the methods that use Euclid, LSST's untouched
     cube, images, weights = _one_galaxy()
@@ -244,13 +259,20 @@ def test_a_psf_fitted_on_a_grid_that_does_not_resolve_it_is_flagged_never_used()
 
 
 
-def test_a_psf_model_of_the_wrong_size_is_flagged_never_used():
+def test_a_psf_model_of_the_wrong_size_is_flagged_never_used(monkeypatch):
     """One Gaussian fitted by EM to a PSF with wings is the image's unweighted variance: for
     LSST's Kolmogorov 1.97x the adaptive size, for Euclid's Airy 12x; recorded unflagged, the
     galaxies fitted through it had m ~ +1 (docs/results/realistic-psf.md, both-1g). Reference:
-    the PSF image's unweighted moments (numpy) against GalSim's adaptive moments of it."""
-    from shapecube.fit.psf import PSF_T_ERR_MAX, psf_sampling
+    the PSF image's unweighted moments (numpy) against GalSim's adaptive moments of it. The
+    package's one Gaussian is least squares now (the next test); the flag is tested on that EM
+    model, put back in its place."""
+    from shapecube.fit import psf as psf_module
+    from shapecube.fit.psf import PSF_T_ERR_MAX
     from shapecube.sim.psf import psf_image
+
+    monkeypatch.setattr(psf_module, "fit_psf_gaussian", lambda image, h: fit_psf_mixture(image, h, 1))
+    batch._noiseless_psf.cache_clear()
+    monkeypatch.setattr(batch, "_noiseless_psf", batch._noiseless_psf.__wrapped__)  # no cached model
 
     surveys = {"lsst": LSST.replace(psf_profile="kolmogorov"), "euclid": EUCLID.replace(psf_profile="airy")}
     for name, survey in surveys.items():
@@ -274,6 +296,78 @@ def test_a_psf_model_of_the_wrong_size_is_flagged_never_used():
     assert flags["lsst"] & FLAG_PSF_FAILED == 0
     assert res["psf_flags_euclid"][0] == PSF_FLAG_WRONG_SIZE and res["psf_flags_lsst"][0] == 0
 
+def _least_squares_gaussian(image, h, use=None):
+    """Brute force: the elliptical Gaussian A exp(-d^T Psi^-1 d / 2) minimising the pixels' sum
+    of squares, by scipy (Psi = L L^T through its Cholesky factor), started from the image's
+    unweighted moments; returns (centre, (Ixx, Ixy, Iyy))."""
+    from scipy.optimize import least_squares
+
+    from shapecube.fit.gmix.models import pixel_coords
+
+    ny, nx = image.shape
+    x, y = pixel_coords(nx, h)[None, :], pixel_coords(ny, h)[:, None]
+    use = np.ones(image.shape, bool) if use is None else use
+
+    def resid(p):
+        amp, cx, cy, a, b, c = p
+        cov = np.array([[a * a, a * b], [a * b, b * b + c * c]])
+        ci = np.linalg.inv(cov)
+        dx, dy = x - cx, y - cy
+        q = ci[0, 0] * dx * dx + 2 * ci[0, 1] * dx * dy + ci[1, 1] * dy * dy
+        return (image - amp * np.exp(-0.5 * q))[use]
+
+    _, _, (ixx, ixy, iyy) = image_moments(image, h)
+    chol = np.linalg.cholesky(0.5 * np.array([[ixx, ixy], [ixy, iyy]]))
+    p = least_squares(resid, [image.max(), 0, 0, chol[0, 0], chol[1, 0], chol[1, 1]],
+                      xtol=1e-14, ftol=1e-14, gtol=1e-14).x
+    a, b, c = p[3:]
+    return p[1:3], np.array([a * a, a * b, b * b + c * c])
+
+
+def test_one_gaussian_is_the_least_squares_gaussian_not_the_unweighted_moments():
+    """fitter_psf's one Gaussian (fit_psf_gaussian: GalSim's adaptive moments) against a brute-force
+    least-squares fit (scipy) of the same image; EM's one Gaussian (the unweighted moments) is far
+    from it wherever the PSF has wings. Also off-centre, with a weight map, and bad input flagged."""
+    from shapecube.fit.psf import PSF_FLAG_BAD_IMAGE, PSF_FLAG_NO_FLUX, fit_psf_gaussian
+    from shapecube.sim.psf import psf_image
+
+    cases = {"kolmogorov": (REALISTIC.lsst.replace(psf_e1=0.05), 1.8),
+             "airy": (REALISTIC.euclid.replace(psf_e1=0.05), 10.0),
+             "sheared gaussian": (LSST.replace(psf_e1=0.05, psf_e2=-0.03), None)}
+    for name, (survey, em_ratio) in cases.items():
+        over = psf_sampling(survey)
+        h = survey.pixel_scale / over
+        image = psf_image(survey, None, oversample=over)
+        centre, cov = _least_squares_gaussian(image, h)
+        mix = fit_psf_gaussian(image, h)
+        assert mix.flags == 0 and mix.ngauss == 1 and mix.weights[0] == 1
+        np.testing.assert_allclose(mix.covariances[0], cov, rtol=0, atol=1e-5 * cov[0], err_msg=name)
+        np.testing.assert_allclose(mix.centres[0], centre, atol=1e-6 * survey.pixel_scale, err_msg=name)
+        assert fitter_psf(survey, None, 1)[0].T == mix.T  # what the fits convolve with
+        em = fit_psf_mixture(image, h, 1)
+        if em_ratio is not None:
+            assert em.T / mix.T > em_ratio, name
+        # the residual against the unit-flux model scaled to the image's flux, as EM's
+        model = image.sum() * h * h * mix.image(image.shape, h)
+        assert mix.residual == pytest.approx(np.sqrt(np.sum((image - model) ** 2) / np.sum(image**2)), rel=1e-9)
+    # off-centre (galsim's own centroid convention against the package's), a weight map leaving a
+    # corner out (the brute force on the same pixels)
+    image = galsim.Gaussian(sigma=0.35).shear(g1=0.1, g2=0.05).shift(0.13, -0.21).drawImage(
+        nx=32, ny=32, scale=0.2, method="no_pixel").array
+    use = np.ones(image.shape, bool)
+    use[:6, :6] = False
+    image_cut = np.where(use, image, 1.0)  # garbage where the weight is 0
+    mix = fit_psf_gaussian(image_cut, 0.2, weight=use.astype(float))
+    centre, cov = _least_squares_gaussian(image, 0.2, use)
+    np.testing.assert_allclose(mix.centres[0], centre, atol=2e-6)
+    np.testing.assert_allclose(mix.centres[0], [0.13, -0.21], atol=1e-5)
+    np.testing.assert_allclose(mix.covariances[0], cov, atol=2e-6)
+    assert fit_psf_gaussian(np.full((8, 8), np.nan), 0.2).flags == PSF_FLAG_BAD_IMAGE
+    assert fit_psf_gaussian(-image, 0.2).flags == PSF_FLAG_NO_FLUX
+    with pytest.raises(ValueError, match="pixel_scale"):
+        fit_psf_gaussian(image, 0.0)
+
+
 def test_an_oversampled_psf_image_does_not_ring():
     """GalSim's default k range rings around the 0.06" PSF's pixel edges (-1.6e-5 of the peak
     everywhere), which EM, clipping to 0, read as +9.5% variance at oversample 3-4."""
@@ -282,7 +376,7 @@ def test_an_oversampled_psf_image_does_not_ring():
     for over in (3, 4):
         im = psf_image(EUCLID, None, oversample=over)
         assert im.min() > -1e-7 * im.max()
-        mix = fitter_psf(EUCLID, None, 1, over)[0]
+        mix = fit_psf_mixture(im, EUCLID.pixel_scale / over, 1)
         assert mix.T / 2 == pytest.approx(EUCLID.psf_sigma**2 + EUCLID.pixel_scale**2 / 12, rel=1e-3)
 
 

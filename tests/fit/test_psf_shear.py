@@ -52,9 +52,11 @@ Measured (this file, 4 rings = 16 galaxies; benchmarks/RESULTS.md): with 3 Gauss
 m = +2.4e-4 +- 0.4e-5 (lsst), +3.7e-4 +- 0.9e-4 (euclid), +5.1e-4 +- 1.0e-5 (jointpix) along
 g1, and +3.5e-4, +4.1e-4, +6.2e-4 along g2 (the slow variant, 8 rings); alpha = 3.7e-3 (lsst),
 9.0e-3 (euclid), 3.7e-3 (jointpix), each +- 8e-5. With ONE Gaussian the LSST Kolmogorov PSF
-gives m = +0.22 (and ~+1.0 at HLR = 0.5"): the EM one-Gaussian fit has the image's unweighted
-second moments, which the Kolmogorov and Airy wings inflate (its adaptive T is ~2x the PSF's),
-so the galaxy is deconvolved too much. The Euclid 3-Gaussian bias grows for smaller galaxies
+through its least-squares Gaussian (``fit_psf_gaussian``, the adaptive moments) gives m =
+-0.059 +- 0.001 and alpha = 0.060 (Euclid's Airy -0.044 and 0.046, jointpix -0.057 and 0.058):
+the Gaussian follows the core and the wings are left out, so the galaxy is deconvolved too
+little (EM's one Gaussian, the image's unweighted moments, which the wings inflate to ~2x the
+adaptive size, had m = +0.22, ~+1.0 at HLR = 0.5"). The Euclid 3-Gaussian bias grows for smaller galaxies
 (m ~ -7e-3 at HLR = 0.5", -1e-2 at 0.3"; 5 Gaussians: -1.4e-3 and -3e-3): the limit of three
 Gaussians for the Airy, hence resolved 0.8" galaxies here. Runtime ~8 s of tests (2 shared
 cores), the slow variant 5 s more.
@@ -68,7 +70,7 @@ import pytest
 
 from shapecube.fit.config import FIT_METHODS, FitConfig, make_stampset
 from shapecube.fit.lm import _lm_on_stampset, start_point
-from shapecube.fit.psf import PSF_FLAG_WRONG_SIZE, fitter_psf
+from shapecube.fit.psf import fitter_psf
 from shapecube.sim.drawing import draw_stamp
 from shapecube.sim.population import lens
 from shapecube.sim.survey import EUCLID, LSST
@@ -92,16 +94,13 @@ def _surveys(psf_e1=0.0):
             "euclid": EUCLID.replace(psf_profile="airy", psf_e1=psf_e1)}
 
 
-def _psfs(surveys, ngauss, refused=0):
-    """The fitter's PSF models; ``refused``: the flags expected (and cleared here, so that a control
-    can fit through a model the package itself refuses)."""
-    from dataclasses import replace
-
+def _psfs(surveys, ngauss):
+    """The fitter's PSF models (each unflagged)."""
     out = {}
     for name, survey in surveys.items():
         psf, quality = fitter_psf(survey, None, ngauss)
-        assert quality[0] == refused, (name, ngauss, quality)
-        out[name] = replace(psf, flags=0) if refused else psf
+        assert quality[0] == 0, (name, ngauss, quality)
+        out[name] = psf
     return out
 
 
@@ -211,12 +210,13 @@ def test_three_gaussian_psf_leakage():
 
 
 def test_one_gaussian_psf_is_caught(surveys, m3):
-    """Control: the same LSST Kolmogorov stamps through a 1-Gaussian mixture give a far larger |m|
-    (the package flags that model, PSF_FLAG_WRONG_SIZE, and refuses to fit through it: the
-    control clears the flag)."""
-    m1, err1 = measure_m(surveys, _psfs(surveys, 1, refused=PSF_FLAG_WRONG_SIZE), ("lsst",))["lsst"]
+    """Control: the same LSST Kolmogorov stamps through ONE Gaussian (the least-squares one, which
+    follows the core and leaves the wings out: the PSF model is too small, the galaxies come out
+    rounder) give a far larger, negative m (measured -0.059 +- 0.001; beside ngmix 2.4.2 the
+    issue's -8e-2)."""
+    m1, err1 = measure_m(surveys, _psfs(surveys, 1), ("lsst",))["lsst"]
     print(f"\nm (g1, LSST, 1 Gaussian): {m1:+.2e} +- {err1:.1e}")
-    assert abs(m1) > max(10 * M_TOL, 3 * err1, 10 * abs(m3["lsst"][0])), (m1, err1, m3["lsst"])
+    assert m1 < -max(10 * M_TOL, 3 * err1, 10 * abs(m3["lsst"][0])), (m1, err1, m3["lsst"])
 
 
 @pytest.mark.slow

@@ -20,6 +20,7 @@ from shapecube.fit.psf import (
     PSF_FLAG_BAD_IMAGE,
     PSF_FLAG_DEGENERATE,
     PSF_FLAG_NO_FLUX,
+    fit_psf_gaussian,
     fit_psf_mixture,
     fit_star_mixture,
     fitter_psf,
@@ -155,7 +156,7 @@ def test_a_galaxys_star_is_its_own_whatever_the_chunking_and_the_store_records_i
             expected = star_image(psf_image(survey, None, oversample=over), 300.0,
                                   galaxy_rng(6, g, batch.star_stream(s)))
             np.testing.assert_array_equal(stars[g], expected.astype(np.float32))
-            mix = fit_star_mixture(expected, survey.pixel_scale / over, 1)[0]
+            mix = fit_psf_gaussian(expected, survey.pixel_scale / over)  # one Gaussian: least squares
             np.testing.assert_array_equal(ds[f"psf_model_{s}"].values[g, 0, 3:], mix.covariances[0])
         # each galaxy its own star: the models differ
         assert np.ptp(ds[f"psf_model_{s}"].values[:, 0, 3]) > 0

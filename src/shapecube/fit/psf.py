@@ -75,6 +75,11 @@ one whose quality could not be measured (``PSF_FLAG_UNMEASURED``), and one whose
 the true PSF's by more than ``PSF_T_ERR_MAX`` (``PSF_FLAG_WRONG_SIZE``: one Gaussian fitted by EM
 to a PSF with wings lands on the image's unweighted variance, 1.97x the adaptive size for LSST's
 Kolmogorov PSF and 12.2x for Euclid's Airy, and the galaxies fitted through it had m ~ +1).
+
+One Gaussian (``fitter_psf`` with ngauss = 1) is therefore fitted by least squares instead
+(:func:`fit_psf_gaussian`: the adaptive moments, Bernstein & Jarvis 2002 section 3), which
+follows the PSF's core; its pixel residual (Kolmogorov 0.12, Airy 0.32, the paper's
+pixel-dominated Euclid Gaussian 0.075) is what it leaves out.
 """
 
 from __future__ import annotations
@@ -99,6 +104,7 @@ __all__ = [
     "PSF_OVERSAMPLE_MAX",
     "PSF_SAMPLES_PER_SIGMA",
     "PSF_T_ERR_MAX",
+    "fit_psf_gaussian",
     "fit_psf_mixture",
     "fit_star_mixture",
     "image_moments",
@@ -457,6 +463,57 @@ def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, m
     return PsfMixture(w, mu, cov, resid, niter, converged, flags)
 
 
+def fit_psf_gaussian(image, pixel_scale: float, weight=None) -> PsfMixture:
+    """One Gaussian fitted to a PSF image by least squares: the (amplitude, centre, covariance)
+    minimising sum_p (I_p - A G(x_p; mu, Psi))^2, which is the image's adaptive moments
+    (Bernstein & Jarvis 2002, AJ 123, 583, section 3: at the minimum the moments of I weighted
+    by G are mu and Psi / 2, the fixed point the adaptive-moment iteration finds), here GalSim's
+    HSM ``FindAdaptiveMom`` (Hirata & Seljak 2003, MNRAS 343, 459). EM with one Gaussian
+    (:func:`fit_psf_mixture`) lands on the image's UNWEIGHTED moments instead, which a PSF with
+    wings inflates (Kolmogorov LSST 1.97x, Airy Euclid 12x the adaptive size) and which depend on
+    the stamp's size; the least-squares Gaussian follows the core, as a one-Gaussian PSF fit of
+    the field does (the wings it leaves out bias the galaxies' m negative instead).
+
+    image, pixel_scale, weight: as :func:`fit_psf_mixture` (pixels of weight <= 0 left out).
+    Returns a one-Gaussian ``PsfMixture`` (weight 1, the centre relative to the image centre,
+    arcsec and arcsec^2) with ``residual`` as :func:`fit_psf_mixture`'s (the model scaled to the
+    image's flux sum(I) h^2, not to the least-squares amplitude: the mixture convolved with a
+    galaxy has unit flux) and ``niter`` HSM's iterations; flags ``PSF_FLAG_BAD_IMAGE``,
+    ``PSF_FLAG_NO_FLUX`` (sum <= 0) or ``PSF_FLAG_NOT_CONVERGED`` (HSM failed), never raises for
+    bad data."""
+    import galsim
+
+    h = float(pixel_scale)
+    if not (h > 0 and math.isfinite(h)):
+        raise ValueError(f"fit_psf_gaussian: pixel_scale must be > 0, got {pixel_scale!r}")
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2 or img.size == 0 or not np.all(np.isfinite(img)):
+        return _failed(1, PSF_FLAG_BAD_IMAGE)
+    use = np.ones(img.shape, bool)
+    if weight is not None:
+        wmap = np.asarray(weight, dtype=np.float64)
+        if wmap.shape != img.shape or not np.all(np.isfinite(wmap)):
+            return _failed(1, PSF_FLAG_BAD_IMAGE)
+        use = wmap > 0
+    tot = float(img[use].sum())
+    if not (tot > 0):
+        return _failed(1, PSF_FLAG_NO_FLUX)
+    gimg = galsim.ImageD(np.ascontiguousarray(img), scale=h)
+    wimg = galsim.ImageI(use.astype(np.int32)) if weight is not None else None
+    res = gimg.FindAdaptiveMom(weight=wimg, strict=False)
+    if res.moments_status != 0 or not (res.moments_sigma > 0):
+        return _failed(1, PSF_FLAG_NOT_CONVERGED, int(res.moments_n_iter))
+    # covariance: sigma = det(Psi)^(1/4) (HSM's size) times the unit-determinant shear matrix
+    a = res.observed_shape.getMatrix() * (res.moments_sigma * h)
+    cov = a @ a.T
+    centre = gimg.true_center
+    mu = [[(res.moments_centroid.x - centre.x) * h, (res.moments_centroid.y - centre.y) * h]]
+    psf = PsfMixture(np.ones(1), mu, [[cov[0, 0], cov[0, 1], cov[1, 1]]], math.nan, int(res.moments_n_iter))
+    model = tot * h * h * psf.image(img.shape, h)[use]
+    resid = float(np.sqrt(np.sum((img[use] - model) ** 2) / np.sum(img[use] ** 2)))
+    return PsfMixture(psf.weights, psf.centres, psf.covariances, resid, psf.niter)
+
+
 def fit_star_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, maxiter: int = 20000,
                      weight=None, pedestal: float | None = None,
                      sky: float | None = None) -> tuple[PsfMixture, float, float]:
@@ -592,6 +649,20 @@ def _adaptive(image, h):
     return res.moments_sigma * h, res.observed_shape.g1, res.observed_shape.g2
 
 
+def _star_gaussian(star, h) -> PsfMixture:
+    """One least-squares Gaussian (:func:`fit_psf_gaussian`) of a noisy star (``star_image``: no
+    sky), flagged ``PSF_FLAG_NO_FLUX`` below ``fit_star_mixture``'s S/N floor (the matched-filter
+    S/N of the star along the fitted model against the residual's robust noise)."""
+    psf = fit_psf_gaussian(star, h)
+    if psf.flags:
+        return psf
+    model = psf.image(star.shape, h)
+    model *= float(star.sum()) / float(model.sum())
+    noise = _robust_sigma(star - model)
+    s2n = float((model * star).sum()) / (noise * math.sqrt(float((model * model).sum()))) if noise > 0 else math.inf
+    return psf if s2n >= _STAR_S2N_MIN else _failed(1, PSF_FLAG_NO_FLUX, psf.niter)
+
+
 def exact_gaussian_psf(survey, fwhm: float | None = None) -> PsfMixture:
     """The true PSF of a ``psf_profile = "gaussian"`` survey as one Gaussian: of sigma
     ``survey.psf_sigma`` at the nominal size (bit for bit the paper's round PSF), scaled to
@@ -666,7 +737,9 @@ def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int | str = 
     pixel_scale / oversample arcsec on a stamp_size * oversample image; ``oversample`` "auto":
     :func:`psf_sampling`'s), fitted by
     :func:`fit_psf_mixture` as it is (``s2n`` = 0) or, ``s2n`` > 0, as a noisy star
-    (:func:`star_image` with the numpy Generator ``rng``) by :func:`fit_star_mixture`; fitted on a finer grid than the
+    (:func:`star_image` with the numpy Generator ``rng``) by :func:`fit_star_mixture`; ngauss = 1:
+    the least-squares Gaussian of either (:func:`fit_psf_gaussian`, the adaptive moments; EM's one
+    Gaussian is the unweighted moments, inflated by the wings); fitted on a finer grid than the
     stamps' the mixture describes the pixel-convolved PSF, the one the stamps' model evaluates
     at pixel centres. Quality (``PSF_QUALITY``): flags (0 or ``PSF_FLAG_*``; a flagged PSF is
     returned as it is, never replaced), the relative pixel residual against the true PSF's
@@ -691,11 +764,14 @@ def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int | str = 
     if s2n > 0:
         if rng is None:
             raise ValueError("fitter_psf: a star (s2n > 0) needs the numpy Generator rng of its noise")
-        psf = fit_star_mixture(star_image(truth, s2n, rng), h, int(ngauss))[0]
+        star = star_image(truth, s2n, rng)
+        psf = fit_star_mixture(star, h, int(ngauss))[0] if int(ngauss) > 1 else _star_gaussian(star, h)
     else:
-        psf = fit_psf_mixture(truth, h, int(ngauss))
+        psf = fit_psf_mixture(truth, h, int(ngauss)) if int(ngauss) > 1 else fit_psf_gaussian(truth, h)
+    resolved = psf_resolved(survey, fwhm, oversample)
     if psf.flags:
-        return psf, (int(psf.flags), psf.residual, math.nan, (math.nan, math.nan))
+        flags = int(psf.flags) | (0 if resolved else PSF_FLAG_UNDERSAMPLED)
+        return replace(psf, flags=flags), (flags, psf.residual, math.nan, (math.nan, math.nan))
     model = psf.image(truth.shape, h)
     resid = psf.residual
     if s2n > 0:
@@ -703,7 +779,7 @@ def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int | str = 
     st, g1t, g2t = _adaptive(truth, h)
     sm, g1m, g2m = _adaptive(model, h)
     t_err, e_err = (sm / st) ** 2 - 1.0, (g1m - g1t, g2m - g2t)
-    flags = 0 if psf_resolved(survey, fwhm, oversample) else PSF_FLAG_UNDERSAMPLED
+    flags = 0 if resolved else PSF_FLAG_UNDERSAMPLED
     if not all(math.isfinite(v) for v in (t_err, *e_err)):
         flags |= PSF_FLAG_UNMEASURED
     elif abs(t_err) > PSF_T_ERR_MAX:
