@@ -47,11 +47,25 @@ scarlet2 settings (docs/decisions.md#scarlet2 says why):
   each scene's new model frame. scarlet2 0.5.1's resampler misplaces the model by twice the
   sub-pixel shift between the frames' central pixels (half an LSST pixel here): measured on a
   test Gaussian and undone by moving the observation's CRPIX (:func:`registered_match`);
-- morphology boxes set by hand (:func:`box_side`); amplitudes started by linear least squares
+- morphology boxes: ``--boxes frame`` (the default) gives every source one box covering the whole
+  model frame (side = frame side, made odd), placed at the frame's centre, the source's centre
+  then set to its start by ``equinox.tree_at``, so the compiled program is the same for every pair
+  (below); ``--boxes fit`` sizes each box by hand (:func:`box_side`, +-6 half-light radii) around
+  the source's start, as the first 34 pairs were fitted (on pairs 0-3 the two agree to < 3e-3 in e,
+  the wider box adding the light beyond 6 half-light radii, where 60 more Adam iterations move e
+  by up to 0.01 jointly); amplitudes started by linear least squares
   at the start morphology; sizes from shapecube's group start (second moments of each object's
   share of the stamps, ``fit.multi.group_start``); Adam steps per iteration: centre
   ``--step-centre`` pixels, amplitude and size 2% of the value, ellipticity ``--step-e``;
   ``--iters`` iterations.
+
+Compilation: ``Scene.fit`` jit-compiles its Adam step anew on every call (its optimiser is a new
+closure each time, so jax's in-memory cache misses), and the boxes' sizes and integer places are
+compiled in. With ``--boxes frame`` the step's program (and the renderers') are the same for every
+pair of a fit, so jax's persistent compilation cache (``--jax-cache``, every entry written) serves
+them after the first pair (bit-identical executables): measured on pairs 1-3, one loaded core, CPU
+s per pair 18.8 -> 9.4 joint, 3.9 -> 0.7 LSST, 3.4 -> 1.0 Euclid (``--boxes fit`` with the cache:
+bit-identical to the CSV, 14.8 joint); the first pair of an empty cache pays the compile.
 
 Conventions: scarlet2's ``ProfileMorphology.ellipticity`` is the distortion chi = (a^2 - b^2) /
 (a^2 + b^2) (it shears its coordinates by chi / (1 + sqrt(1 - |chi|^2))), along the model
@@ -71,6 +85,7 @@ import csv
 import math
 import os
 import sys
+import tempfile
 import time
 
 for _var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -175,12 +190,16 @@ def rms(x):
 
 
 # --- scarlet2 -------------------------------------------------------------------------------------
-def import_scarlet2():
-    """scarlet2 with 64-bit jax and its validation printing off. ImportError with instructions."""
+def import_scarlet2(cache_dir: str | None = None):
+    """scarlet2 with 64-bit jax and its validation printing off; ``cache_dir``: jax's persistent
+    compilation cache there, every entry written (module docstring). ImportError with instructions."""
     try:
         import jax
 
         jax.config.update("jax_enable_x64", True)
+        if cache_dir:
+            jax.config.update("jax_compilation_cache_dir", str(cache_dir))
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         import scarlet2
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise ImportError("scarlet2 is an optional peer: pip install 'scarlet2>=0.5.1' (or the extra "
@@ -270,9 +289,12 @@ class S2Settings:
     """scarlet2's fit settings (module docstring; the command-line options)."""
 
     def __init__(self, model_sigma=0.3, padding=2, iters=300, e_rel=1e-6, step_centre=0.05, step_rel=0.02,
-                 step_e=0.01):
+                 step_e=0.01, boxes="frame"):
         self.model_sigma, self.padding, self.iters, self.e_rel = float(model_sigma), int(padding), int(iters), float(e_rel)
         self.step_centre, self.step_rel, self.step_e = float(step_centre), float(step_rel), float(step_e)
+        if boxes not in ("frame", "fit"):
+            raise ValueError(f"boxes: 'frame' or 'fit', not {boxes!r}")
+        self.boxes = boxes
 
 
 def fit_scarlet2(scarlet2, images: dict, weights: dict, offsets: dict, names, positions, r_start, e_start,
@@ -286,7 +308,7 @@ def fit_scarlet2(scarlet2, images: dict, weights: dict, offsets: dict, names, po
     (arcsec), "xy": (K, 2) fitted positions (arcsec, the sky frame of ``positions``), "amp": (K, C)
     amplitudes, "channels", "crpix_shift": {survey: (x, y)}, "seconds": CPU seconds (observations,
     matching, jit compile and fit)}."""
-    import equinox as eqx  # noqa: F401 - scarlet2's dependency
+    import equinox as eqx  # scarlet2's dependency
     import jax.numpy as jnp
     from numpyro.distributions import constraints
 
@@ -319,7 +341,13 @@ def fit_scarlet2(scarlet2, images: dict, weights: dict, offsets: dict, names, po
         sky = ref_wcs.pixel_to_world(px[0], px[1])
         centres.append(np.asarray(frame.get_pixel(sky), dtype=np.float64).reshape(-1))  # (y, x)
     H, W = frame.bbox.spatial.shape
-    sides = [box_side(r / h, float(np.hypot(*chi_to_g(c))), max(H, W)) for r, c in zip(r_start, chi_start)]
+    if settings.boxes == "fit":
+        sides = [box_side(r / h, float(np.hypot(*chi_to_g(c))), max(H, W)) for r, c in zip(r_start, chi_start)]
+        anchors = centres
+    else:  # one frame-covering box per source at the frame's centre: the same program for every pair
+        side = max(H, W) + 1 - max(H, W) % 2
+        sides = [side] * K
+        anchors = [np.asarray(frame.bbox.spatial.center, dtype=np.float64)] * K
     C = len(frame.channels)
 
     def build(spectra):
@@ -327,7 +355,10 @@ def fit_scarlet2(scarlet2, images: dict, weights: dict, offsets: dict, names, po
             for k in range(K):
                 morph = scarlet2.SersicMorphology(1.0, jnp.asarray(r_start[k] / h), ellipticity=jnp.asarray(chi_start[k]),
                                                   shape=(sides[k], sides[k]))
-                scarlet2.Source(jnp.asarray(centres[k]), jnp.asarray(spectra[k]), morph)
+                scarlet2.Source(jnp.asarray(anchors[k]), jnp.asarray(spectra[k]), morph)
+        for k in range(K):  # the box stays where it was placed; the profile's centre moves to the start
+            if anchors[k] is not centres[k]:
+                scene = eqx.tree_at(lambda s, k=k: s.sources[k].center, scene, jnp.asarray(centres[k]))
         return scene
 
     # amplitudes: linear least squares per observation at the start morphologies
@@ -592,14 +623,19 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=300, help="scarlet2 Adam iterations")
     ap.add_argument("--step-centre", type=float, default=0.05)
     ap.add_argument("--step-e", type=float, default=0.01)
+    ap.add_argument("--boxes", choices=("frame", "fit"), default="frame",
+                    help="morphology boxes: frame-covering (default; compiled once) or sized per source")
+    ap.add_argument("--jax-cache", default=os.path.join(tempfile.gettempdir(), "shapecube-scarlet2-jax"),
+                    help="jax's persistent compilation cache directory ('' for none; default %(default)s)")
     ap.add_argument("--isolated", action="store_true", help="only the isolated sheared-galaxy check")
     ap.add_argument("--summary-only", action="store_true")
     args = ap.parse_args(argv)
-    settings = S2Settings(args.model_sigma, args.padding, args.iters, step_centre=args.step_centre, step_e=args.step_e)
+    settings = S2Settings(args.model_sigma, args.padding, args.iters, step_centre=args.step_centre, step_e=args.step_e,
+                          boxes=args.boxes)
     if args.summary_only:
         print(summarise(args.out))
         return 0
-    scarlet2 = import_scarlet2()
+    scarlet2 = import_scarlet2(args.jax_cache or None)
     import jax
 
     print(f"scarlet2 {scarlet2.__version__}, jax {jax.__version__}, numpy {np.__version__}; {cpu_model()}", flush=True)
@@ -619,7 +655,7 @@ def main(argv=None):
                               if k in FitConfig.__dataclass_fields__})
     npairs = ds.sizes["galaxy"] // 2
     done = done_pairs(args.out)
-    # numba's compile out of shapecube's timings (scarlet2's jit compile is per scene, and counted)
+    # numba's compile out of shapecube's timings (scarlet2's jit compile is counted where it happens)
     im, wt, off = isolated_stamps()
     fit_shapecube(im, wt, off, [[0.0, 0.0]], [[0.0, 0.0]], seed, 0, config)
     new = not os.path.exists(args.out)
