@@ -48,6 +48,32 @@ def _record(res):
                                                                   "bin_hi": res["bin_hi"].values.tolist()}
 
 
+#: the detection catalogue each single-catalogue method groups (catcomb combines two: left out)
+OWN_CATALOGUE = {"lsst": "detection_lsst", "euclid": "detection_euclid", "jointpix": "detection_joint"}
+
+
+def _by_outcome(detected, forced, iso):
+    """Table rows: per method, delta_e / delta_e(isolated) of the detection run and of the forced
+    run over the same galaxies, split by the galaxy's outcome in its method's own catalogue
+    (matched / unrecognised blend); delta_e the rms of both components of e - e_lensed over the
+    galaxies flag-free in all three runs (one number per cell, no bootstrap)."""
+    import numpy as np
+
+    rows = ["| method | recognised: n | detected / isolated | forced / isolated | merged: n | detected / isolated "
+            "| forced / isolated |", "|---|---|---|---|---|---|---|"]
+    for m, var in OWN_CATALOGUE.items():
+        r = {k: ds.sel({"method": m}) for k, ds in (("det", detected), ("frc", forced), ("iso", iso))}
+        ok = np.logical_and.reduce([r[k].fit_flags.values == 0 for k in r])
+        res = {k: (r[k].e - r[k].e_lensed).values for k in r}
+        cells = [m]
+        for code in (0, 1):  # detect.MATCHED, detect.BLENDED
+            sel = ok & (detected[var].values == code)
+            rms = {k: float(np.sqrt(np.mean(res[k][sel] ** 2))) for k in res}
+            cells += [f"{int(sel.sum()):,}", f"{rms['det'] / rms['iso']:.3f}", f"{rms['frc'] / rms['iso']:.3f}"]
+        rows.append("| " + " | ".join(cells) + " |")
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("study", type=Path)
@@ -118,6 +144,8 @@ def main(argv=None):
             record[f"{sep_name}/{forced_name}"] = _record(res)
             lines += [f"## detection against forced positions: {sep_name} / {forced_name}", ""]
             lines += _table(res, "inflation", "delta_e(sep detection) / delta_e(forced), the same galaxies")
+            lines += ["**delta_e / delta_e(isolated) by the galaxy's outcome in its method's catalogue**", "",
+                      *_by_outcome(cubes[sep_name], cubes[forced_name], iso), ""]
     if skipped:
         lines += ["Not in these tables (yet): " + "; ".join(skipped), ""]
     stores = " ".join(str(a.study / f"{n}.zarr") for n in ("isolated", *cubes))
