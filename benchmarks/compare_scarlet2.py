@@ -9,6 +9,10 @@ own (jax may move numpy, and the project's store digests are bit-exact):
     ../scarlet-venv/bin/pip install -e '.[dev,scarlet]'        # scarlet = ["scarlet2>=0.5.1"]
     nice -n 19 ../scarlet-venv/bin/python benchmarks/compare_scarlet2.py --n 16 --out s2.csv
 
+At most ~40 pairs per process (``--start`` / ``--n`` batches into one ``--out``): jax keeps every
+pair's executables mapped, ~1,400 memory maps per pair, and a process dies at Linux's default
+``vm.max_map_count`` of 65,530 after ~45 pairs (docs/decisions.md#scarlet2).
+
 Only scarlet2's public API is used (``Observation``, ``Frame.from_observations``, ``Scene``,
 ``Source``, ``SersicMorphology``, ``Parameters``/``Parameter``, ``Scene.fit``, the renderers
 ``ChannelRenderer``/``ResamplingRenderer``); none of its code is copied.
