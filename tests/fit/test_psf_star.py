@@ -202,3 +202,21 @@ def test_a_star_that_is_not_there_is_flagged_never_replaced():
     assert flags == mix.flags != 0 and math.isnan(t_err) and np.all(np.isnan(mix.weights))
     with pytest.raises(ValueError, match="rng"):
         fitter_psf(LSST, None, 1, s2n=100.0)
+
+
+def test_one_gaussian_star_of_pure_noise_is_flagged_and_a_real_star_is_not():
+    """The one-Gaussian (least-squares) star fit keeps fit_star_mixture's S/N floor."""
+    from shapecube.fit.psf import _star_gaussian
+
+    h = LSST.pixel_scale
+    truth = psf_image(LSST, None)
+    rng = np.random.default_rng(11)
+    noise = [rng.standard_normal(truth.shape) for _ in range(60)]
+    assert all(_star_gaussian(n, h).flags != 0 for n in noise)
+    # pure noise that the least-squares fit alone takes for a star (HSM converges, the sum > 0):
+    # the S/N floor is what flags it
+    fooled = [n for n in noise if fit_psf_gaussian(n, h).flags == 0]
+    assert fooled and all(_star_gaussian(n, h).flags == PSF_FLAG_NO_FLUX for n in fooled)
+    star = star_image(truth, 100.0, rng)
+    mix = _star_gaussian(star, h)
+    assert mix.flags == 0 and mix.T == pytest.approx(fit_psf_gaussian(truth, h).T, rel=0.05)
