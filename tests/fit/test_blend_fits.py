@@ -117,7 +117,6 @@ def test_undetected_galaxy_keeps_its_row_flagged():
     assert out["detection_joint"][1] == detect.MATCHED and not np.any(out["fit_flags"][1] & FLAG_UNDETECTED)
 
 
-
 def test_a_detection_that_raises_flags_its_row_and_the_chunk_goes_on(monkeypatch):
     """sep raised for one galaxy of a 16,384-galaxy run (a full pixel stack) and the exception
     stopped the chunk; any failure of a row's detection now flags that row only."""
@@ -139,6 +138,7 @@ def test_a_detection_that_raises_flags_its_row_and_the_chunk_goes_on(monkeypatch
     # the other galaxy of the scene: detected and fitted as ever
     assert out["detection_joint"][1] == detect.MATCHED and out["group_flags"][1] == 0
     assert not np.any(out["fit_flags"][1] & FLAG_GROUP_FAILED) and np.all(np.isfinite(out["e"][1]))
+
 
 def test_scene_members_minimum_image_against_brute_force():
     rng = np.random.default_rng(0)

@@ -52,8 +52,9 @@ def test_isolated_bright_galaxy_position_and_flux(name):
     assert m.truth_outcome.tolist() == [det.MATCHED] and m.counts()["spurious"] == 0
 
 
-
 @pytest.mark.parametrize("name", ["lsst", "euclid"])
+
+
 def test_a_galaxy_above_the_threshold_on_every_pixel_is_detected(name):
     """A bright, large galaxy fills its whole stamp above the threshold: sep's pixel stack of one
     slot per stamp pixel was full for it (``internal pixel buffer full``), and the exception

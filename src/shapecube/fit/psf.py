@@ -85,6 +85,7 @@ pixel-dominated Euclid Gaussian 0.075) is what it leaves out.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 from numba import njit
@@ -203,6 +204,34 @@ def _failed(ngauss, flags, niter=0):
 
 
 _EM_CONVERGED, _EM_MAXITER, _EM_DEGENERATE = 0, 1, 2
+
+
+def _checked_image(image, pixel_scale, weight, who: str):
+    """(h, image, used pixels, flags) of a fitter's input: ValueError for a pixel scale <= 0;
+    flags ``PSF_FLAG_BAD_IMAGE`` (image and mask then None) for a non-finite or non-2-D image
+    or a weight map of another shape or not finite; used = weight > 0 (all if None)."""
+    h = float(pixel_scale)
+    if not (h > 0 and math.isfinite(h)):
+        raise ValueError(f"{who}: pixel_scale must be > 0, got {pixel_scale!r}")
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2 or img.size == 0 or not np.all(np.isfinite(img)):
+        return h, None, None, PSF_FLAG_BAD_IMAGE
+    if weight is None:
+        return h, img, np.ones(img.shape, bool), 0
+    wmap = np.asarray(weight, dtype=np.float64)
+    if wmap.shape != img.shape or not np.all(np.isfinite(wmap)):
+        return h, None, None, PSF_FLAG_BAD_IMAGE
+    return h, img, wmap > 0, 0
+
+
+def _matched_s2n(star, model) -> float:
+    """The S/N of a star along its fitted model (matched filter, sum(m I) / (sigma |m|), sigma
+    the residual's robust noise; inf for a residual of no noise), not |m| / sigma, which a
+    Gaussian collapsed onto one bright noise pixel makes arbitrarily large: pure noise fits to
+    S/N ~ 4."""
+    star, model = np.ravel(star), np.ravel(model)
+    noise = _robust_sigma(star - model)
+    return float(model @ star) / (noise * math.sqrt(float(model @ model))) if noise > 0 else math.inf
 
 
 @njit(cache=True, nogil=True)
@@ -412,18 +441,9 @@ def fit_psf_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, m
     ngauss = int(ngauss)
     if not 1 <= ngauss <= NPSF_MAX:
         raise ValueError(f"fit_psf_mixture: ngauss must be in 1 ... {NPSF_MAX}, got {ngauss}")
-    h = float(pixel_scale)
-    if not (h > 0 and math.isfinite(h)):
-        raise ValueError(f"fit_psf_mixture: pixel_scale must be > 0, got {pixel_scale!r}")
-    img = np.asarray(image, dtype=np.float64)
-    if img.ndim != 2 or img.size == 0 or not np.all(np.isfinite(img)):
-        return _failed(ngauss, PSF_FLAG_BAD_IMAGE)
-    use = np.ones(img.shape, bool)
-    if weight is not None:
-        wmap = np.asarray(weight, dtype=np.float64)
-        if wmap.shape != img.shape or not np.all(np.isfinite(wmap)):
-            return _failed(ngauss, PSF_FLAG_BAD_IMAGE)
-        use = wmap > 0
+    h, img, use, bad = _checked_image(image, pixel_scale, weight, "fit_psf_mixture")
+    if bad:
+        return _failed(ngauss, bad)
     ny, nx = img.shape
     X = np.ascontiguousarray(np.broadcast_to(pixel_coords(nx, h)[None, :], img.shape)[use])
     Y = np.ascontiguousarray(np.broadcast_to(pixel_coords(ny, h)[:, None], img.shape)[use])
@@ -483,18 +503,9 @@ def fit_psf_gaussian(image, pixel_scale: float, weight=None) -> PsfMixture:
     bad data."""
     import galsim
 
-    h = float(pixel_scale)
-    if not (h > 0 and math.isfinite(h)):
-        raise ValueError(f"fit_psf_gaussian: pixel_scale must be > 0, got {pixel_scale!r}")
-    img = np.asarray(image, dtype=np.float64)
-    if img.ndim != 2 or img.size == 0 or not np.all(np.isfinite(img)):
-        return _failed(1, PSF_FLAG_BAD_IMAGE)
-    use = np.ones(img.shape, bool)
-    if weight is not None:
-        wmap = np.asarray(weight, dtype=np.float64)
-        if wmap.shape != img.shape or not np.all(np.isfinite(wmap)):
-            return _failed(1, PSF_FLAG_BAD_IMAGE)
-        use = wmap > 0
+    h, img, use, bad = _checked_image(image, pixel_scale, weight, "fit_psf_gaussian")
+    if bad:
+        return _failed(1, bad)
     tot = float(img[use].sum())
     if not (tot > 0):
         return _failed(1, PSF_FLAG_NO_FLUX)
@@ -510,8 +521,7 @@ def fit_psf_gaussian(image, pixel_scale: float, weight=None) -> PsfMixture:
     mu = [[(res.moments_centroid.x - centre.x) * h, (res.moments_centroid.y - centre.y) * h]]
     psf = PsfMixture(np.ones(1), mu, [[cov[0, 0], cov[0, 1], cov[1, 1]]], math.nan, int(res.moments_n_iter))
     model = tot * h * h * psf.image(img.shape, h)[use]
-    resid = float(np.sqrt(np.sum((img[use] - model) ** 2) / np.sum(img[use] ** 2)))
-    return PsfMixture(psf.weights, psf.centres, psf.covariances, resid, psf.niter)
+    return replace(psf, residual=float(np.sqrt(np.sum((img[use] - model) ** 2) / np.sum(img[use] ** 2))))
 
 
 def fit_star_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, maxiter: int = 20000,
@@ -540,18 +550,9 @@ def fit_star_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, 
     ngauss = int(ngauss)
     if not 1 <= ngauss <= NPSF_MAX:
         raise ValueError(f"fit_star_mixture: ngauss must be in 1 ... {NPSF_MAX}, got {ngauss}")
-    h = float(pixel_scale)
-    if not (h > 0 and math.isfinite(h)):
-        raise ValueError(f"fit_star_mixture: pixel_scale must be > 0, got {pixel_scale!r}")
-    img = np.asarray(image, dtype=np.float64)
-    if img.ndim != 2 or img.size == 0 or not np.all(np.isfinite(img)):
-        return _failed(ngauss, PSF_FLAG_BAD_IMAGE), math.nan, math.nan
-    use = np.ones(img.shape, bool)
-    if weight is not None:
-        wmap = np.asarray(weight, dtype=np.float64)
-        if wmap.shape != img.shape or not np.all(np.isfinite(wmap)):
-            return _failed(ngauss, PSF_FLAG_BAD_IMAGE), math.nan, math.nan
-        use = wmap > 0
+    h, img, use, bad = _checked_image(image, pixel_scale, weight, "fit_star_mixture")
+    if bad:
+        return _failed(ngauss, bad), math.nan, math.nan
     if not use.any():
         return _failed(ngauss, PSF_FLAG_NO_FLUX), math.nan, math.nan
     ny, nx = img.shape
@@ -620,12 +621,8 @@ def fit_star_mixture(image, pixel_scale: float, ngauss: int, tol: float = 1e-8, 
     psf = PsfMixture(w / wsum, mu, cov, math.nan, niter, converged, flags)
     star = data - sky
     model = flux * psf.image(img.shape, h)[use]
-    # a star not there: flagged, never passed on as a PSF. Its S/N is the data's along the fitted
-    # model (matched filter, sum(m I) / (sigma |m|)), not |m| / sigma, which a Gaussian collapsed
-    # onto one bright noise pixel makes arbitrarily large; pure noise fits to S/N ~ 4
-    noise = _robust_sigma(star - model)
-    s2n = float(model @ star) / (noise * math.sqrt(float(model @ model))) if noise > 0 else math.inf
-    if not s2n >= _STAR_S2N_MIN:
+    # a star not there: flagged, never passed on as a PSF
+    if not _matched_s2n(star, model) >= _STAR_S2N_MIN:
         return _failed(ngauss, flags | PSF_FLAG_NO_FLUX, niter), math.nan, math.nan
     resid = float(np.sqrt(np.sum((star - model) ** 2) / np.sum(star * star)))
     return PsfMixture(w / wsum, mu, cov, resid, niter, converged, flags), flux, sky
@@ -658,9 +655,7 @@ def _star_gaussian(star, h) -> PsfMixture:
         return psf
     model = psf.image(star.shape, h)
     model *= float(star.sum()) / float(model.sum())
-    noise = _robust_sigma(star - model)
-    s2n = float((model * star).sum()) / (noise * math.sqrt(float((model * model).sum()))) if noise > 0 else math.inf
-    return psf if s2n >= _STAR_S2N_MIN else _failed(1, PSF_FLAG_NO_FLUX, psf.niter)
+    return psf if _matched_s2n(star, model) >= _STAR_S2N_MIN else _failed(1, PSF_FLAG_NO_FLUX, psf.niter)
 
 
 def exact_gaussian_psf(survey, fwhm: float | None = None) -> PsfMixture:
@@ -752,8 +747,6 @@ def fitter_psf(survey, fwhm: float | None, ngauss: int, oversample: int | str = 
     :func:`psf_resolved`: an aliased image, whose moments are wrong) or where its size and
     ellipticity errors could not be measured (``PSF_FLAG_UNMEASURED``), or where its size is off
     by more than ``PSF_T_ERR_MAX`` (``PSF_FLAG_WRONG_SIZE``)."""
-    from dataclasses import replace
-
     from shapecube.sim.psf import psf_image
 
     if int(ngauss) == 0:
