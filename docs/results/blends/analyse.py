@@ -52,24 +52,32 @@ def _record(res):
 OWN_CATALOGUE = {"lsst": "detection_lsst", "euclid": "detection_euclid", "jointpix": "detection_joint"}
 
 
-def _by_outcome(detected, forced, iso):
+def _by_outcome(detected, forced, iso, n_bootstrap, seed=0):
     """Table rows: per method, delta_e / delta_e(isolated) of the detection run and of the forced
     run over the same galaxies, split by the galaxy's outcome in its method's own catalogue
     (matched / unrecognised blend); delta_e the rms of both components of e - e_lensed over the
-    galaxies flag-free in all three runs (one number per cell, no bootstrap)."""
+    galaxies flag-free in all three runs; errors the standard deviation over ``n_bootstrap``
+    paired resamplings of those galaxies (the same indices in the three runs)."""
     import numpy as np
 
+    from shapecube.report.markdown import plus_minus
+
+    rng = np.random.default_rng(seed)
     rows = ["| method | recognised: n | detected / isolated | forced / isolated | merged: n | detected / isolated "
             "| forced / isolated |", "|---|---|---|---|---|---|---|"]
     for m, var in OWN_CATALOGUE.items():
         r = {k: ds.sel({"method": m}) for k, ds in (("det", detected), ("frc", forced), ("iso", iso))}
         ok = np.logical_and.reduce([r[k].fit_flags.values == 0 for k in r])
-        res = {k: (r[k].e - r[k].e_lensed).values for k in r}
+        sq = {k: ((r[k].e - r[k].e_lensed).values ** 2).mean(axis=-1) for k in r}  # per galaxy, both components
         cells = [m]
         for code in (0, 1):  # detect.MATCHED, detect.BLENDED
-            sel = ok & (detected[var].values == code)
-            rms = {k: float(np.sqrt(np.mean(res[k][sel] ** 2))) for k in res}
-            cells += [f"{int(sel.sum()):,}", f"{rms['det'] / rms['iso']:.3f}", f"{rms['frc'] / rms['iso']:.3f}"]
+            idx = np.flatnonzero(ok & (detected[var].values == code))
+            boot = rng.integers(0, idx.size, (n_bootstrap, idx.size))
+            cells.append(f"{idx.size:,}")
+            for k in ("det", "frc"):
+                ratio = np.sqrt(sq[k][idx].mean() / sq["iso"][idx].mean())
+                err = np.std(np.sqrt(sq[k][idx][boot].mean(axis=1) / sq["iso"][idx][boot].mean(axis=1)))
+                cells.append(plus_minus(float(ratio), float(err)))
         rows.append("| " + " | ".join(cells) + " |")
     return rows
 
@@ -145,7 +153,7 @@ def main(argv=None):
             lines += [f"## detection against forced positions: {sep_name} / {forced_name}", ""]
             lines += _table(res, "inflation", "delta_e(sep detection) / delta_e(forced), the same galaxies")
             lines += ["**delta_e / delta_e(isolated) by the galaxy's outcome in its method's catalogue**", "",
-                      *_by_outcome(cubes[sep_name], cubes[forced_name], iso), ""]
+                      *_by_outcome(cubes[sep_name], cubes[forced_name], iso, a.bootstrap), ""]
     if skipped:
         lines += ["Not in these tables (yet): " + "; ".join(skipped), ""]
     stores = " ".join(str(a.study / f"{n}.zarr") for n in ("isolated", *cubes))
