@@ -20,7 +20,6 @@ import argparse
 import json
 
 import numpy as np
-import xarray as xr
 
 from shapecube.analysis.calibration_kernels import wls_line
 from shapecube.schema import METHODS, SIGMA_SN

@@ -21,7 +21,6 @@ import numpy as np
 
 from shapecube.analysis.blends import blending
 from shapecube.report.markdown import plus_minus
-from shapecube.schema import METHODS
 from shapecube.store.group import open_cube
 
 ERRORS = ("0", "0.01", "0.03", "0.05")

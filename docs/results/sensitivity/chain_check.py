@@ -21,8 +21,8 @@ import json
 import numpy as np
 
 import shapecube as sc
-from shapecube.analysis.headline import _in_memory, headline_values
 from shapecube.analysis.grids import grid_edges
+from shapecube.analysis.headline import _in_memory, headline_values
 
 
 def _load(path: str, n: int):

@@ -31,8 +31,8 @@ import numpy as np
 
 from shapecube.analysis.calibration import calibrate
 from shapecube.analysis.grids import cell_index, grid_edges
-from shapecube.store.group import open_cube
 from shapecube.sim.population import draw_population
+from shapecube.store.group import open_cube
 
 METHODS = ("lsst", "euclid", "catcomb")
 MIN_COUNT = 20
