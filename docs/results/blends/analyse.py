@@ -2,10 +2,13 @@
 
 Every number comes from ``shapecube.analysis.blends.blending`` (per-bin m, c, delta_e with a
 paired bootstrap against a reference cube of the same galaxies) and
-``shapecube.analysis.blends.detection_fractions``; N_eff comes from ``shapecube compare`` (its
-command is printed at the end). Stores that are missing or unfinished are skipped and named.
+``shapecube.analysis.blends.detection_fractions``; N_eff of each run against the isolated one
+(paired bootstrap) from the headline's chain (``shapecube.analysis.calibration``, ``.neff``); the
+N_eff gains between methods within a run come from ``shapecube compare`` (its command is printed
+at the end). Stores that are missing or unfinished are skipped and named.
 
 Usage: python analyse.py STUDY_DIR [--out tables.md] [--json tables.json] [--bootstrap 200]
+    [--neff-bootstrap 100]
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ SEPARATION = [0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.5]  # LSST PSF FWHM (0.7");
 COARSE = [0.25, 1.0, 2.0, 4.5]
 FLUX = [0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 1e6]
 WIDE = [0.0, 1e3]
+NEAR_FAR = [0.0, 4.5, 1e3]  # a neighbour within 4.5 LSST FWHM (3.15") or none: in a field, the latter are alone
 
 
 def _open(study: Path, name: str):
@@ -82,12 +86,73 @@ def _by_outcome(detected, forced, iso, n_bootstrap, seed=0):
     return rows
 
 
+#: true-magnitude windows of the N_eff comparison (the headline's two and the whole sample)
+NEFF_WINDOWS = ((24.25, 24.75), (24.5, 25.2), (20.0, 25.2))
+
+
+def _neff_windows(cube, edges, resample, cal_bootstrap):
+    """[window, method] N_eff of ``cube`` (the headline's chain: the precision calibration on
+    ``edges``, each galaxy's delta_e from its cell, N_eff summed over the window), on the galaxy
+    indices ``resample`` (with repeats; None: all)."""
+    import numpy as np
+
+    from shapecube.analysis.calibration import calibrate, with_delta_e
+    from shapecube.analysis.neff import neff
+
+    n = cube.sizes["galaxy"]
+    counts = None if resample is None else np.bincount(resample, minlength=n)
+    cal = calibrate(cube, edges=edges, n_bootstrap=cal_bootstrap, counts=counts)
+    if resample is not None:
+        cube = cube.isel(galaxy=resample).assign_coords(galaxy=np.arange(len(resample)))
+    cube = with_delta_e(cube, cal)
+    return np.array([neff(cube, mag_edges=[lo, hi])["neff"].isel(mag_bin=0).sel({"method": list(METHODS)}).values
+                     for lo, hi in NEFF_WINDOWS])
+
+
+def _neff_against(cubes, iso, n_bootstrap, seed=0):
+    """Table rows: per blended run and method, N_eff(run) / N_eff(isolated) of the same galaxies in
+    each of :data:`NEFF_WINDOWS`; errors the standard deviation over ``n_bootstrap`` paired
+    resamplings (the same galaxy indices in every run, each calibrated anew with 10 internal
+    resamplings, as ``shapecube compare``'s bootstrap). The precision grid (14 x 5) is the
+    isolated run's, for all runs (the same truth)."""
+    import numpy as np
+
+    from shapecube.analysis.headline import precision_edges
+    from shapecube.report.markdown import plus_minus
+
+    need = ["mag", "size", "g_true", "e_true", "e", "e_err", "s2n", "fit_flags"]
+    subs = {"isolated": iso[need].load(), **{k: ds[need].load() for k, ds in cubes.items()}}
+    edges = precision_edges(subs["isolated"], (14, 5))
+    nominal = {k: _neff_windows(c, edges, None, 50) for k, c in subs.items()}
+    n = iso.sizes["galaxy"]
+    rng = np.random.default_rng(seed)
+    reps = {k: [] for k in cubes}
+    for _ in range(n_bootstrap):
+        idx = rng.integers(0, n, n)
+        ref = _neff_windows(subs["isolated"], edges, idx, 10)
+        for k in cubes:
+            reps[k].append(_neff_windows(subs[k], edges, idx, 10) / ref)
+    head = " | ".join(f"{m}, {lo:g}-{hi:g}" for lo, hi in NEFF_WINDOWS for m in METHODS)
+    rows = [f"| run | {head} |", "|---|" + "---|" * (len(NEFF_WINDOWS) * len(METHODS))]
+    record = {}
+    for k in cubes:
+        ratio, err = nominal[k] / nominal["isolated"], np.std(np.array(reps[k]), axis=0, ddof=1)
+        record[k] = {"windows": NEFF_WINDOWS, "methods": list(METHODS), "ratio": ratio.tolist(), "error": err.tolist(),
+                     "neff": nominal[k].tolist(), "neff_isolated": nominal["isolated"].tolist()}
+        cells = [plus_minus(float(ratio[w, j]), float(err[w, j])) for w in range(len(NEFF_WINDOWS))
+                 for j in range(len(METHODS))]
+        rows.append(f"| {k} | " + " | ".join(cells) + " |")
+    return rows, record
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("study", type=Path)
     p.add_argument("--out", type=Path, default=Path(__file__).with_name("tables.md"))
     p.add_argument("--json", type=Path, default=Path(__file__).with_name("tables.json"))
     p.add_argument("--bootstrap", type=int, default=200)
+    p.add_argument("--neff-bootstrap", type=int, default=100,
+                   help="paired resamplings of the N_eff ratios to the isolated run (each recalibrates every run)")
     a = p.parse_args(argv)
     iso, why = _open(a.study, "isolated")
     if iso is None:
@@ -125,6 +190,12 @@ def main(argv=None):
                         ("jointpix gain (MAD)", "jointpix_gain_mad"))
         lines += _table(flux, "inflation", "error inflation against the neighbour's flux ratio",
                         ("jointpix gain", "jointpix_gain"))
+        if name.startswith("field"):
+            near_far = blending(ds, by="separation", edges=NEAR_FAR, **kw)
+            record[name]["near_far"] = _record(near_far)
+            lines += _table(near_far, "inflation", "error inflation, nearest neighbour within 4.5 LSST FWHM (3.15\") "
+                            "or beyond (alone on its stamps)", ("jointpix gain", "jointpix_gain"))
+            lines += _table(near_far, "inflation_mad", "the same with the MAD", ("jointpix gain (MAD)", "jointpix_gain_mad"))
         lines += _table(coarse, "m", "m against separation (LSST PSF FWHM)")
         lines += _table(coarse, "m_ref", "m of the same galaxies isolated")
         excluded = {m: int(whole["n_excluded"].sel({"method": m}).sum()) for m in METHODS}
@@ -154,6 +225,12 @@ def main(argv=None):
             lines += _table(res, "inflation", "delta_e(sep detection) / delta_e(forced), the same galaxies")
             lines += ["**delta_e / delta_e(isolated) by the galaxy's outcome in its method's catalogue**", "",
                       *_by_outcome(cubes[sep_name], cubes[forced_name], iso, a.bootstrap), ""]
+    if cubes:
+        rows, record["neff_against_isolated"] = _neff_against(cubes, iso, a.neff_bootstrap)
+        lines += ["## N_eff against the same galaxies isolated", "",
+                  f"N_eff(run) / N_eff(isolated) per method and true-magnitude window (the headline's chain: "
+                  f"precision calibration on the isolated run's 14 x 5 grid, S/N > 10; {a.neff_bootstrap} paired "
+                  f"bootstrap resamplings of the galaxies, each run recalibrated in each)", "", *rows, ""]
     if skipped:
         lines += ["Not in these tables (yet): " + "; ".join(skipped), ""]
     stores = " ".join(str(a.study / f"{n}.zarr") for n in ("isolated", *cubes))
