@@ -198,6 +198,8 @@ def main(argv=None):
             lines += _table(near_far, "inflation_mad", "the same with the MAD", ("jointpix gain (MAD)", "jointpix_gain_mad"))
         lines += _table(coarse, "m", "m against separation (LSST PSF FWHM)")
         lines += _table(coarse, "m_ref", "m of the same galaxies isolated")
+        for k, comp in enumerate(("c1", "c2")):
+            lines += _table(coarse.isel(component=k), "c", f"{comp} (additive bias) against separation (LSST PSF FWHM)")
         excluded = {m: int(whole["n_excluded"].sel({"method": m}).sum()) for m in METHODS}
         lines += [f"flagged fits (excluded above): {excluded} of {ds.sizes['galaxy']:,}", ""]
         if "detection_joint" in ds:
