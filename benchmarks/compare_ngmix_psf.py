@@ -47,9 +47,14 @@ here: get its source and point this script at it, exactly as ``benchmarks/compar
     x (300 + 200) steps) with the 3-Gaussian PSFs: ngmix (its LM + emcee on ``calc_lnprob``, as
     compare_ngmix.py's ``ngmix_mcmc``) vs shapecube ``fit_one(..., psfs=...)`` with
     sampler="emcee", "stretch" and "stretch-da", interleaved per galaxy, one core.
+    ``--timing --with-gaussian``: item 7's two ratios in one run, on the same galaxies: each galaxy
+    also with the paper's round Gaussian PSFs (``compare_ngmix.py``'s timing fits), the two PSF
+    cases interleaved per galaxy; prints both ratios ngmix / shapecube and mixture / Gaussian with
+    a bootstrap error over the galaxies; ``--save CSV`` appends the per-galaxy seconds, ``--pool
+    CSV...`` prints the same table over all galaxies of several runs (no fits).
 
 Options: --ngmix-path, --n (galaxies for (2), default 6; for --timing, default 2), --points
-(per galaxy in (2), default 4), --seed, --em-tol, --timing.
+(per galaxy in (2), default 4), --seed, --em-tol, --timing, --with-gaussian, --save, --pool.
 """
 
 from __future__ import annotations
@@ -360,6 +365,111 @@ def timing(ngmix, gals, psfs, seed):
     return {k: np.array(v) for k, v in t.items()}, load0, os.getloadavg()[0]
 
 
+def timing_both(ngmix, n, seed, psfs):
+    """Item 7's two ratios in ONE run on the SAME galaxies: per galaxy, interleaved, ngmix and
+    shapecube (emcee, stretch, stretch-da) on its paper-PSF stamps (round Gaussians, known exactly:
+    ``compare_ngmix.ngmix_galaxy`` / ``shapecube_galaxy``) and on its realistic-PSF stamps through the
+    3-Gaussian mixtures (``timing``'s fits); the order of the two PSF cases alternates per galaxy.
+    Returns {(psf, code): array of CPU seconds per galaxy}."""
+    from compare_ngmix import choose_galaxies as gaussian_galaxies
+    from compare_ngmix import ngmix_galaxy, shapecube_galaxy
+
+    gals_g = gaussian_galaxies(n, seed, pool=32)  # the same galaxies: same seed, pool and quantiles
+    gals_m = choose_galaxies(n, seed)
+    assert [g["index"] for g in gals_g] == [g["index"] for g in gals_m]
+    prior = ngmix_prior(ngmix)
+    cfg = FitConfig()
+    cfg3 = FitConfig(psf_ngauss=3)
+    samplers = {"shapecube emcee": "emcee", "shapecube stretch": "stretch", "shapecube stretch-da": "stretch-da"}
+
+    def mixture_galaxy(g, c, code):
+        t0 = time.process_time()
+        if code == "ngmix":
+            for names in FITS.values():
+                ims = {k: g["images"][k] for k in names}
+                wts = {k: g["weights"][k] for k in names}
+                guess = start_point(make_stampset(ims, wts, SURVEYS, c, psfs=psfs), g["e_lensed"])
+                ngmix_mcmc(ngmix, ngmix_obslist_psf(ngmix, ims, wts, names, psfs), guess, prior, c,
+                           seed=[seed, g["index"], len(names)])
+        else:
+            for fit, names in FITS.items():
+                fit_one({k: g["images"][k] for k in names}, {k: g["weights"][k] for k in names}, g["e_lensed"],
+                        g["index"], seed, fit, c, SURVEYS, psfs=psfs)
+        return time.process_time() - t0
+
+    def gaussian_galaxy(g, c, code):
+        if code == "ngmix":
+            return ngmix_galaxy(ngmix, g, c, prior, seed)
+        return shapecube_galaxy(g, c, seed)
+
+    from shapecube.fit.batch import fit_one
+    from shapecube.fit.lm import start_point
+
+    warm = dict(nwalkers=12, nburn=2, nsteps=2, thin=1)
+    for code in ["ngmix", *samplers]:
+        s = samplers.get(code, "emcee")
+        gaussian_galaxy(gals_g[0], cfg.replace(sampler=s, **warm), code)
+        mixture_galaxy(gals_m[0], cfg3.replace(sampler=s, **warm), code)
+    t = {(psf, code): [] for psf in ("Gaussian", "mixture") for code in ["ngmix", *samplers]}
+    for gi in range(n):
+        cases = [("Gaussian", gals_g[gi], cfg, gaussian_galaxy), ("mixture", gals_m[gi], cfg3, mixture_galaxy)]
+        for psf, g, c, f in cases if gi % 2 == 0 else cases[::-1]:
+            for code in ["ngmix", *samplers]:
+                t[psf, code].append(f(g, c.replace(sampler=samplers.get(code, "emcee")), code))
+        print(f"  galaxy {gi}: " + ", ".join(f"{p} {k} {v[-1]:.2f} s" for (p, k), v in t.items()),
+              file=sys.stderr, flush=True)
+    return {k: np.array(v) for k, v in t.items()}, [g["index"] for g in gals_m]
+
+
+def save_timing_both(path, t, seed, indices, load0):
+    """Append one run's per-galaxy CPU seconds to a CSV (seed, galaxy, psf, code, seconds, load
+    average at the start), so that runs can be pooled (``--pool``)."""
+    new = not os.path.exists(path)
+    with open(path, "a") as f:
+        if new:
+            f.write("seed,galaxy,psf,code,seconds,load0\n")
+        for (psf, code), v in t.items():
+            for gi, sec in zip(indices, v):
+                f.write(f"{seed},{gi},{psf},{code},{sec:.6f},{load0:.2f}\n")
+
+
+def load_timing_both(paths):
+    """{(psf, code): seconds per (seed, galaxy)}, the galaxies in the same order for every key."""
+    import csv
+
+    rows = {}
+    for path in paths:
+        with open(path) as f:
+            for r in csv.DictReader(f):
+                rows[(r["psf"], r["code"]), (path, int(r["seed"]), int(r["galaxy"]))] = float(r["seconds"])
+    keys = sorted({k for k, _ in rows})
+    gals = sorted({g for _, g in rows})
+    return {k: np.array([rows[k, g] for g in gals]) for k in keys}
+
+
+def print_timing_both(t, load0, boot=2000):
+    n = len(t["Gaussian", "ngmix"])
+    rng = np.random.default_rng(1)
+    idx = rng.integers(0, n, (boot, n))
+    rows = []
+    for code in [k for (p, k) in t if p == "Gaussian" and k != "ngmix"]:
+        rg = t["Gaussian", "ngmix"].sum() / t["Gaussian", code].sum()
+        rm = t["mixture", "ngmix"].sum() / t["mixture", code].sum()
+        bg = t["Gaussian", "ngmix"][idx].sum(1) / t["Gaussian", code][idx].sum(1)
+        bm = t["mixture", "ngmix"][idx].sum(1) / t["mixture", code][idx].sum(1)
+        rows.append((code.removeprefix("shapecube "), f"{t['Gaussian', code].mean():.3f}",
+                     f"{t['mixture', code].mean():.3f}", f"{rg:.1f}", f"{rm:.1f}",
+                     f"{rm / rg:.3f} ± {np.std(bm / bg):.3f}"))
+    where = (f"in one run; load average {load0:.2f} -> {os.getloadavg()[0]:.2f}" if load0 is not None
+             else "pooled over the runs given")
+    print(f"\n### Item 7: the same {n} galaxies with the paper's Gaussian PSFs and with 3-Gaussian "
+          f"mixtures of the realistic PSFs, {where}\n")
+    print(f"ngmix s per galaxy: Gaussian {t['Gaussian', 'ngmix'].mean():.2f}, mixture {t['mixture', 'ngmix'].mean():.2f} "
+          f"(x{t['mixture', 'ngmix'].sum() / t['Gaussian', 'ngmix'].sum():.2f})\n")
+    print(md_table(["sampler", "shapecube s / galaxy, Gaussian", "mixture", "ratio ngmix / shapecube, Gaussian",
+                    "mixture", "mixture / Gaussian ratio (± bootstrap over galaxies)"], rows))
+
+
 # --- main ----------------------------------------------------------------------------------------
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -370,12 +480,28 @@ def main(argv=None):
     ap.add_argument("--em-tol", type=float, default=1e-12)
     ap.add_argument("--em-maxiter", type=int, default=20000)
     ap.add_argument("--timing", action="store_true", help="only (3): whole-galaxy CPU time with 3-Gaussian PSFs")
+    ap.add_argument("--with-gaussian", action="store_true",
+                    help="with --timing: also the same galaxies with the paper's Gaussian PSFs, interleaved (item 7's "
+                         "two ratios in one run)")
+    ap.add_argument("--save", default=None, help="with --with-gaussian: append the per-galaxy seconds to this CSV")
+    ap.add_argument("--pool", nargs="+", default=None,
+                    help="print the --with-gaussian table over the galaxies of these CSVs (--save) and stop")
     args = ap.parse_args(argv)
+    if args.pool:
+        print_timing_both(load_timing_both(args.pool), None)
+        return
     ngmix = import_ngmix(args.ngmix_path)
     print(f"ngmix {ngmix.__version__} from {os.path.dirname(ngmix.__file__)}, commit {ngmix_commit(args.ngmix_path)}")
     print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, load average {os.getloadavg()[0]:.2f}; "
           f"NUMBA_NUM_THREADS={os.environ['NUMBA_NUM_THREADS']}")
     psfs = {s: fit_psf_mixture(psf_image(sv), sv.pixel_scale, 3) for s, sv in SURVEYS.items()}
+    if args.timing and args.with_gaussian:
+        load0 = os.getloadavg()[0]
+        t, indices = timing_both(ngmix, args.n or 2, args.seed, psfs)
+        if args.save:
+            save_timing_both(args.save, t, args.seed, indices, load0)
+        print_timing_both(t, load0)
+        return
     if args.timing:
         n = args.n or 2
         gals = choose_galaxies(n, args.seed)

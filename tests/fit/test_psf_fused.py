@@ -13,7 +13,16 @@ from gmix_reference import model_image_reference, psf_rows  # tests/fit/
 
 from shapecube.fit.config import wcs_jacobian
 from shapecube.fit.gmix import PsfMixture, StampSet
-from shapecube.fit.gmix.likelihood import _col_workspace, _cuts, _stamp_cols
+from shapecube.fit.gmix.likelihood import (
+    NARROW_MAX,
+    RHO_MAX,
+    _col_workspace,
+    _cuts,
+    _mix_workspace,
+    _stamp_cols,
+    _stamp_cross,
+    _stamp_mixed,
+)
 from shapecube.fit.gmix.mixture import (
     CHI2_CUT,
     G_JAC,
@@ -26,6 +35,7 @@ from shapecube.fit.gmix.mixture import (
     _grid,
     _setup,
     _to_pixel_frame,
+    _workspace,
 )
 from shapecube.sim.survey import EUCLID, LSST
 
@@ -65,14 +75,17 @@ def _pars(rng, nw):
 
 def _chi2_both(ss, par, tol):
     """Per stamp: chi^2 (sum w d^2 + the kernel's sum w m (m - 2d)) from the fused and the
-    per-component column kernel (NaN: not applicable) at the cuts of ``tol`` and from the
-    per-component kernel at CHI2_CUT (the exact model), and the stamp's boxes' sharing: the
+    per-component column kernel (NaN: not applicable) at the cuts of ``tol``, from the
+    per-component kernel at CHI2_CUT (the exact model; the row kernel's where that is not
+    applicable), from the row kernel at the cuts of ``tol``, and the stamp's boxes' sharing: the
     largest number of components with one box (the fused path's groups; boxes as the
     per-component kernel has them, before ``_share_boxes``)."""
     geoms = ss.geoms
     nc_max = ss.pk.size * int(geoms[:, 6].max())
     cm = _comps(nc_max)
     cw = _col_workspace(geoms, nc_max)
+    rw = _workspace(geoms, nc_max)
+    mw = _mix_workspace(geoms, nc_max)
     out = []
     for s in range(geoms.shape[0]):
         cut = np.full(nc_max, CHI2_CUT)
@@ -84,8 +97,13 @@ def _chi2_both(ss, par, tol):
             _cuts(tol, geoms[s, G_SUM_WABSD], geoms[s, G_SUM_W], nc, cm.norm, cut)
         g = _grid(geoms, s)
         a = _stamp_cols(ss.data, ss.wts, g, cm, nc, cw, cut, geoms[s, G_WCONST], int(geoms[s, G_NPSF]))
+        if np.isnan(a):  # refused components: the mixture path (logpost_batch) takes _stamp_mixed
+            a = _stamp_mixed(ss.data, ss.wts, g, cm, nc, cw, rw, mw, cut, geoms[s, G_WCONST], int(geoms[s, G_NPSF]))
         b = _stamp_cols(ss.data, ss.wts, g, cm, nc, cw, cut, geoms[s, G_WCONST], 1)
         exact = _stamp_cols(ss.data, ss.wts, g, cm, nc, cw, np.full(nc_max, CHI2_CUT), geoms[s, G_WCONST], 1)
+        if np.isnan(exact):
+            exact = _stamp_cross(ss.data, ss.wts, g, cm, nc, rw, np.full(nc_max, CHI2_CUT))
+        cross = _stamp_cross(ss.data, ss.wts, g, cm, nc, rw, cut)
         assert not cw.mbuf.any()  # both leave the model buffer zeroed
         boxes = []
         for k in range(nc):  # the column kernel's boxes (clipped to the stamp), by their definition
@@ -99,7 +117,10 @@ def _chi2_both(ss, par, tol):
                 boxes.append(box)
         share = max((boxes.count(x) for x in boxes), default=0)
         narrow = bool(np.any(cm.A[:nc] * g.h**2 > 39.0))
-        out.append((geoms[s, G_SUM_WD2] + a, geoms[s, G_SUM_WD2] + b, geoms[s, G_SUM_WD2] + exact, share, narrow))
+        refused = ((cm.B[:nc] ** 2 > RHO_MAX**2 * cm.A[:nc] * cm.C[:nc]) | (cm.A[:nc] * g.h**2 > NARROW_MAX)
+                   | (cm.C[:nc] * g.h**2 > NARROW_MAX))
+        out.append((geoms[s, G_SUM_WD2] + a, geoms[s, G_SUM_WD2] + b, geoms[s, G_SUM_WD2] + exact,
+                    geoms[s, G_SUM_WD2] + cross, share, narrow, bool(refused.any() and not refused.all())))
     return out
 
 
@@ -121,20 +142,30 @@ def test_fused_column_kernel_agrees_with_per_component(case, tol):
     exact chi^2 (|d chi^2| <= 2 tol per stamp; the fused one not necessarily the closer: the
     dropped terms w m (m - 2d) have either sign), and the sharing happens. The cases cover
     shared boxes (the wing's components on the whole stamp), narrow components (the two-chain
-    first row) and components the column kernel refuses."""
+    first row) and components the column kernel refuses: the per-component path (one-Gaussian
+    stamps) then returns NaN, the mixture path (``_stamp_mixed``) evaluates those components with
+    the row kernel's loops and the others in columns; its chi^2 must then equal the row kernel's (``_stamp_cross``,
+    every component by rows) to 1e-12 relative (exact; the column components' boxes add only
+    pixels below 1e-16 of their peaks) and be within the truncation bound (truncated)."""
     rng = np.random.default_rng(21)
     truth = np.array([0.02, -0.01, 0.2, -0.1, 0.2, 5.0])
     stamps = _stamps(rng, CASES[case], truth)
     ss = StampSet([s[0] for s in stamps], [s[1] for s in stamps], [s[2] for s in stamps],
                   psfs=[s[3] for s in stamps])
-    nshared = nnarrow = nrefused = nwider = 0
+    nshared = nnarrow = nhybrid = nmixed = nwider = 0
     for par in _pars(rng, 40):
         if not np.isfinite(ss.log_prior(par[None])[0]):
             continue
-        for a, b, exact, share, narrow in _chi2_both(ss, par, tol / len(stamps)):
+        for a, b, exact, cross, share, narrow, mixed in _chi2_both(ss, par, tol / len(stamps)):
             if np.isnan(b):
-                assert np.isnan(a)
-                nrefused += 1
+                assert np.isfinite(a)
+                if tol == 0:
+                    assert abs(a - cross) <= 1e-12 * abs(cross), (par, a, cross)
+                else:
+                    bound = 2 * tol / len(stamps)
+                    assert abs(a - exact) <= bound and abs(cross - exact) <= bound, (par, a, cross, exact)
+                nhybrid += 1
+                nmixed += mixed
                 continue
             if tol == 0:
                 assert abs(a - b) <= 1e-12 * abs(b), (par, a, b)
@@ -144,7 +175,7 @@ def test_fused_column_kernel_agrees_with_per_component(case, tol):
                 nwider += abs(a - b) > 1e-12 * abs(b)
             nshared += share >= 2
             nnarrow += narrow
-    assert nshared >= 20 and nrefused >= 1
+    assert nshared >= 20 and nhybrid >= 1 and nmixed >= 1  # some stamps with both kinds of component
     if tol > 0 and case != "narrow-core":
         assert nwider >= 1  # the box sharing happens
     if case == "narrow-core":

@@ -12,8 +12,12 @@ Speed (see benchmarks/RESULTS.md):
   v[:] *= S[:] T_i; model_row[:] += v[:] (two multiplies and an add per pixel and component,
   4 pixels per AVX2 instruction); it starts on the box's first row (row recurrence along it)
   and runs down. Components with |correlation| > RHO_MAX or A h^2, C h^2 > NARROW_MAX (range
-  safety, see ``_stamp_cols``) send their stamp to the row kernel (``_stamp_cross``, on the
-  row recurrence of ``mixture``);
+  safety, see ``_stamp_cols``) send a one-Gaussian-PSF stamp to the row kernel
+  (``_stamp_cross``, on the row recurrence of ``mixture``); on a mixture-PSF stamp only those
+  components take the row kernel's loops and the others stay in columns (``_stamp_mixed``:
+  an elongated galaxy through a narrow PSF core has its small components refused while the PSF
+  wing's, which carry most of the pixel work, are nearly round; sending the whole stamp to the
+  row kernel made such walkers up to ~3x dearer, benchmarks/RESULTS.md);
 * mixture-PSF stamps (n_psf > 1, ``_cols_fused``): the same boxes and per-component values,
   other roundings. Components whose boxes are identical (a wide PSF Gaussian makes all its
   ncomp_gal components cover the whole stamp: ~2/3 of the pixel work with the realistic PSFs'
@@ -89,11 +93,13 @@ from .mixture import (
     G_SUM_WABSD,
     G_SUM_WD2,
     G_WCONST,
+    Comps,
     _accumulate_row,
     _comps,
     _grid,
     _ncomp_max,
     _prepass,
+    _prepass_some,
     _setup,
     _to_pixel_frame,
     _workspace,
@@ -771,6 +777,96 @@ def _stamp_cols(data, wts, g, cm, ncomp, cw, cut, wconst, npsf=1):
     return acc
 
 
+#: ``_stamp_mixed``'s scratch: the accepted components (``mixture.Comps``) and their cuts, and
+#: per row the span (lo, hi) of the refused components' pixel ranges
+MixWork = namedtuple("MixWork", ["cm2", "cut2", "span"])
+
+
+@njit(**_JIT)
+def _mix_workspace(geoms, ncomp):
+    """``MixWork`` for the stamps of ``geoms``; sized 0 where no stamp has a mixture PSF. Two
+    allocations (the floats are views of one), as logpost_batch makes it on every call."""
+    maxny = 0
+    n = 0
+    for s in range(geoms.shape[0]):
+        if geoms[s, G_NPSF] > 1.0:
+            maxny = max(maxny, int(geoms[s, G_NY]))
+            n = ncomp
+    f = np.empty(9 * n)
+    return MixWork(Comps(f[:n], f[n: 2 * n], f[2 * n: 3 * n], f[3 * n: 4 * n], f[4 * n: 5 * n], f[5 * n: 6 * n],
+                         f[6 * n: 7 * n], f[7 * n: 8 * n]), f[8 * n:], np.empty(2 * maxny, np.int64))
+
+
+@njit(**_JIT_NORC)
+def _stamp_mixed(data, wts, g, cm, ncomp, cw, rw, mw, cut, wconst, npsf):
+    """``_stamp_cols``'s quantity on a mixture-PSF stamp where it refuses some components (it
+    returned NaN): those (range safety, ``_stamp_cols``) go into the model buffer ``cw.mbuf``
+    with the row kernel's loops over each row's chi^2 < cut range (``_prepass_some``,
+    ``_accumulate_row``: the row kernel's own pixels); the others are copied, with their cuts,
+    to ``cm2`` / ``cut2`` and given to ``_stamp_cols``, which adds them and reduces the rows its
+    boxes span (the whole model there: both parts are in the buffer), leaving them zeroed; the
+    refused components' pixels in the other rows are reduced here (per row over the span of
+    their ranges: the pixels the row kernel would reduce). Each component covers at least its
+    pixels above its truncation level, so the bound holds as it is (module docstring). ``rw``:
+    row scratch for >= ncomp components; ``mw``: ``MixWork`` (``_mix_workspace``)."""
+    off, ny, nx, x0, y0, h = g
+    A, B, C = cm.A, cm.B, cm.C
+    cm2, cut2, span = mw
+    h2 = h * h
+    rowk = cw.order  # the refused components' indices (order's first half; _stamp_cols is not yet running)
+    nrow = 0
+    n2 = 0
+    for k in range(ncomp):
+        if (B[k] * B[k] <= RHO_MAX * RHO_MAX * A[k] * C[k] and A[k] * h2 <= NARROW_MAX
+                and C[k] * h2 <= NARROW_MAX):
+            cm2.A[n2] = A[k]
+            cm2.B[n2] = B[k]
+            cm2.C[n2] = C[k]
+            cm2.Syy[n2] = cm.Syy[k]
+            cm2.norm[n2] = cm.norm[k]
+            cm2.q[n2] = cm.q[k]
+            cm2.cx[n2] = cm.cx[k]
+            cm2.cy[n2] = cm.cy[k]
+            cut2[n2] = cut[k]
+            n2 += 1
+        else:
+            rowk[nrow] = k
+            nrow += 1
+    mbuf = cw.mbuf
+    _prepass_some(g, cm, rowk, nrow, rw, cut)
+    jl, jh, er = rw.jlo, rw.jhi, rw.ex
+    norm, q = cm.norm, cm.q
+    for i in range(ny):
+        row = mbuf[i * nx: i * nx + nx]
+        ulo = nx
+        uhi = -1
+        for m in range(nrow):
+            t = m * ny + i
+            lo = jl[t]
+            hi = jh[t]
+            if lo > hi:
+                continue
+            k = rowk[m]
+            _accumulate_row(row, lo, hi, norm[k] * er[2 * t], er[2 * t + 1], q[k])
+            ulo = min(ulo, lo)
+            uhi = max(uhi, hi)
+        span[2 * i] = ulo
+        span[2 * i + 1] = uhi
+    acc = 0.0
+    if n2 > 0:
+        acc = _stamp_cols(data, wts, g, cm2, n2, cw, cut2, wconst, npsf)
+    # the refused components' pixels that _stamp_cols did not reduce (those it did are zero now)
+    rest = 0.0
+    for i in range(ny):
+        base = i * nx
+        for j in range(span[2 * i], span[2 * i + 1] + 1):
+            m = mbuf[base + j]
+            w = wconst if wconst > 0.0 else wts[off + base + j]
+            rest += w * m * (m - 2.0 * data[off + base + j])
+            mbuf[base + j] = 0.0
+    return acc + rest
+
+
 @njit(**_JIT_NORC)
 def _cuts(tol, sum_w_absd, sum_w, ncomp, norm, cut):
     """Per-component chi^2 cuts such that truncating the stamp's model changes its
@@ -804,6 +900,7 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
     rw = _workspace(geoms, kmax)
     cw = _col_workspace(geoms, kmax)
     cut = np.full(kmax, CHI2_CUT)
+    mw = _mix_workspace(geoms, kmax)  # mixture-PSF stamps with refused components (_stamp_mixed)
     tol_s = tol / nst
     for iw in range(nw):
         c1 = pars[iw, 0]
@@ -830,6 +927,10 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
                 _cuts(tol_s, geoms[s, G_SUM_WABSD], geoms[s, G_SUM_W], nc, cm.norm, cut)
             cr = _stamp_cols(data, wts, g, cm, nc, cw, cut, geoms[s, G_WCONST], int(geoms[s, G_NPSF]))
             if cr != cr:  # column kernel not applicable (very elongated / narrow component)
-                cr = _stamp_cross(data, wts, g, cm, nc, rw, cut)
+                if geoms[s, G_NPSF] > 1.0:
+                    cr = _stamp_mixed(data, wts, g, cm, nc, cw, rw, mw, cut, geoms[s, G_WCONST],
+                                      int(geoms[s, G_NPSF]))
+                else:
+                    cr = _stamp_cross(data, wts, g, cm, nc, rw, cut)
             chi2 += geoms[s, G_SUM_WD2] + cr
         out[iw] = lp - 0.5 * chi2 if ok else -np.inf

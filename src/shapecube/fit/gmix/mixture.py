@@ -327,6 +327,38 @@ def vexp_fma(x, bits, n):
     _vexp_body(x, bits, n)
 
 
+@njit(**_JIT, inline="always")
+def _prepass_comp(g, cm, k, slot, rw, cut):
+    """``_prepass``'s work for component k, into rows slot ny .. slot ny + ny - 1 of ``rw``."""
+    ny, nx, x0, y0, h = g.ny, g.nx, g.x0, g.y0, g.h
+    jlo, jhi, ex = rw.jlo, rw.jhi, rw.ex
+    c1 = cm.cx[k]
+    c2 = cm.cy[k]
+    Ak = cm.A[k]
+    Bk = cm.B[k]
+    Ck = cm.C[k]
+    iS = 1.0 / cm.Syy[k]
+    iA = 1.0 / Ak
+    ck = cut[k]
+    for i in range(ny):
+        t = slot * ny + i
+        dy = y0 + i * h - c2
+        my = dy * dy * iS
+        hw = math.sqrt(max(ck - my, 0.0) * iA)
+        xc = c1 - Bk * dy * iA
+        flo = max(np.ceil((xc - hw - x0) / h), 0.0)
+        fhi = min(np.floor((xc + hw - x0) / h), nx - 1.0)
+        flo = min(flo, nx - 1.0)
+        fhi = max(fhi, -1.0)
+        if not (my < ck):
+            fhi = -1.0
+        jlo[t] = np.int64(flo)
+        jhi[t] = np.int64(fhi)
+        dx = x0 + flo * h - c1
+        ex[2 * t] = -0.5 * (Ak * dx * dx + 2.0 * Bk * dx * dy + Ck * dy * dy)
+        ex[2 * t + 1] = -0.5 * (Ak * (2.0 * dx * h + h * h) + 2.0 * Bk * h * dy)
+
+
 @njit(**_JIT)
 def _prepass(g, cm, nc, rw, cut):
     """For every (component k < nc, row i) of the stamp ``g`` (``Grid``) and the components ``cm``
@@ -334,36 +366,18 @@ def _prepass(g, cm, nc, rw, cut):
     the cut (jlo > jhi: none; the range is where the row's chi^2 = A (dx - dx*)^2 + dy^2/Syy
     is < cut[k]), and exp of the value at jlo and of the ratio to the next pixel, in
     ex[2 (k ny + i)], ex[2 (k ny + i) + 1]. All loops branch-free (vectorisable)."""
-    ny, nx, x0, y0, h = g.ny, g.nx, g.x0, g.y0, g.h
-    A, B, C, Syy, cx, cy = cm.A, cm.B, cm.C, cm.Syy, cm.cx, cm.cy
-    jlo, jhi, ex, bits = rw.jlo, rw.jhi, rw.ex, rw.bits
     for k in range(nc):
-        c1 = cx[k]
-        c2 = cy[k]
-        Ak = A[k]
-        Bk = B[k]
-        Ck = C[k]
-        iS = 1.0 / Syy[k]
-        iA = 1.0 / Ak
-        ck = cut[k]
-        for i in range(ny):
-            t = k * ny + i
-            dy = y0 + i * h - c2
-            my = dy * dy * iS
-            hw = math.sqrt(max(ck - my, 0.0) * iA)
-            xc = c1 - Bk * dy * iA
-            flo = max(np.ceil((xc - hw - x0) / h), 0.0)
-            fhi = min(np.floor((xc + hw - x0) / h), nx - 1.0)
-            flo = min(flo, nx - 1.0)
-            fhi = max(fhi, -1.0)
-            if not (my < ck):
-                fhi = -1.0
-            jlo[t] = np.int64(flo)
-            jhi[t] = np.int64(fhi)
-            dx = x0 + flo * h - c1
-            ex[2 * t] = -0.5 * (Ak * dx * dx + 2.0 * Bk * dx * dy + Ck * dy * dy)
-            ex[2 * t + 1] = -0.5 * (Ak * (2.0 * dx * h + h * h) + 2.0 * Bk * h * dy)
-    vexp(ex, bits, 2 * nc * ny)
+        _prepass_comp(g, cm, k, k, rw, cut)
+    vexp(rw.ex, rw.bits, 2 * nc * g.ny)
+
+
+@njit(**_JIT)
+def _prepass_some(g, cm, comps, n, rw, cut):
+    """``_prepass`` for the n components ``comps[:n]`` only (component comps[m] in rows
+    m ny .. m ny + ny - 1): the column kernel's components that it leaves to the row kernel."""
+    for m in range(n):
+        _prepass_comp(g, cm, comps[m], m, rw, cut)
+    vexp(rw.ex, rw.bits, 2 * n * g.ny)
 
 
 @njit(**_JIT)
