@@ -892,6 +892,10 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
     prior: ``Prior.packed()``, evaluated by ``log_prior_nb`` (-inf outside its support, and
     then no likelihood). Likelihood: -0.5 sum_stamps sum_pixels w (d - m)^2, with each stamp's
     model truncated to change its log-likelihood by at most tol / n_stamps (tol = 0: exact).
+
+    Mixture-PSF stamps where the column kernel refuses a component are noted in the loop and
+    evaluated after it (``_deferred_mixed``, ``_stamp_mixed``): a call to ``_stamp_mixed`` inside
+    the loop made every evaluation ~10% slower, measured (benchmarks/RESULTS.md).
     """
     nw = pars.shape[0]
     nst = geoms.shape[0]
@@ -900,8 +904,9 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
     rw = _workspace(geoms, kmax)
     cw = _col_workspace(geoms, kmax)
     cut = np.full(kmax, CHI2_CUT)
-    mw = _mix_workspace(geoms, kmax)  # mixture-PSF stamps with refused components (_stamp_mixed)
     tol_s = tol / nst
+    pend = np.empty(nw * nst, np.int64)  # (walker, stamp) pairs left to _deferred_mixed
+    npend = 0
     for iw in range(nw):
         c1 = pars[iw, 0]
         c2 = pars[iw, 1]
@@ -928,9 +933,35 @@ def logpost_batch(pars, data, wts, geoms, pk, fk, prior, tol, out):
             cr = _stamp_cols(data, wts, g, cm, nc, cw, cut, geoms[s, G_WCONST], int(geoms[s, G_NPSF]))
             if cr != cr:  # column kernel not applicable (very elongated / narrow component)
                 if geoms[s, G_NPSF] > 1.0:
-                    cr = _stamp_mixed(data, wts, g, cm, nc, cw, rw, mw, cut, geoms[s, G_WCONST],
-                                      int(geoms[s, G_NPSF]))
-                else:
-                    cr = _stamp_cross(data, wts, g, cm, nc, rw, cut)
+                    pend[npend] = iw * nst + s
+                    npend += 1
+                    continue
+                cr = _stamp_cross(data, wts, g, cm, nc, rw, cut)
             chi2 += geoms[s, G_SUM_WD2] + cr
         out[iw] = lp - 0.5 * chi2 if ok else -np.inf
+    if npend > 0:
+        _deferred_mixed(pars, data, wts, geoms, pk, fk, tol_s, pend, npend, cm, cw, rw, cut, out)
+
+
+@njit(**_JIT)
+def _deferred_mixed(pars, data, wts, geoms, pk, fk, tol_s, pend, npend, cm, cw, rw, cut, out):
+    """The (walker, stamp) pairs ``pend[:npend]`` (walker x n_stamps + stamp) that
+    ``logpost_batch`` left out: each stamp's chi^2 by ``_stamp_mixed``, subtracted (x 1/2) from
+    its walker's ``out`` (which holds the prior and the other stamps' terms), unless the walker is
+    already -inf."""
+    nst = geoms.shape[0]
+    mw = _mix_workspace(geoms, cm.A.size)
+    for u in range(npend):
+        iw = pend[u] // nst
+        s = pend[u] % nst
+        if out[iw] == -np.inf:
+            continue
+        nc = _setup(pars[iw, 0], pars[iw, 1], pars[iw, 2], pars[iw, 3], pars[iw, 4], pars[iw, 5], geoms, s, pk, fk,
+                    cm)
+        if geoms[s, G_JAC] != 0.0:
+            _to_pixel_frame(geoms, s, cm, nc)
+        if tol_s > 0.0:
+            _cuts(tol_s, geoms[s, G_SUM_WABSD], geoms[s, G_SUM_W], nc, cm.norm, cut)
+        cr = _stamp_mixed(data, wts, _grid(geoms, s), cm, nc, cw, rw, mw, cut, geoms[s, G_WCONST],
+                          int(geoms[s, G_NPSF]))
+        out[iw] -= 0.5 * (geoms[s, G_SUM_WD2] + cr)
