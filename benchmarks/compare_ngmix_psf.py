@@ -323,30 +323,41 @@ def check_loglike(ngmix, gals, psfs, npts, seed):
 
 
 # --- (3) timing ----------------------------------------------------------------------------------
-def timing(ngmix, gals, psfs, seed):
-    from shapecube.fit.batch import fit_one
+def ngmix_mixture_galaxy(ngmix, g, c, psfs, prior, seed):
+    """CPU seconds of ngmix's three fits (LM + emcee) of galaxy g through the PSF mixtures."""
     from shapecube.fit.lm import start_point
 
+    t0 = time.process_time()
+    for names in FITS.values():
+        ims = {n: g["images"][n] for n in names}
+        wts = {n: g["weights"][n] for n in names}
+        guess = start_point(make_stampset(ims, wts, SURVEYS, c, psfs=psfs), g["e_lensed"])
+        ngmix_mcmc(ngmix, ngmix_obslist_psf(ngmix, ims, wts, names, psfs), guess, prior, c,
+                   seed=[seed, g["index"], len(names)])
+    return time.process_time() - t0
+
+
+def shapecube_mixture_galaxy(g, c, psfs, seed):
+    """CPU seconds of shapecube's three fits (``fit_one``) of galaxy g through the PSF mixtures."""
+    from shapecube.fit.batch import fit_one
+
+    t0 = time.process_time()
+    for fit, names in FITS.items():
+        fit_one({n: g["images"][n] for n in names}, {n: g["weights"][n] for n in names}, g["e_lensed"],
+                g["index"], seed, fit, c, SURVEYS, psfs=psfs)
+    return time.process_time() - t0
+
+
+def timing(ngmix, gals, psfs, seed):
     prior = ngmix_prior(ngmix)
     cfg = FitConfig(psf_ngauss=3)
     load0 = os.getloadavg()[0]
 
     def ng_gal(g, c):
-        t0 = time.process_time()
-        for names in FITS.values():
-            ims = {n: g["images"][n] for n in names}
-            wts = {n: g["weights"][n] for n in names}
-            guess = start_point(make_stampset(ims, wts, SURVEYS, c, psfs=psfs), g["e_lensed"])
-            ngmix_mcmc(ngmix, ngmix_obslist_psf(ngmix, ims, wts, names, psfs), guess, prior, c,
-                       seed=[seed, g["index"], len(names)])
-        return time.process_time() - t0
+        return ngmix_mixture_galaxy(ngmix, g, c, psfs, prior, seed)
 
     def sc_gal(g, c):
-        t0 = time.process_time()
-        for fit, names in FITS.items():
-            fit_one({n: g["images"][n] for n in names}, {n: g["weights"][n] for n in names}, g["e_lensed"],
-                    g["index"], seed, fit, c, SURVEYS, psfs=psfs)
-        return time.process_time() - t0
+        return shapecube_mixture_galaxy(g, c, psfs, seed)
 
     warm = cfg.replace(nwalkers=12, nburn=2, nsteps=2, thin=1)
     ng_gal(gals[0], warm)
@@ -383,27 +394,15 @@ def timing_both(ngmix, n, seed, psfs):
     samplers = {"shapecube emcee": "emcee", "shapecube stretch": "stretch", "shapecube stretch-da": "stretch-da"}
 
     def mixture_galaxy(g, c, code):
-        t0 = time.process_time()
         if code == "ngmix":
-            for names in FITS.values():
-                ims = {k: g["images"][k] for k in names}
-                wts = {k: g["weights"][k] for k in names}
-                guess = start_point(make_stampset(ims, wts, SURVEYS, c, psfs=psfs), g["e_lensed"])
-                ngmix_mcmc(ngmix, ngmix_obslist_psf(ngmix, ims, wts, names, psfs), guess, prior, c,
-                           seed=[seed, g["index"], len(names)])
-        else:
-            for fit, names in FITS.items():
-                fit_one({k: g["images"][k] for k in names}, {k: g["weights"][k] for k in names}, g["e_lensed"],
-                        g["index"], seed, fit, c, SURVEYS, psfs=psfs)
-        return time.process_time() - t0
+            return ngmix_mixture_galaxy(ngmix, g, c, psfs, prior, seed)
+        return shapecube_mixture_galaxy(g, c, psfs, seed)
 
     def gaussian_galaxy(g, c, code):
         if code == "ngmix":
             return ngmix_galaxy(ngmix, g, c, prior, seed)
         return shapecube_galaxy(g, c, seed)
 
-    from shapecube.fit.batch import fit_one
-    from shapecube.fit.lm import start_point
 
     warm = dict(nwalkers=12, nburn=2, nsteps=2, thin=1)
     for code in ["ngmix", *samplers]:
