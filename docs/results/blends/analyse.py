@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import numbers
 from pathlib import Path
 
 from shapecube.analysis.blends import blending, detection_fractions
@@ -145,6 +146,20 @@ def _neff_against(cubes, iso, n_bootstrap, seed=0):
     return rows, record
 
 
+def _rounded(x, digits=12):
+    """The record with every float at ``digits`` significant digits: the tables' numbers without
+    the last-bit differences of numpy's summation between machines (which rewrote the whole file)."""
+    if isinstance(x, dict):
+        return {k: _rounded(v, digits) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_rounded(v, digits) for v in x]
+    if isinstance(x, bool | str) or x is None:
+        return x
+    if isinstance(x, numbers.Integral):
+        return int(x)
+    return float(f"{float(x):.{digits}g}")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("study", type=Path)
@@ -238,7 +253,7 @@ def main(argv=None):
     stores = " ".join(str(a.study / f"{n}.zarr") for n in ("isolated", *cubes))
     lines += ["N_eff and the headline numbers: `shapecube compare " + stores + " --out <dir> --precision-grid 14 5`", ""]
     a.out.write_text("\n".join(lines))
-    a.json.write_text(json.dumps(record, indent=1, default=float))
+    a.json.write_text(json.dumps(_rounded(record), indent=1))
     print("\n".join(lines))
 
 
