@@ -604,6 +604,13 @@ def _share_boxes(g, cm, ncomp, npsf, cut, box, ex):
         _box_start(ex, NEX_COL * o, Ak, Bk, Ck, x0 + box[4 * o + 2] * h - cx[o], y0 + box[4 * o] * h - cy[o], h)
 
 
+@njit(**_JIT, inline="always")
+def _col_ok(Ak, Bk, Ck, h2):
+    """The column kernel's range safety for one component (``_stamp_cols``): |correlation| <=
+    RHO_MAX and A h^2, C h^2 <= NARROW_MAX; ``_stamp_mixed`` splits a stamp's components by it."""
+    return Bk * Bk <= RHO_MAX * RHO_MAX * Ak * Ck and Ak * h2 <= NARROW_MAX and Ck * h2 <= NARROW_MAX
+
+
 @njit(**_JIT_NORC)
 def _stamp_cols(data, wts, g, cm, ncomp, cw, cut, wconst, npsf=1):
     """Same quantity as ``_stamp_cross`` (sum over the stamp of w m (m - 2 d), components
@@ -644,8 +651,7 @@ def _stamp_cols(data, wts, g, cm, ncomp, cw, cut, wconst, npsf=1):
         Ak = A[k]
         Bk = B[k]
         Ck = C[k]
-        if not (Bk * Bk <= RHO_MAX * RHO_MAX * Ak * Ck and Ak * h2 <= NARROW_MAX
-                and Ck * h2 <= NARROW_MAX):
+        if not _col_ok(Ak, Bk, Ck, h2):
             return np.nan
         ck = cut[k]
         if not (ck > 0.0):  # component below the truncation level everywhere
@@ -784,14 +790,12 @@ MixWork = namedtuple("MixWork", ["cm2", "cut2", "span"])
 
 @njit(**_JIT)
 def _mix_workspace(geoms, ncomp):
-    """``MixWork`` for the stamps of ``geoms``; sized 0 where no stamp has a mixture PSF. Two
-    allocations (the floats are views of one), as logpost_batch makes it on every call."""
-    maxny = 0
-    n = 0
+    """``MixWork`` for ncomp components and the largest stamp of ``geoms`` (two allocations: the
+    floats are views of one)."""
+    maxny = 1
     for s in range(geoms.shape[0]):
-        if geoms[s, G_NPSF] > 1.0:
-            maxny = max(maxny, int(geoms[s, G_NY]))
-            n = ncomp
+        maxny = max(maxny, int(geoms[s, G_NY]))
+    n = ncomp
     f = np.empty(9 * n)
     return MixWork(Comps(f[:n], f[n: 2 * n], f[2 * n: 3 * n], f[3 * n: 4 * n], f[4 * n: 5 * n], f[5 * n: 6 * n],
                          f[6 * n: 7 * n], f[7 * n: 8 * n]), f[8 * n:], np.empty(2 * maxny, np.int64))
@@ -817,8 +821,7 @@ def _stamp_mixed(data, wts, g, cm, ncomp, cw, rw, mw, cut, wconst, npsf):
     nrow = 0
     n2 = 0
     for k in range(ncomp):
-        if (B[k] * B[k] <= RHO_MAX * RHO_MAX * A[k] * C[k] and A[k] * h2 <= NARROW_MAX
-                and C[k] * h2 <= NARROW_MAX):
+        if _col_ok(A[k], B[k], C[k], h2):
             cm2.A[n2] = A[k]
             cm2.B[n2] = B[k]
             cm2.C[n2] = C[k]
